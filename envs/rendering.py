@@ -1,0 +1,98 @@
+"""Fast, upright offscreen rendering of a Meta-World scene.
+
+A default Meta-World frame costs about 50 ms whatever its size: the shadow map and
+multisampled offscreen buffer dominate. Turning both off (and mirror reflections) brings a
+64 px frame to about 5 ms. Four of Meta-World's cameras are mounted upside down; their
+frames are rotated by 180 degrees so every camera gives an upright image.
+
+Examples:
+    >>> import vlar_torchrl  # sets MUJOCO_GL for headless rendering
+    >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    >>> sim = ALL_V3_ENVIRONMENTS["reach-v3"]()
+    >>> renderer = SceneRenderer(sim.model, size=64, camera="corner4")
+    >>> renderer.render(sim.data).shape  # channels first, uint8
+    (3, 64, 64)
+"""
+
+from __future__ import annotations
+
+import atexit
+import weakref
+
+import mujoco
+import numpy as np
+
+__all__ = ["CAMERAS", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE", "SceneRenderer"]
+
+#: Camera name -> whether its raw frame is upside down.
+CAMERAS: dict[str, bool] = {
+    "corner4": True,  # LeRobot's Meta-World view (its "corner2" moved to this pose)
+    "corner": True,
+    "corner2": True,
+    "corner3": True,
+    "topview": False,
+    "behindGripper": False,
+    "gripperPOV": False,
+}
+MIN_IMAGE_SIZE = 16
+MAX_IMAGE_SIZE = 224
+
+# GL contexts must be freed before the interpreter tears down the EGL bindings, or
+# MuJoCo's finalizers print tracebacks at exit.
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+atexit.register(lambda: [r.close() for r in list(_LIVE)])
+
+
+def check_camera(camera: str, size: int) -> None:
+    """Raise a ``ValueError`` naming the problem for an unknown camera or a bad size."""
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
+    if not isinstance(size, int) or not MIN_IMAGE_SIZE <= size <= MAX_IMAGE_SIZE:
+        raise ValueError(
+            f"image size {size!r} is out of range: use an integer from {MIN_IMAGE_SIZE} to "
+            f"{MAX_IMAGE_SIZE} pixels"
+        )
+
+
+def make_fast(model: mujoco.MjModel) -> None:
+    """Disable shadows, multisampling and reflections: visual only, physics is untouched."""
+    model.vis.quality.offsamples = 0
+    model.light_castshadow[:] = 0
+    model.mat_reflectance[:] = 0
+
+
+class SceneRenderer:
+    """Renders ``[3, size, size]`` uint8 frames of one camera, upright.
+
+    The GL context is created on the first call to :meth:`render`, so the renderer can be
+    built in one process and used in another (as ``ParallelEnv`` workers do).
+
+    Args:
+        model: the MuJoCo model to render; its visual settings are made fast in place.
+        size: frame height and width in pixels, from 16 to 224.
+        camera: one of :data:`CAMERAS`.
+    """
+
+    def __init__(self, model: mujoco.MjModel, size: int = 64, camera: str = "corner4"):
+        check_camera(camera, size)
+        make_fast(model)
+        self.model = model
+        self.size = size
+        self.camera = camera
+        self._flip = CAMERAS[camera]
+        self._renderer: mujoco.Renderer | None = None
+        self._frame = np.empty((size, size, 3), dtype=np.uint8)
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+            _LIVE.add(self)
+        self._renderer.update_scene(data, camera=self.camera)
+        self._renderer.render(out=self._frame)
+        frame = self._frame[::-1, ::-1] if self._flip else self._frame
+        return np.ascontiguousarray(frame.transpose(2, 0, 1))
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,8 @@
+"""Policies in the TorchRL VLA key convention, and the registry the evaluation runner uses."""
+
+from __future__ import annotations
+
+from .expert import ScriptedExpert
+from .registry import POLICIES, load_policy_factory, register_policy
+
+__all__ = ["POLICIES", "ScriptedExpert", "load_policy_factory", "register_policy"]

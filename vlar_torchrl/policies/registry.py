@@ -1,0 +1,63 @@
+"""Named policy factories, and loading a factory from a ``module:attribute`` path.
+
+A *policy factory* is ``factory(task: str, env: EnvBase, **kwargs) -> policy``, where the
+policy is any TensorDict module that reads the env's observation keys and writes
+``"action"``. The evaluation runner builds one policy per task through a factory, so later
+components (the reasoner, learned VLAs) plug in without touching the runner.
+
+Examples:
+    >>> from vlar_torchrl.policies import load_policy_factory
+    >>> factory = load_policy_factory("expert")
+    >>> factory("reach-v3", None).task
+    'reach-v3'
+    >>> load_policy_factory("vlar_torchrl.policies.expert:ScriptedExpert").__name__
+    'ScriptedExpert'
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Callable
+
+__all__ = ["POLICIES", "PolicyFactory", "load_policy_factory", "register_policy"]
+
+PolicyFactory = Callable[..., object]
+
+
+def _expert(task: str, env=None, noise_std: float = 0.0, seed: int = 0):
+    from .expert import ScriptedExpert
+
+    return ScriptedExpert(task, noise_std=noise_std, seed=seed)
+
+
+POLICIES: dict[str, PolicyFactory] = {"expert": _expert}
+
+
+def register_policy(name: str, factory: PolicyFactory) -> None:
+    """Make ``factory`` available to ``vlar eval --policy NAME``."""
+    if name in POLICIES:
+        raise ValueError(f"a policy named {name!r} is already registered")
+    POLICIES[name] = factory
+
+
+def load_policy_factory(spec: str) -> PolicyFactory:
+    """A factory from a registered name or an import path ``package.module:attribute``."""
+    if spec in POLICIES:
+        return POLICIES[spec]
+    if ":" not in spec:
+        raise ValueError(
+            f"unknown policy {spec!r}: use a registered name ({', '.join(sorted(POLICIES))}) "
+            "or an import path 'package.module:factory'"
+        )
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ValueError(f"cannot import module {module_name!r} of policy {spec!r}: {err}")
+    try:
+        factory = getattr(module, attr)
+    except AttributeError:
+        raise ValueError(f"module {module_name!r} has no attribute {attr!r} (policy {spec!r})")
+    if not callable(factory):
+        raise ValueError(f"policy factory {spec!r} is not callable")
+    return factory
