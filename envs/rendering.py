@@ -40,7 +40,15 @@ MAX_IMAGE_SIZE = 224
 # GL contexts must be freed before the interpreter tears down the EGL bindings, or
 # MuJoCo's finalizers print tracebacks at exit.
 _LIVE: weakref.WeakSet = weakref.WeakSet()
-atexit.register(lambda: [r.close() for r in list(_LIVE)])
+
+
+@atexit.register
+def _close_all() -> None:
+    for renderer in list(_LIVE):
+        try:
+            renderer.close()
+        except Exception:  # the EGL display may already be gone at interpreter exit
+            pass
 
 
 def check_camera(camera: str, size: int) -> None:

@@ -1,0 +1,74 @@
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_envs_and_trainers_are_inside_the_package_namespace(tmp_path):
+    code = (
+        "import importlib.util, vlar_torchrl.envs, vlar_torchrl.trainers, os;"
+        "print(os.environ['MUJOCO_GL']);"
+        "print(importlib.util.find_spec('envs') is None, importlib.util.find_spec('trainers') is None)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["egl", "True", "True"]
+
+
+def test_rendering_works_when_torchrl_imported_mujoco_first(tmp_path):
+    code = (
+        "import torchrl.envs, sys; assert 'mujoco' in sys.modules;"
+        "from vlar_torchrl.envs import make_env;"
+        "print(make_env('reach', image_size=16).reset()['observation', 'image'].float().std() > 1)"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("tensor(True)")
+
+
+def _imports(path):
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                yield "." * node.level + (node.module or "")
+            else:
+                yield node.module or ""
+
+
+def test_import_graph_is_one_way():
+    for folder in ("vlar_torchrl", "envs"):
+        for path in (ROOT / folder).rglob("*.py"):
+            if path.name == "cli.py" and folder == "vlar_torchrl":
+                continue  # the application layer
+            for name in _imports(path):
+                assert "trainers" not in name, f"{path} imports {name}"
+    for path in (ROOT / "envs").rglob("*.py"):
+        for name in _imports(path):
+            assert not name.startswith("vlar_torchrl.") or name.startswith("vlar_torchrl.envs"), (
+                f"{path} imports {name}: the environments depend on nothing of the library"
+            )
+
+
+def test_cli_help_and_clear_errors(tmp_path):
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "vlar_torchrl.cli", *a], capture_output=True, text=True, cwd=tmp_path
+    )
+    out = run("--help")
+    assert out.returncode == 0 and "collect" in out.stdout and "eval" in out.stdout
+    bad = run("eval", "--suite", "nosuch", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown task or suite 'nosuch'" in bad.stderr
+    (tmp_path / "exists").mkdir()
+    bad = run("collect", "--suite", "reach", "--out", str(tmp_path / "exists"))
+    assert bad.returncode == 2 and "already exists" in bad.stderr

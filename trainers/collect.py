@@ -1,0 +1,278 @@
+"""Scripted demonstrations of Meta-World tasks, written as a LeRobot dataset (v3 format).
+
+Each task's episodes are collected into a LeRobot dataset of their own in a staging folder
+``<out>.partial/`` and finalized there; when every task is done, LeRobot's
+``aggregate_datasets`` merges them (and, with ``append``, the existing dataset) into
+``out``. A collection that is interrupted keeps every finished task: running the same
+command again collects only the missing ones.
+
+Frames follow LeRobot's conventions: ``observation.image`` (H, W, 3), ``observation.state``
+(39), ``action`` (4), ``next.reward``, ``next.success``, ``next.done``, the per-frame
+``task`` string (the language instruction), and ``episode_seed`` (the layout).
+
+Examples:
+    >>> import tempfile
+    >>> from vlar_torchrl.trainers.collect import CollectConfig, collect
+    >>> out = tempfile.mkdtemp() + "/demos"
+    >>> info = collect(CollectConfig(suite="reach", episodes_per_task=2, out=out), progress=False)
+    >>> info["episodes"]
+    2
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from vlar_torchrl.envs import MetaWorldConfig, instruction_for, make_batched_env, resolve_tasks
+from vlar_torchrl.evaluation.episodes import run_episodes
+from vlar_torchrl.policies import ScriptedExpert
+
+__all__ = ["CollectConfig", "collect", "dataset_features"]
+
+FPS = 80  # Meta-World's control rate
+
+
+@dataclass
+class CollectConfig:
+    """A demonstration collection.
+
+    Attributes:
+        suite: a suite, a task, or a comma-separated list.
+        episodes_per_task: successful demonstrations to keep per task.
+        out: the dataset folder (must not exist unless ``append``).
+        seed: episode seeds of a task start here (after the existing ones with ``append``).
+        action_noise: standard deviation of Gaussian noise on the expert's actions.
+        keep_failures: also keep episodes where the expert failed.
+        max_attempts: at most this many episodes per kept demonstration are tried.
+        video: store images as video (AV1 via LeRobot) instead of PNG frames.
+        append: add episodes to an existing dataset with the same features.
+        num_envs: environments stepped together.
+        repo_id: the LeRobot ``repo_id`` written in the dataset's metadata.
+        env: environment options; demonstrations end ``steps_after_success`` steps after
+            the first success.
+    """
+
+    suite: str = "mw-dev"
+    episodes_per_task: int = 50
+    out: Path = Path("data/mw-dev-demos")
+    seed: int = 0
+    action_noise: float = 0.0
+    keep_failures: bool = False
+    max_attempts: int = 3
+    video: bool = False
+    append: bool = False
+    num_envs: int = 4
+    repo_id: str = "vlar/metaworld-demos"
+    env: MetaWorldConfig = field(
+        default_factory=lambda: MetaWorldConfig(max_steps=500, steps_after_success=5)
+    )
+
+    def validate(self) -> None:
+        resolve_tasks(self.suite)
+        self.env.validate()
+        if not self.env.terminate_on_success:
+            raise ValueError("demonstrations are cut after success: keep terminate_on_success")
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.max_attempts < 1 or self.num_envs < 1:
+            raise ValueError("max_attempts and num_envs must be >= 1")
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["out"] = str(self.out)
+        return data
+
+
+def dataset_features(env: MetaWorldConfig, video: bool) -> dict:
+    """The LeRobot feature specification of the demonstrations."""
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (39,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+        "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    if env.render:
+        size = env.image_size
+        features["observation.image"] = {
+            "dtype": "video" if video else "image",
+            "shape": (size, size, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def _comparable(features: dict) -> dict:
+    """Features without LeRobot's own bookkeeping columns and video info, shapes as lists."""
+    skip = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+    return {
+        k: {"dtype": v["dtype"], "shape": list(v["shape"])}
+        for k, v in features.items()
+        if k not in skip
+    }
+
+
+def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
+    """Check an existing dataset's features and return the next unused episode seed."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(cfg.repo_id, root=out)
+    wanted = _comparable(dataset_features(cfg.env, cfg.video))
+    have = _comparable(dataset.meta.features)
+    if wanted != have:
+        diff = sorted(k for k in set(wanted) | set(have) if wanted.get(k) != have.get(k))
+        raise ValueError(
+            f"cannot append to {out}: its features differ from this collection's in "
+            f"{', '.join(diff)} (have {[have.get(k) for k in diff]}, collecting "
+            f"{[wanted.get(k) for k in diff]}); collect with the same image size, camera "
+            "and video setting, or into a new --out"
+        )
+    seeds = np.asarray(dataset.hf_dataset["episode_seed"]).reshape(-1)
+    return max(cfg.seed, int(seeds.max()) + 1) if seeds.size else cfg.seed
+
+
+def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset.create(
+        cfg.repo_id,
+        FPS,
+        dataset_features(cfg.env, cfg.video),
+        root=root,
+        use_videos=cfg.video,
+    )
+    policy = ScriptedExpert(task, noise_std=cfg.action_noise, seed=cfg.seed)
+    kept, tried, frames = 0, 0, 0
+    budget = cfg.max_attempts * cfg.episodes_per_task
+    env = None
+    while kept < cfg.episodes_per_task and tried < budget:
+        n = min(cfg.num_envs, cfg.episodes_per_task - kept, budget - tried)
+        if env is None or env.batch_size[0] != n:
+            if env is not None:
+                env.close()
+            env = make_batched_env(task, n, cfg.env)
+        seeds = list(range(seed_start + tried, seed_start + tried + n))
+        tried += n
+        for traj in run_episodes(env, policy, seeds, cfg.env.max_steps):
+            success = bool(traj.get(("next", "success")).any())
+            if (not success and not cfg.keep_failures) or kept >= cfg.episodes_per_task:
+                continue
+            frames += _add_episode(dataset, traj, instruction_for(task))
+            kept += 1
+            bar.update(1)
+    if env is not None:
+        env.close()
+    dataset.finalize()
+    if kept < cfg.episodes_per_task:
+        bar.write(
+            f"{task}: only {kept} of {cfg.episodes_per_task} episodes succeeded in {tried} "
+            "tries; raise --max-attempts or lower --action-noise"
+        )
+    return {"task": task, "episodes": kept, "tried": tried, "frames": frames}
+
+
+def _add_episode(dataset, traj, instruction: str) -> int:
+    states = traj.get(("observation", "state")).numpy()
+    actions = traj.get("action").numpy()
+    rewards = traj.get(("next", "reward")).numpy()
+    successes = traj.get(("next", "success")).numpy()
+    dones = traj.get(("next", "done")).numpy()
+    seeds = traj.get("episode_seed").numpy()
+    images = traj.get(("observation", "image"), None)
+    images = None if images is None else images.permute(0, 2, 3, 1).numpy()
+    for t in range(traj.shape[0]):
+        frame = {
+            "observation.state": states[t],
+            "action": actions[t],
+            "next.reward": rewards[t],
+            "next.success": successes[t],
+            "next.done": dones[t],
+            "episode_seed": seeds[t],
+            "task": instruction,
+        }
+        if images is not None:
+            frame["observation.image"] = images[t]
+        dataset.add_frame(frame)
+    dataset.save_episode()
+    return traj.shape[0]
+
+
+def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
+    """Collect (or resume, or append) demonstrations; returns counts and frames per second."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    cfg.validate()
+    tasks = resolve_tasks(cfg.suite)
+    out = Path(cfg.out)
+    if out.exists() and not cfg.append:
+        raise FileExistsError(
+            f"{out} already exists; pass --append to add episodes to it, or choose another --out"
+        )
+    seed_start = _existing_seed_start(out, cfg) if out.exists() else cfg.seed
+    staging = out.with_name(out.name + ".partial")
+    config_file = staging / "collect_config.json"
+    if staging.exists():
+        saved = json.loads(config_file.read_text()) if config_file.exists() else None
+        if saved != cfg.to_json():
+            raise FileExistsError(
+                f"{staging} holds an interrupted collection with other options; re-run it "
+                "with the same options to finish it, or delete the folder"
+            )
+    staging.mkdir(parents=True, exist_ok=True)
+    config_file.write_text(json.dumps(cfg.to_json(), indent=2))
+
+    bar = tqdm(total=len(tasks) * cfg.episodes_per_task, desc="collect", unit="ep", disable=not progress)
+    stats, t0 = [], time.perf_counter()
+    for task in tasks:
+        part, marker = staging / task, staging / f"{task}.done.json"
+        if marker.exists():
+            stats.append(json.loads(marker.read_text()))
+            bar.update(stats[-1]["episodes"])
+            continue
+        if part.exists():
+            shutil.rmtree(part)  # an unfinished task from an interrupted run
+        stats.append(_stage_task(task, cfg, part, seed_start, bar))
+        marker.write_text(json.dumps(stats[-1]))
+    bar.close()
+    seconds = time.perf_counter() - t0
+
+    roots = [staging / s["task"] for s in stats if s["episodes"] > 0]
+    if out.exists():
+        roots.insert(0, out)
+    if not roots:
+        raise RuntimeError("no episode was kept: every expert rollout failed")
+    merged = out.with_name(out.name + ".merged")
+    if merged.exists():
+        shutil.rmtree(merged)
+    aggregate_datasets(
+        repo_ids=[cfg.repo_id] * len(roots), aggr_repo_id=cfg.repo_id, roots=roots, aggr_root=merged
+    )
+    runs = merged / "vlar"
+    if out.exists() and (out / "vlar").exists():
+        shutil.copytree(out / "vlar", runs)
+    runs.mkdir(exist_ok=True)
+    (runs / f"collect-{len(list(runs.glob('collect-*.json'))):03d}.json").write_text(
+        json.dumps({"config": cfg.to_json(), "tasks": stats}, indent=2)
+    )
+    if out.exists():
+        shutil.rmtree(out)
+    merged.rename(out)
+    shutil.rmtree(staging)
+    new_frames = sum(s["frames"] for s in stats)
+    return {
+        "episodes": sum(s["episodes"] for s in stats),
+        "frames": new_frames,
+        "seconds": seconds,
+        "frames_per_second": new_frames / seconds if seconds else float("nan"),
+        "tasks": stats,
+        "out": str(out),
+    }

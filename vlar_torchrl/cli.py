@@ -1,0 +1,68 @@
+"""The ``vlar`` command.
+
+This module is the application layer: it is the only module of ``vlar_torchrl`` that
+imports ``vlar_torchrl.trainers`` (the library itself never does).
+
+Examples::
+
+    vlar collect --suite mw-dev --episodes-per-task 50 --out data/mw-dev
+    vlar eval --policy expert --suite mw-dev --episodes 20 --out runs/expert
+    vlar run                      # the main job on its small default
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tyro
+
+__all__ = ["main"]
+
+
+def _commands():
+    from vlar_torchrl.evaluation import EvalConfig
+    from vlar_torchrl.trainers.collect import CollectConfig
+    from vlar_torchrl.trainers.pipeline import PipelineConfig
+
+    return {"collect": CollectConfig, "eval": EvalConfig, "run": PipelineConfig}
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("VLAR_NUM_THREADS", "1")))
+    cfg = tyro.extras.subcommand_cli_from_dict(
+        _commands(),
+        args=argv,
+        prog="vlar",
+        description="VLA-Reasoner on TorchRL: collect, evaluate, run the pipeline.",
+    )
+    from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
+    from vlar_torchrl.trainers.collect import CollectConfig, collect
+    from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
+
+    try:
+        if isinstance(cfg, CollectConfig):
+            info = collect(cfg)
+            print(
+                f"collected {info['episodes']} episodes, {info['frames']} frames in "
+                f"{info['seconds']:.1f} s ({info['frames_per_second']:.0f} frames/s) -> "
+                f"{info['out']}"
+            )
+            print(json.dumps(info["tasks"], indent=1))
+        elif isinstance(cfg, EvalConfig):
+            result = evaluate(cfg)
+            print(format_table(result))
+            print(f"results: {cfg.out}/results.json  episodes: {cfg.out}/eval.mcap")
+        elif isinstance(cfg, PipelineConfig):
+            run_pipeline(cfg)
+    except (ValueError, FileExistsError, FileNotFoundError, KeyError) as err:
+        print(f"vlar: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

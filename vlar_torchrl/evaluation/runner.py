@@ -1,0 +1,238 @@
+"""The evaluation runner: any TensorDict policy, on batched Meta-World envs, logged to MCAP.
+
+Episode ``e`` of every task runs the layout of episode seed ``seed + e``, so results do not
+depend on how episodes are batched. A run writes into its output folder:
+
+* ``config.json`` - the resolved :class:`EvalConfig`;
+* ``eval.mcap`` - every episode (camera, state, action, reward, success per step, and a
+  summary per episode), see :mod:`vlar_torchrl.evaluation.mcap_log`;
+* ``results.json`` - success per task and overall with 95% Wilson intervals, mean episode
+  length and steps per second.
+
+Running the same command again on the same folder continues where it stopped: finished
+episodes are read back from ``eval.mcap`` and never run or counted twice.
+
+Examples:
+    >>> import tempfile
+    >>> from vlar_torchrl.evaluation import EvalConfig, evaluate
+    >>> cfg = EvalConfig(suite="reach", episodes=2, num_envs=2, out=tempfile.mkdtemp() + "/run")
+    >>> result = evaluate(cfg, progress=False)
+    >>> result["overall"]["episodes"], result["overall"]["success_rate"]
+    (2, 1.0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks
+from vlar_torchrl.policies import load_policy_factory
+
+from .episodes import run_episodes
+from .mcap_log import EpisodeLogWriter, read_episodes
+from .stats import wilson_interval
+
+__all__ = ["EvalConfig", "evaluate", "format_table", "summarise"]
+
+
+@dataclass
+class EvalConfig:
+    """What to evaluate, on what, and where to write it.
+
+    Attributes:
+        policy: a registered policy name (``expert``) or an import path ``module:factory``
+            of a factory ``factory(task, env, **policy_args) -> TensorDict policy``.
+        policy_args: keyword arguments of the factory, as a JSON object string.
+        suite: a suite (``mw-dev``, ``mt50``, ``easy``...), a task, or a comma-separated list.
+        episodes: episodes per task.
+        seed: episode ``e`` of a task runs the layout of episode seed ``seed + e``.
+        num_envs: environments stepped together (one batch) per task.
+        parallel: step them in worker processes (``ParallelEnv``) instead of in-process.
+        log_images: write camera frames to the MCAP file.
+        out: output folder.
+        env: environment options.
+    """
+
+    policy: str = "expert"
+    policy_args: str = "{}"
+    suite: str = "mw-dev"
+    episodes: int = 20
+    seed: int = 0
+    num_envs: int = 4
+    parallel: bool = False
+    log_images: bool = True
+    out: Path = Path("runs/eval")
+    env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+
+    def validate(self) -> None:
+        resolve_tasks(self.suite)
+        self.env.validate()
+        load_policy_factory(self.policy)
+        self.policy_kwargs()
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+
+    def policy_kwargs(self) -> dict:
+        try:
+            kwargs = json.loads(self.policy_args)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"policy_args is not valid JSON ({err}): {self.policy_args!r}")
+        if not isinstance(kwargs, dict):
+            raise ValueError(f"policy_args must be a JSON object, got {self.policy_args!r}")
+        return kwargs
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["out"] = str(self.out)
+        return data
+
+
+def _check_out_dir(cfg: EvalConfig) -> bool:
+    """Create the output folder, or accept it for resuming; True when resuming."""
+    out = Path(cfg.out)
+    config_path = out / "config.json"
+    if config_path.exists():
+        saved = json.loads(config_path.read_text())
+        mine = cfg.to_json()
+        saved.pop("out", None), mine.pop("out", None)
+        if saved != mine:
+            diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+            raise FileExistsError(
+                f"{out} holds a run with a different configuration (differs in: "
+                f"{', '.join(diff)}); resume it with the same options or choose another --out"
+            )
+        return True
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(
+            f"{out} exists and is not an evaluation run of vlar (no config.json); choose "
+            "another --out"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    config_path.write_text(json.dumps(cfg.to_json(), indent=2))
+    return False
+
+
+def summarise(episodes: list[dict], tasks: list[str]) -> dict:
+    """Per-task and overall success (95% Wilson interval), length and speed."""
+
+    def block(eps: list[dict]) -> dict:
+        n = len(eps)
+        wins = sum(e["success"] for e in eps)
+        lo, hi = wilson_interval(wins, n)
+        steps = sum(e["length"] for e in eps)
+        seconds = sum(e["wall_time_s"] for e in eps)
+        return {
+            "episodes": n,
+            "successes": wins,
+            "success_rate": wins / n if n else float("nan"),
+            "ci95": [lo, hi],
+            "mean_length": steps / n if n else float("nan"),
+            "steps_per_second": steps / seconds if seconds else float("nan"),
+        }
+
+    per_task = {t: block([e for e in episodes if e["task"] == t]) for t in tasks}
+    return {"tasks": per_task, "overall": block(episodes)}
+
+
+def format_table(result: dict) -> str:
+    rows = [("task", "episodes", "success", "95% CI", "mean length", "steps/s")]
+    items = list(result["tasks"].items()) + [("overall", result["overall"])]
+    for name, r in items:
+        lo, hi = r["ci95"]
+        rows.append(
+            (
+                name,
+                str(r["episodes"]),
+                f"{100 * r['success_rate']:.1f}%",
+                f"[{100 * lo:.1f}, {100 * hi:.1f}]",
+                f"{r['mean_length']:.1f}",
+                f"{r['steps_per_second']:.0f}",
+            )
+        )
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))) for row in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    lines.insert(len(lines) - 1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) the evaluation ``cfg`` and return its results (also in results.json)."""
+    cfg.validate()
+    tasks = resolve_tasks(cfg.suite)
+    resuming = _check_out_dir(cfg)
+    out = Path(cfg.out)
+    mcap_path = out / "eval.mcap"
+    done = read_episodes(mcap_path) if resuming and mcap_path.exists() else []
+    finished = {(e["task"], e["episode_index"]) for e in done}
+    factory = load_policy_factory(cfg.policy)
+    kwargs = cfg.policy_kwargs()
+    total = len(tasks) * cfg.episodes
+    bar = tqdm(total=total, initial=len(finished), desc="eval", unit="ep", disable=not progress)
+    log = EpisodeLogWriter(mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())})
+    try:
+        for task in tasks:
+            todo = [e for e in range(cfg.episodes) if (task, e) not in finished]
+            env = policy = None
+            for start in range(0, len(todo), cfg.num_envs):
+                wave = todo[start : start + cfg.num_envs]
+                if env is None or env.batch_size[0] != len(wave):
+                    if env is not None:
+                        env.close()
+                    env = make_batched_env(task, len(wave), cfg.env, parallel=cfg.parallel)
+                    policy = factory(task, env, **kwargs)
+                t0 = time.perf_counter()
+                trajectories = run_episodes(
+                    env, policy, [cfg.seed + e for e in wave], cfg.env.max_steps
+                )
+                seconds = (time.perf_counter() - t0) / len(wave)
+                for index, traj in zip(wave, trajectories):
+                    summary = _log_episode(log, cfg, task, index, traj, seconds)
+                    done.append(summary)
+                    bar.update(1)
+            if env is not None:
+                env.close()
+    finally:
+        log.close()
+        bar.close()
+    result = summarise(done, tasks)
+    result["config"] = cfg.to_json()
+    (out / "results.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _log_episode(log, cfg, task, index, traj, seconds) -> dict:
+    success = traj.get(("next", "success")).reshape(-1)
+    hits = success.nonzero()
+    summary = {
+        "episode": f"{task}/{index}",
+        "task": task,
+        "episode_index": index,
+        "episode_seed": int(traj.get("episode_seed")[0]),
+        "success": bool(success.any()),
+        "length": int(traj.shape[0]),
+        "return": float(traj.get(("next", "reward")).sum()),
+        "first_success_step": int(hits[0]) + 1 if len(hits) else None,
+        "policy": cfg.policy,
+        "wall_time_s": seconds,
+    }
+    image_key = ("observation", "image")
+    images = traj.get(image_key) if cfg.log_images and image_key in traj.keys(True) else None
+    log.write_episode(
+        summary,
+        states=traj.get(("observation", "state")).numpy(),
+        actions=traj.get("action").numpy(),
+        rewards=traj.get(("next", "reward")).reshape(-1).numpy(),
+        successes=success.numpy(),
+        images=None if images is None else images.to(torch.uint8).numpy(),
+    )
+    return summary
