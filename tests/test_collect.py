@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
 from vlar_torchrl.envs import MetaWorldConfig, instruction_for
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 

@@ -4,7 +4,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
-
 from vlar_torchrl.envs import (
     MW_DEV,
     SIM_STATE_DIM,
@@ -15,6 +14,7 @@ from vlar_torchrl.envs import (
     resolve_tasks,
     suite_names,
 )
+
 from vlar_torchrl.policies import ScriptedExpert
 
 
@@ -115,7 +115,9 @@ def test_env_seed_draws_reproducible_episode_seeds():
     assert seeds(1) != seeds(2)
 
 
-@pytest.mark.parametrize("task", ["reach", "pick-place", "door-open", "peg-insert-side", "assembly"])
+@pytest.mark.parametrize(
+    "task", ["reach", "pick-place", "door-open", "peg-insert-side", "assembly"]
+)
 def test_restore_replays_bit_for_bit(task):
     env = make_env(task, image_size=32, return_sim_state=True)
     td = _reset_seed(env, 3)
@@ -191,7 +193,9 @@ def test_batched_envs(parallel):
 def test_expert_succeeds_on_the_dev_suite():
     for task in MW_DEV:
         env = make_env(task, render=False)
-        td = env.rollout(500, ScriptedExpert(task), tensordict=_reset_seed(env, 1), auto_reset=False)
+        td = env.rollout(
+            500, ScriptedExpert(task), tensordict=_reset_seed(env, 1), auto_reset=False
+        )
         assert td["next", "success"].any(), task
 
 
@@ -204,6 +208,8 @@ def test_noisy_expert_is_seeded_per_episode():
 
     assert torch.equal(actions(0, 0), actions(0, 0))
     assert not torch.equal(actions(0, 0), actions(0, 1))
-    plain = env.rollout(10, ScriptedExpert("reach"), tensordict=_reset_seed(env, 0), auto_reset=False)
+    plain = env.rollout(
+        10, ScriptedExpert("reach"), tensordict=_reset_seed(env, 0), auto_reset=False
+    )
     assert not torch.equal(actions(0, 0), plain["action"])
     assert np.isclose((actions(0, 0) - plain["action"]).std().item(), 0.3, atol=0.15)

@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader, NonSeekingReader
+from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from vlar_torchrl.envs import MetaWorldConfig
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes, wilson_interval
 from vlar_torchrl.evaluation.mcap_log import EpisodeLogWriter
-from vlar_torchrl.envs import MetaWorldConfig
 
 
 def test_wilson_interval_matches_known_values():
@@ -54,8 +54,9 @@ def test_eval_results_and_mcap_contents(tmp_out):
     assert stats.message_count == len(steps) * 2 + len(summaries)
     schema, _, image = by_topic["/camera"][0]
     assert schema.name == "foxglove.CompressedImage" and image.format == "png"
-    from PIL import Image
     import io
+
+    from PIL import Image
 
     frame = np.asarray(Image.open(io.BytesIO(image.data)))
     assert frame.shape == (32, 32, 3) and frame.std() > 5
@@ -125,8 +126,20 @@ def _count_summaries(path):
 def test_killed_run_is_readable_and_resumes(tmp_path):
     out = tmp_path / "run"
     cmd = [
-        sys.executable, "-m", "vlar_torchrl.cli", "eval", "--suite", "reach,push",
-        "--episodes", "4", "--num-envs", "1", "--env.image-size", "32", "--out", str(out),
+        sys.executable,
+        "-m",
+        "vlar_torchrl.cli",
+        "eval",
+        "--suite",
+        "reach,push",
+        "--episodes",
+        "4",
+        "--num-envs",
+        "1",
+        "--env.image-size",
+        "32",
+        "--out",
+        str(out),
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

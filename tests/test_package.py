@@ -11,7 +11,8 @@ def test_envs_and_trainers_are_inside_the_package_namespace(tmp_path):
     code = (
         "import importlib.util, vlar_torchrl.envs, vlar_torchrl.trainers, os;"
         "print(os.environ['MUJOCO_GL']);"
-        "print(importlib.util.find_spec('envs') is None, importlib.util.find_spec('trainers') is None)"
+        "find = importlib.util.find_spec;"
+        "print(find('envs') is None, find('trainers') is None)"
     )
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     out = subprocess.run(

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
-
 from vlar_torchrl.envs import MetaWorldConfig, instruction_for, make_batched_env, resolve_tasks
+
 from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.policies import ScriptedExpert
 
@@ -230,7 +230,9 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
     staging.mkdir(parents=True, exist_ok=True)
     config_file.write_text(json.dumps(cfg.to_json(), indent=2))
 
-    bar = tqdm(total=len(tasks) * cfg.episodes_per_task, desc="collect", unit="ep", disable=not progress)
+    bar = tqdm(
+        total=len(tasks) * cfg.episodes_per_task, desc="collect", unit="ep", disable=not progress
+    )
     stats, t0 = [], time.perf_counter()
     for task in tasks:
         part, marker = staging / task, staging / f"{task}.done.json"

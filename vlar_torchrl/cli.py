@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+
 import tyro
 
 __all__ = ["main"]

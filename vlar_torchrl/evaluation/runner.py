@@ -159,7 +159,10 @@ def format_table(result: dict) -> str:
             )
         )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))) for row in rows]
+    lines = [
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+        for row in rows
+    ]
     lines.insert(1, "-" * len(lines[0]))
     lines.insert(len(lines) - 1, "-" * len(lines[0]))
     return "\n".join(lines)
@@ -178,7 +181,9 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     kwargs = cfg.policy_kwargs()
     total = len(tasks) * cfg.episodes
     bar = tqdm(total=total, initial=len(finished), desc="eval", unit="ep", disable=not progress)
-    log = EpisodeLogWriter(mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())})
+    log = EpisodeLogWriter(
+        mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}
+    )
     try:
         for task in tasks:
             todo = [e for e in range(cfg.episodes) if (task, e) not in finished]

@@ -13,7 +13,9 @@ import math
 __all__ = ["wilson_interval"]
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+def wilson_interval(
+    successes: int, trials: int, z: float = 1.959963984540054
+) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion (95% for the default ``z``).
 
     Unlike the normal approximation it stays inside [0, 1] and is informative at 0% and

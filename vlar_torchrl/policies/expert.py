@@ -61,8 +61,7 @@ class ScriptedExpert(TensorDictModuleBase):
         state = tensordict.get(STATE_KEY)
         if state.shape[-1] != 39:
             raise ValueError(
-                f"{STATE_KEY} must hold Meta-World's 39-float state, got shape "
-                f"{tuple(state.shape)}"
+                f"{STATE_KEY} must hold Meta-World's 39-float state, got shape {tuple(state.shape)}"
             )
         flat = state.detach().cpu().double().reshape(-1, 39).numpy()
         with warnings.catch_warnings():
