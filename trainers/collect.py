@@ -208,8 +208,10 @@ def _add_episode(dataset, traj, instruction: str) -> int:
 
 def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
     """Collect (or resume, or append) demonstrations; returns counts and frames per second."""
+    import datasets
     from lerobot.datasets.aggregate import aggregate_datasets
 
+    datasets.disable_progress_bars()  # one bar per saved episode would bury ours
     cfg.validate()
     tasks = resolve_tasks(cfg.suite)
     out = Path(cfg.out)
