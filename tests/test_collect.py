@@ -104,3 +104,11 @@ def test_interrupted_collection_keeps_finished_tasks(tmp_out, monkeypatch):
     collect(_cfg(tmp_out), progress=False)
     assert calls == ["reach-v3", "drawer-close-v3", "drawer-close-v3"]  # reach not redone
     assert LeRobotDataset(REPO, root=tmp_out).num_episodes == 4
+
+
+def test_video_mode(tmp_out):
+    collect(_cfg(tmp_out, suite="reach", episodes_per_task=1, video=True), progress=False)
+    ds = LeRobotDataset(REPO, root=tmp_out, video_backend="pyav")
+    assert ds.meta.video_keys == ["observation.image"]
+    frame = ds[ds.num_frames // 2]["observation.image"]
+    assert frame.shape == (3, 32, 32) and frame.std() > 0.02

@@ -213,3 +213,14 @@ def test_noisy_expert_is_seeded_per_episode():
     )
     assert not torch.equal(actions(0, 0), plain["action"])
     assert np.isclose((actions(0, 0) - plain["action"]).std().item(), 0.3, atol=0.15)
+
+
+def test_every_task_has_an_env_and_an_expert():
+    for task in all_tasks():
+        env = make_env(task, render=False)
+        td = env.reset()
+        ScriptedExpert(task)(td)
+        assert td["action"].shape == (4,) and td["action"].abs().max() <= 1, task
+        assert td["language_instruction"] == instruction_for(task)
+        td = env.step(td)["next"]
+        assert torch.isfinite(td["observation", "state"]).all(), task

@@ -73,3 +73,33 @@ def test_cli_help_and_clear_errors(tmp_path):
     (tmp_path / "exists").mkdir()
     bad = run("collect", "--suite", "reach", "--out", str(tmp_path / "exists"))
     assert bad.returncode == 2 and "already exists" in bad.stderr
+
+
+def test_regular_install_imports_envs_and_trainers(tmp_path):
+    wheel_dir, target = tmp_path / "wheel", tmp_path / "site"
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    build = subprocess.run(
+        [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheel_dir), str(ROOT)],
+        capture_output=True,
+        text=True,
+    )
+    assert build.returncode == 0, build.stderr
+    (wheel,) = wheel_dir.glob("*.whl")
+    install = subprocess.run(
+        [*pip, "install", "--no-deps", "--target", str(target), str(wheel)],
+        capture_output=True,
+        text=True,
+    )
+    assert install.returncode == 0, install.stderr
+    code = (
+        "import vlar_torchrl.envs as e, vlar_torchrl.trainers.collect as c;"
+        "print(e.__file__); print(c.__file__); print(len(e.all_tasks()))"
+    )
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    envs_file, trainers_file, n = out.stdout.split()
+    assert envs_file.startswith(str(target)) and trainers_file.startswith(str(target))
+    assert n == "50"
