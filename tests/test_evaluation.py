@@ -1,12 +1,14 @@
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from vlar_torchrl.envs import MetaWorldConfig
@@ -157,8 +159,8 @@ def test_killed_run_is_readable_and_resumes(tmp_path):
         try:
             for _, channel, _ in NonSeekingReader(f).iter_messages(log_time_order=False):
                 topics.append(channel.topic)
-        except Exception:
-            pass
+        except (McapError, struct.error):
+            pass  # the damaged tail of the killed run, after the last finished episode
     assert topics.count("/episode") >= len(partial)
 
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
