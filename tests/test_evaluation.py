@@ -135,7 +135,7 @@ def test_killed_run_is_readable_and_resumes(tmp_path):
         "--suite",
         "reach,push",
         "--episodes",
-        "4",
+        "6",
         "--num-envs",
         "1",
         "--env.image-size",
@@ -152,7 +152,7 @@ def test_killed_run_is_readable_and_resumes(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     partial = read_episodes(out / "eval.mcap")
-    assert 2 <= len(partial) < 8
+    assert 2 <= len(partial) < 12
     # the killed file is readable with the plain mcap reader up to its last finished episode
     with open(out / "eval.mcap", "rb") as f:
         topics = []
@@ -167,9 +167,9 @@ def test_killed_run_is_readable_and_resumes(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     final = read_episodes(out / "eval.mcap")
     ids = [(e["task"], e["episode_index"]) for e in final]
-    assert len(ids) == 8 and len(set(ids)) == 8
+    assert len(ids) == 12 and len(set(ids)) == 12
     assert final[: len(partial)] == partial  # what was done is kept, not redone
     results = json.loads((out / "results.json").read_text())
-    assert results["overall"]["episodes"] == 8
+    assert results["overall"]["episodes"] == 12
     with open(out / "eval.mcap", "rb") as f:  # the resumed file is complete, with an index
         assert make_reader(f).get_summary().statistics.channel_message_counts
