@@ -3,7 +3,6 @@
 Examples:
     >>> from vlar_torchrl.envs import make_env
     >>> env = make_env("reach", image_size=64)
-    >>> td = env.reset(seed=0)  # doctest: +SKIP
     >>> td = env.reset()
     >>> td["observation", "image"].shape, td["observation", "state"].shape
     (torch.Size([3, 64, 64]), torch.Size([39]))

@@ -166,7 +166,6 @@ class EpisodeLogWriter:
             self._next_start_ns = max(self._next_start_ns, message.log_time + GAP_NS)
         self._sync()
         os.replace(tmp, self.path)  # the open handle keeps writing to the renamed file
-        self.episodes_kept = sum(1 for topic, _ in kept if topic == EPISODE_TOPIC)
 
     def _json_channel(self, topic: str, schema: dict) -> int:
         schema_id = self._writer.register_schema(
