@@ -238,24 +238,15 @@ class MetaWorldEnv(EnvBase):
         if self.config.return_sim_state:
             vector = _sim_state.capture(self.sim, self.task_id, self._obs)
             out["sim_state"] = torch.from_numpy(vector)
-        return TensorDict(out, batch_size=[]).to(self.device)
+        td = TensorDict(out, batch_size=[])
+        return td if self.device == torch.device("cpu") else td.to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         saved = None if tensordict is None else tensordict.get("sim_state", None)
         seed = None if tensordict is None else tensordict.get("episode_seed", None)
         if saved is not None:
-            vector = saved.detach().cpu().numpy().reshape(-1)
-            if vector.size != _sim_state.SIM_STATE_DIM:
-                raise ValueError(
-                    f"sim_state must have {_sim_state.SIM_STATE_DIM} values per env, got "
-                    f"shape {tuple(saved.shape)}"
-                )
-            layout = self.sim._last_rand_vec.copy()
-            self._obs = _sim_state.restore(self.sim, self.task_id, vector, self._set_layout)
-            if not np.array_equal(layout, self.sim._last_rand_vec):
-                self._episode_seed = -1  # a layout restored from elsewhere: its seed is unknown
+            self.restore_state(saved)
             success = self._success_now()
-            self._first_success_step = None
         else:
             if seed is None:
                 seed = int(self._rng.integers(0, 2**31 - 1))
@@ -268,6 +259,33 @@ class MetaWorldEnv(EnvBase):
         out = self._observation(success)
         out.update(self.full_done_spec.zero())
         return out
+
+    def restore_state(self, sim_state: torch.Tensor) -> None:
+        """Restore an exact ``"sim_state"`` without computing an observation.
+
+        ``reset(TensorDict({"sim_state": s}))`` does this and returns the observation; the
+        simulator world model calls this directly, since it steps right after restoring.
+        """
+        vector = sim_state.detach().cpu().numpy().reshape(-1)
+        if vector.size != _sim_state.SIM_STATE_DIM:
+            raise ValueError(
+                f"sim_state must have {_sim_state.SIM_STATE_DIM} values per env, got "
+                f"shape {tuple(sim_state.shape)}"
+            )
+        layout = self.sim._last_rand_vec.copy()
+        self._obs = _sim_state.restore(self.sim, self.task_id, vector, self._set_layout)
+        if not np.array_equal(layout, self.sim._last_rand_vec):
+            self._episode_seed = -1  # a layout restored from elsewhere: its seed is unknown
+        self._first_success_step = None
+
+    @staticmethod
+    def layout_key(sim_state: torch.Tensor) -> bytes:
+        """What must match for a restore to skip re-building the scene: the task and layout.
+
+        Restoring a state of another layout resets the scene first (milliseconds); a world
+        model keeping one env per layout restores in microseconds.
+        """
+        return _sim_state.layout_bytes(sim_state.detach().cpu().numpy().reshape(-1))
 
     def _success_now(self) -> bool:
         _, info = self.sim.evaluate_state(self._obs, np.zeros(ACTION_DIM, dtype=np.float32))

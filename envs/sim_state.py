@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-__all__ = ["SIM_STATE_DIM", "SimState", "capture", "restore"]
+__all__ = ["SIM_STATE_DIM", "SimState", "capture", "layout_bytes", "restore"]
 
 SIM_STATE_DIM = 512
 _VERSION = 1.0
@@ -98,6 +98,14 @@ def capture(sim, task_id: int, obs: np.ndarray) -> np.ndarray:
         rand_vec=np.asarray(sim._last_rand_vec, dtype=np.float64),
         mj_state=mj_state,
     ).pack()
+
+
+def layout_bytes(vector: np.ndarray) -> bytes:
+    """The task id and layout (rand vec) of a saved state, as bytes (a dict key)."""
+    vector = np.asarray(vector, dtype=np.float64)
+    n_rand = int(vector[4])
+    start = _HEADER + _OBS + _PREV
+    return vector[1:2].tobytes() + vector[start : start + n_rand].tobytes()
 
 
 def restore(sim, task_id: int, vector: np.ndarray, reset_layout) -> np.ndarray:

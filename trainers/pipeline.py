@@ -1,13 +1,16 @@
 """The project's main job, as a pipeline of stages that later issues extend.
 
-Today: collect scripted demonstrations of a suite (a LeRobot dataset), then evaluate the
-scripted expert on the same suite (MCAP log, results table). Every stage writes into its
-own folder under ``out`` and is skipped, or resumed, when run again.
+Stages: collect scripted demonstrations of a suite (a LeRobot dataset); evaluate the
+scripted expert; fit the KDE action prior on the demonstrations; evaluate the weak base
+policy (the drifting expert); evaluate the reasoner (that base policy, the prior, the
+simulator world model and the oracle value) on the same layouts, and print both side by
+side. Every stage writes into its own folder under ``out`` and is skipped, or resumed,
+when run again.
 
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
     >>> PipelineConfig().stages
-    ('collect', 'eval-expert')
+    ('collect', 'eval-expert', 'fit-prior', 'eval-base', 'eval-reasoner')
 """
 
 from __future__ import annotations
@@ -17,9 +20,14 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from vlar_torchrl.envs import MetaWorldConfig
+
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
+from vlar_torchrl.evaluation.compare import comparison_table
+from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect
+from .prior import FitPriorConfig, fit_prior
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -34,6 +42,11 @@ class PipelineConfig:
         eval_episodes: evaluation episodes per task.
         num_envs: environments stepped together.
         seed: base seed of collection and evaluation.
+        base_policy: the weak base policy the reasoner wraps (a registered name).
+        base_args: its factory's options, a JSON object string.
+        reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
+            ``search_every``, ``search``...), a JSON object string.
+        max_steps: episode step limit of the evaluations.
         out: folder of the run; each stage writes a sub-folder.
     """
 
@@ -42,14 +55,28 @@ class PipelineConfig:
     eval_episodes: int = 5
     num_envs: int = 4
     seed: int = 0
+    base_policy: str = "drifting-expert"
+    base_args: str = "{}"
+    reasoner_args: str = "{}"
+    max_steps: int = 500
     out: Path = Path("runs/main")
 
     @property
     def stages(self) -> tuple[str, ...]:
-        return ("collect", "eval-expert")
+        return ("collect", "eval-expert", "fit-prior", "eval-base", "eval-reasoner")
+
+    def json_args(self, name: str) -> dict:
+        try:
+            value = json.loads(getattr(self, name))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{name} is not valid JSON ({err}): {getattr(self, name)!r}")
+        if not isinstance(value, dict):
+            raise ValueError(f"{name} must be a JSON object, got {getattr(self, name)!r}")
+        return value
 
 
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
+    base_args, reasoner_args = cfg.json_args("base_args"), cfg.json_args("reasoner_args")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "pipeline.json").write_text(
@@ -86,9 +113,50 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             seed=cfg.seed + 10_000,  # layouts unseen in the demonstrations
             num_envs=cfg.num_envs,
             out=out / "eval-expert",
+            env=MetaWorldConfig(max_steps=cfg.max_steps),
         ),
         progress=progress,
     )
     print("[eval-expert]\n" + format_table(result))
     report["eval-expert"] = result["overall"]
+
+    prior = out / "prior"
+    if (prior / "prior.safetensors").exists():
+        print(f"[fit-prior] {prior} exists, skipping")
+    else:
+        info = fit_prior(
+            FitPriorConfig(dataset=demos, out=prior, prior=KDEPriorConfig(per_task=True))
+        )
+        print(f"[fit-prior] {sum(info['num_points'])} actions, dim {info['dim']} -> {prior}")
+    report["fit-prior"] = {"out": str(prior)}
+
+    # the base policy and the reasoner see the same layouts, unseen in the demonstrations
+    runs = {}
+    for stage, policy, args in (
+        ("eval-base", cfg.base_policy, base_args),
+        (
+            "eval-reasoner",
+            "reasoner",
+            {"prior": str(prior), "base": cfg.base_policy, "base_args": base_args, **reasoner_args},
+        ),
+    ):
+        runs[stage] = evaluate(
+            EvalConfig(
+                policy=policy,
+                policy_args=json.dumps(args, sort_keys=True),
+                suite=cfg.suite,
+                episodes=cfg.eval_episodes,
+                seed=cfg.seed + 20_000,
+                num_envs=cfg.num_envs,
+                log_images=False,
+                out=out / stage,
+                env=MetaWorldConfig(render=False, max_steps=cfg.max_steps),
+            ),
+            progress=progress,
+        )
+        print(f"[{stage}]\n" + format_table(runs[stage]))
+        report[stage] = runs[stage]["overall"]
+    table = comparison_table({"base": runs["eval-base"], "reasoner": runs["eval-reasoner"]})
+    print("[base vs reasoner]\n" + table)
+    (out / "comparison.txt").write_text(table + "\n")
     return report

@@ -7,6 +7,8 @@ Examples::
 
     vlar collect --suite mw-dev --episodes-per-task 50 --out data/mw-dev
     vlar eval --policy expert --suite mw-dev --episodes 20 --out runs/expert
+    vlar fit-prior --dataset data/mw-dev --prior.per-task --out runs/prior
+    vlar eval --policy reasoner --policy-args '{"prior": "runs/prior"}' --out runs/reasoner
     vlar run                      # the main job on its small default
 """
 
@@ -25,8 +27,14 @@ def _commands():
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
+    from vlar_torchrl.trainers.prior import FitPriorConfig
 
-    return {"collect": CollectConfig, "eval": EvalConfig, "run": PipelineConfig}
+    return {
+        "collect": CollectConfig,
+        "fit-prior": FitPriorConfig,
+        "eval": EvalConfig,
+        "run": PipelineConfig,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,11 +46,12 @@ def main(argv: list[str] | None = None) -> int:
         _commands(),
         args=argv,
         prog="vlar",
-        description="VLA-Reasoner on TorchRL: collect, evaluate, run the pipeline.",
+        description="VLA-Reasoner on TorchRL: collect, fit the prior, evaluate, run the pipeline.",
     )
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
+    from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
 
     try:
         if isinstance(cfg, CollectConfig):
@@ -53,6 +62,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"{info['out']}"
             )
             print(json.dumps(info["tasks"], indent=1))
+        elif isinstance(cfg, FitPriorConfig):
+            info = fit_prior(cfg)
+            print(
+                f"fitted a KDE prior of dim {info['dim']} on {sum(info['num_points'])} "
+                f"actions ({len(info['num_points'])} KDE(s)) in {info['seconds']:.1f} s -> "
+                f"{info['out']}"
+            )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)
             print(format_table(result))

@@ -39,7 +39,7 @@ from .episodes import run_episodes
 from .mcap_log import EpisodeLogWriter, read_episodes
 from .stats import wilson_interval
 
-__all__ = ["EvalConfig", "evaluate", "format_table", "summarise"]
+__all__ = ["EvalConfig", "evaluate", "format_table", "policy_env_config", "summarise"]
 
 
 @dataclass
@@ -179,6 +179,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     finished = {(e["task"], e["episode_index"]) for e in done}
     factory = load_policy_factory(cfg.policy)
     kwargs = cfg.policy_kwargs()
+    env_cfg = policy_env_config(cfg.env, factory)
     total = len(tasks) * cfg.episodes
     bar = tqdm(total=total, initial=len(finished), desc="eval", unit="ep", disable=not progress)
     log = EpisodeLogWriter(
@@ -193,7 +194,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
                 if env is None or env.batch_size[0] != len(wave):
                     if env is not None:
                         env.close()
-                    env = make_batched_env(task, len(wave), cfg.env, parallel=cfg.parallel)
+                    env = make_batched_env(task, len(wave), env_cfg, parallel=cfg.parallel)
                     policy = factory(task, env, **kwargs)
                 t0 = time.perf_counter()
                 trajectories = run_episodes(
@@ -213,6 +214,16 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     result["config"] = cfg.to_json()
     (out / "results.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def policy_env_config(env: MetaWorldConfig, factory) -> MetaWorldConfig:
+    """``env`` with what the policy factory declares it needs (``factory.env_requirements``,
+    e.g. exact states for a simulator world model) switched on."""
+    required = getattr(factory, "env_requirements", None) or {}
+    unknown = set(required) - {f.name for f in dataclasses.fields(MetaWorldConfig)}
+    if unknown:
+        raise ValueError(f"policy factory requires unknown env options {sorted(unknown)}")
+    return dataclasses.replace(env, **required)
 
 
 def _log_episode(log, cfg, task, index, traj, seconds) -> dict:

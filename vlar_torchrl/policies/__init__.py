@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
+from .drifting import DriftingExpert
 from .expert import ScriptedExpert
 from .registry import POLICIES, load_policy_factory, register_policy
 
-__all__ = ["POLICIES", "ScriptedExpert", "load_policy_factory", "register_policy"]
+__all__ = ["POLICIES", "DriftingExpert", "ScriptedExpert", "load_policy_factory", "register_policy"]

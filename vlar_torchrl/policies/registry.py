@@ -30,7 +30,29 @@ def _expert(task: str, env=None, noise_std: float = 0.0, seed: int = 0):
     return ScriptedExpert(task, noise_std=noise_std, seed=seed)
 
 
-POLICIES: dict[str, PolicyFactory] = {"expert": _expert}
+def _drifting_expert(task: str, env=None, **kwargs):
+    """``DriftingExpert(task, **kwargs)``: ``drift``, ``noise_std``, ``seed``... (its defaults)."""
+    from .drifting import DriftingExpert
+
+    return DriftingExpert(task, **kwargs)
+
+
+def _reasoner(task: str, env=None, **kwargs):
+    """The reasoner with the simulator world model and the oracle value, see
+    :func:`vlar_torchrl.policies.simulated_reasoner.make_simulated_reasoner`."""
+    from .simulated_reasoner import make_simulated_reasoner
+
+    return make_simulated_reasoner(task, env, **kwargs)
+
+
+# the evaluation runner builds the env with these options switched on
+_reasoner.env_requirements = {"return_sim_state": True}
+
+POLICIES: dict[str, PolicyFactory] = {
+    "expert": _expert,
+    "drifting-expert": _drifting_expert,
+    "reasoner": _reasoner,
+}
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:

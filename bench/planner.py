@@ -1,0 +1,145 @@
+"""Decision latency of the MCTS planner, and the share of it that is the search's own work.
+
+For B roots in {1, 8, 32}, k children in {4, 8, 16} and depth in {1, 3, 5} (Algorithm 1's
+descent, N = 256 candidates per expansion), prints one table per world model:
+
+* ``simulator``: Meta-World physics from exact states (the oracle world model);
+* ``mlp``: a state MLP world model of the size a learned one has (random weights: only
+  its cost matters here), so the search's bookkeeping is not hidden by physics.
+
+``bookkeeping`` is the share of the decision spent outside world-model and value calls
+(prior sampling, Top-k, tree updates, selection), measured in the same run.
+
+    python bench/planner.py [--repeats 3] [--world-model both|simulator|mlp] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
+
+import vlar_torchrl  # noqa: F401  (headless rendering)
+from vlar_torchrl.policies import ScriptedExpert
+from vlar_torchrl.prior import KDEPrior
+from vlar_torchrl.search import MCTSConfig, MCTSPlanner
+from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.world_models import SimulatorWorldModel
+
+STATE = ("observation", "state")
+
+
+class StateMLPDynamics(nn.Module):
+    """s' = s + MLP([s, a]); reward and done from the same net (cost stand-in)."""
+
+    def __init__(self, state_dim=39, action_dim=4, hidden=256):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(state_dim + action_dim, hidden),
+            nn.ELU(),
+            nn.Linear(hidden, hidden),
+            nn.ELU(),
+            nn.Linear(hidden, state_dim + 1),
+        )
+
+    def forward(self, state, action):
+        out = self.net(torch.cat([state, action], -1))
+        done = torch.zeros(*state.shape[:-1], 1, dtype=torch.bool)
+        return state + out[..., :-1], out[..., -1:], done
+
+
+class StateMLPWorld(ModelBasedEnvBase):
+    def __init__(self):
+        module = TensorDictModule(
+            StateMLPDynamics(), in_keys=[STATE, "action"], out_keys=[STATE, "reward", "done"]
+        )
+        super().__init__(module, batch_size=torch.Size([]))
+        self.observation_spec = Composite(observation=Composite(state=Unbounded(shape=(39,))))
+        self.action_spec = Bounded(-1.0, 1.0, shape=(4,))
+        self.reward_spec = Unbounded(shape=(1,))
+
+    def _reset(self, td=None, **kwargs):
+        raise NotImplementedError
+
+
+def mlp_value():
+    return TensorDictModule(
+        nn.Sequential(nn.Linear(39, 256), nn.ELU(), nn.Linear(256, 1), nn.Sigmoid()),
+        in_keys=[STATE],
+        out_keys=["state_value"],
+    )
+
+
+def roots_for(kind: str, batch: int, task: str):
+    env = make_batched_env(task, batch, MetaWorldConfig(render=False, return_sim_state=True))
+    td = env.reset(TensorDict({"episode_seed": torch.arange(batch)[:, None]}, [batch]))
+    td.set(("reasoner", "proposal"), ScriptedExpert(task)(td.clone())["action"])
+    td.set(("reasoner", "rng_key"), torch.arange(batch))
+    env.close()
+    if kind == "mlp":
+        td = td.select(STATE, ("reasoner", "proposal"), ("reasoner", "rng_key"))
+    return td
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--world-model", default="both", choices=["both", "simulator", "mlp"])
+    parser.add_argument("--task", default="push")
+    parser.add_argument(
+        "--quick", action="store_true", help="B in {1, 8}, k in {4, 8}, depth in {1, 3}"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    Bs, ks, depths = ([1, 8], [4, 8], [1, 3]) if args.quick else ([1, 8, 32], [4, 8, 16], [1, 3, 5])
+    kinds = ["simulator", "mlp"] if args.world_model == "both" else [args.world_model]
+    prior = KDEPrior(torch.rand(30000, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+    torch.manual_seed(0)
+    for kind in kinds:
+        if kind == "simulator":
+            world = SimulatorWorldModel(make_env(args.task, render=False, return_sim_state=True))
+            value = OracleRewardValue()
+        else:
+            world, value = StateMLPWorld(), mlp_value()
+        header = (
+            f"{'B':>3} {'k':>3} {'depth':>5} {'decision ms':>12} {'model ms':>9} "
+            f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13}"
+        )
+        print(f"\nworld model: {kind} (task {args.task}, N=256, descent, median of {args.repeats})")
+        print(header)
+        print("-" * len(header))
+        for batch in Bs:
+            roots = roots_for(kind, batch, args.task)
+            for k, depth in itertools.product(ks, depths):
+                planner = MCTSPlanner(
+                    world, prior, value, MCTSConfig(num_children=k, max_depth=depth)
+                )
+                planner.search(roots)  # warm-up
+                runs = []
+                for _ in range(args.repeats):
+                    t0 = time.perf_counter()
+                    _, stats = planner.search(roots)
+                    wall = time.perf_counter() - t0
+                    runs.append(
+                        (wall, float(stats["model_time_s"][0]), float(stats["value_time_s"][0]))
+                    )
+                wall, model, val = (statistics.median(x) for x in zip(*runs))
+                share = (wall - model - val) / wall
+                steps = batch * k * depth / wall
+                print(
+                    f"{batch:>3} {k:>3} {depth:>5} {1e3 * wall:>12.2f} {1e3 * model:>9.2f} "
+                    f"{1e3 * val:>9.2f} {100 * share:>10.1f}% {steps:>13.0f}"
+                )
+
+
+if __name__ == "__main__":
+    main()

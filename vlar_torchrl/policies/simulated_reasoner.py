@@ -1,0 +1,115 @@
+"""The reasoner on Meta-World with the simulator as world model and the oracle value.
+
+This is the planner's upper-bound configuration (exact dynamics, true task progress): it
+measures what the search can do when its models are perfect, before learned world models
+and values replace them.
+
+Examples:
+    >>> import tempfile, torch
+    >>> from vlar_torchrl.envs import make_batched_env, MetaWorldConfig
+    >>> from vlar_torchrl.policies.simulated_reasoner import make_simulated_reasoner
+    >>> from vlar_torchrl.prior import KDEPrior
+    >>> prior_dir = tempfile.mkdtemp() + "/prior"
+    >>> KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(prior_dir)
+    >>> env = make_batched_env("reach", 2, MetaWorldConfig(render=False, return_sim_state=True))
+    >>> policy = make_simulated_reasoner("reach", env, prior=prior_dir,
+    ...     search={"num_samples": 32, "num_children": 4, "max_depth": 1})
+    >>> env.rollout(2, policy)["action"].shape
+    torch.Size([2, 2, 4])
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from vlar_torchrl.envs import make_env
+from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
+from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
+from vlar_torchrl.search import MCTSConfig
+from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.world_models import SimulatorWorldModel
+
+from .registry import load_policy_factory
+
+__all__ = ["load_prior", "make_simulated_reasoner"]
+
+#: what the reasoner needs from the evaluation env: exact states for the world model
+ENV_REQUIREMENTS = {"return_sim_state": True}
+
+
+def load_prior(path: str | Path, chunk_size: int = 1, per_task: bool = True) -> KDEPrior:
+    """A prior saved by ``vlar fit-prior`` (``save_pretrained``), or fitted on a LeRobot
+    dataset folder on the spot (with ``chunk_size`` and ``per_task``)."""
+    path = Path(path)
+    if (path / "prior.safetensors").exists():
+        return KDEPrior.from_pretrained(path)
+    if (path / "meta" / "info.json").exists():
+        config = KDEPriorConfig(chunk_size=chunk_size, per_task=per_task)
+        return KDEPrior.from_lerobot_dataset(path, config)
+    raise FileNotFoundError(
+        f"{path} is neither a saved prior (prior.safetensors) nor a LeRobot dataset "
+        "(meta/info.json); fit one with `vlar fit-prior` or collect one with `vlar collect`"
+    )
+
+
+def make_simulated_reasoner(
+    task: str,
+    env=None,
+    *,
+    prior: str,
+    base: str = "drifting-expert",
+    base_args: dict | None = None,
+    alpha: float = 0.6,
+    search_every: int = 1,
+    search: dict | None = None,
+    per_task_prior: bool = True,
+):
+    """Policy factory ``reasoner``: ``VLAReasoner(base, prior, simulator, oracle value)``.
+
+    Args:
+        task: the Meta-World task.
+        env: the evaluation env (it must write ``"sim_state"``).
+        prior: a saved prior folder, or a LeRobot dataset folder to fit one from.
+        base: the base policy, a registered name or ``module:factory``.
+        base_args: keyword arguments of the base policy's factory.
+        alpha: injection strength of eq. 1.
+        search_every: run the search at every m-th step.
+        search: fields of :class:`~vlar_torchrl.search.MCTSConfig` (``num_children``...).
+        per_task_prior: when fitting from a dataset, one KDE per instruction.
+    """
+    if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
+        raise ValueError(
+            "the reasoner's simulator world model starts from the env's exact state, but "
+            "the env does not write 'sim_state': build it with return_sim_state=True "
+            "(vlar eval does this for the reasoner)"
+        )
+    try:
+        search_config = MCTSConfig(**(search or {}))
+    except TypeError as err:
+        raise ValueError(f"bad search options {json.dumps(search)}: {err}")
+    config = ReasonerConfig(alpha=alpha, search_every=search_every, search=search_config)
+    base_policy = load_policy_factory(base)(task, env, **(base_args or {}))
+
+    def world_env():
+        return make_env(
+            task,
+            render=False,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        )
+
+    # a pool of one env per episode being searched (each stays on its episode's scene)
+    batch = 1 if env is None else max(1, env.batch_size.numel())
+    world_model = SimulatorWorldModel(world_env, pool_size=batch)
+    return VLAReasoner(
+        base_policy,
+        load_prior(prior, per_task=per_task_prior),
+        world_model,
+        OracleRewardValue(reward_scale=10.0),
+        config,
+    )
+
+
+make_simulated_reasoner.env_requirements = ENV_REQUIREMENTS

@@ -1,0 +1,281 @@
+"""VLA-Reasoner: a frozen base policy, refined by tree search in a world model (eq. 1).
+
+Examples:
+    >>> import torch
+    >>> from vlar_torchrl.envs import make_env
+    >>> from vlar_torchrl.policies import ScriptedExpert
+    >>> from vlar_torchrl.prior import KDEPrior
+    >>> from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
+    >>> from vlar_torchrl.search import MCTSConfig
+    >>> from vlar_torchrl.values import OracleRewardValue
+    >>> from vlar_torchrl.world_models import SimulatorWorldModel
+    >>> env = make_env("reach", render=False, return_sim_state=True)
+    >>> reasoner = VLAReasoner(
+    ...     ScriptedExpert("reach"),
+    ...     KDEPrior(torch.rand(500, 4) * 2 - 1),
+    ...     SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True)),
+    ...     OracleRewardValue(),
+    ...     ReasonerConfig(alpha=0.6, search=MCTSConfig(num_samples=32, num_children=4,
+    ...                                                   max_depth=1)),
+    ... )
+    >>> td = env.rollout(3, reasoner)
+    >>> td["action"].shape, td["reasoner", "search", "child_q"].shape
+    (torch.Size([3, 4]), torch.Size([3, 4]))
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from .search import MCTSConfig, MCTSPlanner
+from .search.counter_rng import stream_key
+
+__all__ = ["ReasonerConfig", "VLAReasoner"]
+
+
+@dataclass
+class ReasonerConfig:
+    """Options of :class:`VLAReasoner`.
+
+    Attributes:
+        alpha: injection strength of eq. 1 (1: the base policy alone, 0: the search alone).
+        search_every: m, run the search at every m-th decision of an episode and execute
+            the base policy's proposal as is in between (the sparse search of sec. 3.2).
+        chunk_size: H for a base policy that writes action chunks under
+            ``("vla_action", "chunk")`` ``[*B, H, A]``: the search refines the whole chunk
+            (one KDE sample of dim ``H x A``, one world-model step per chunk), the chunk is
+            then executed action by action, and a decision is one chunk. ``None``: the
+            base policy writes one ``"action"`` per step.
+        search: the :class:`~vlar_torchrl.search.MCTSConfig` of the planner.
+    """
+
+    alpha: float = 0.6
+    search_every: int = 1
+    chunk_size: int | None = None
+    search: MCTSConfig = field(default_factory=MCTSConfig)
+
+    def validate(self) -> None:
+        if not (0.0 <= self.alpha <= 1.0):
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.search_every < 1:
+            raise ValueError(f"search_every must be >= 1, got {self.search_every}")
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
+        self.search.validate()
+
+
+class VLAReasoner(TensorDictModuleBase):
+    """Drop-in policy: ``a = alpha * a_VLA + (1 - alpha) * a_Reasoner`` (eq. 1), clipped.
+
+    At each decision it calls the base policy, searches from the current state with an
+    :class:`~vlar_torchrl.search.MCTSPlanner` (prior, world model, value) starting from the
+    base policy's proposal, and injects the search's action into the proposal. It reads
+    what the base policy and the world model read, and writes:
+
+    * ``"action"`` ``[*B, A]``: the executed action;
+    * ``("reasoner", "proposal")``: the base policy's latest proposal (action or chunk);
+    * ``("reasoner", "chunk")`` ``[*B, H, A]``: the chunk being executed (H = 1 without
+      chunks) and ``("reasoner", "chunk_step")`` the index of the next action in it;
+    * ``("reasoner", "decision")`` ``[*B]``: decisions taken this episode;
+    * ``("reasoner", "searched")`` ``[*B]`` and ``("reasoner", "search")``: the planner's
+      statistics (see :class:`~vlar_torchrl.search.MCTSPlanner`), defaults where no
+      search ran this step.
+
+    The schedule state lives in those TensorDict entries, which TorchRL's rollouts and
+    collectors carry from step to step, and restarts where an episode starts: where
+    ``init_key`` (``"is_init"``, from ``torchrl.envs.InitTracker``) is set, or else where
+    ``step_key`` (``"step_count"``) is 0.
+
+    The search falls back to the proposal (``("reasoner", "search", "fallback")``) when the
+    world model or the value returns non-finite numbers, or when ``time_budget_s`` ran out
+    before the root was expanded; with a budget it returns the best action found so far.
+
+    Search randomness is keyed by ``(seed, episode_key value, decision)`` per root, so the
+    same seed gives the same actions, whatever the batch an episode runs in.
+
+    Args:
+        base_policy: any TensorDict module that writes ``"action"`` (or the chunk key).
+        prior: a :class:`~vlar_torchrl.prior.KDEPrior` over actions (or flattened chunks).
+        world_model: a ``ModelBasedEnvBase`` with batch size ``()`` whose action is one
+            action, or one chunk in chunk mode.
+        value: a TensorDict module writing ``"state_value"`` from the world model's
+            observations.
+        config: a :class:`ReasonerConfig`.
+        action_spec: bounds to clip the injected action to (default: the world model's).
+        action_key, chunk_key, init_key, step_key, episode_key: keys (see above).
+    """
+
+    def __init__(
+        self,
+        base_policy: TensorDictModuleBase,
+        prior,
+        world_model: ModelBasedEnvBase,
+        value: TensorDictModuleBase,
+        config: ReasonerConfig | None = None,
+        *,
+        action_spec=None,
+        action_key: NestedKey = "action",
+        chunk_key: NestedKey = ("vla_action", "chunk"),
+        init_key: NestedKey = "is_init",
+        step_key: NestedKey = "step_count",
+        episode_key: NestedKey = "episode_seed",
+    ):
+        super().__init__()
+        config = config or ReasonerConfig()
+        config.validate()
+        self.config = config
+        self.base_policy = base_policy
+        self.planner = MCTSPlanner(world_model, prior, value, config.search)
+        wm_shape = self.planner.action_shape
+        self.chunk_size = config.chunk_size or 1
+        if config.chunk_size is None:
+            self.step_shape = wm_shape
+        else:
+            if len(wm_shape) < 2 or wm_shape[0] != config.chunk_size:
+                raise ValueError(
+                    f"chunk_size={config.chunk_size} but the world model steps actions of "
+                    f"shape {wm_shape}; build it with chunk_size={config.chunk_size}"
+                )
+            self.step_shape = wm_shape[1:]
+        spec = action_spec if action_spec is not None else world_model.action_spec
+        low, high = _bounds(spec)
+        self.register_buffer("_low", low.reshape(-1, *self.step_shape)[0])
+        self.register_buffer("_high", high.reshape(-1, *self.step_shape)[0])
+        self.action_key = action_key
+        self.chunk_key = chunk_key
+        self.init_key = init_key
+        self.step_key = step_key
+        self.episode_key = episode_key
+        keys = ["proposal", "chunk", "chunk_step", "decision", "searched", "search"]
+        self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
+        self.out_keys = [action_key] + [("reasoner", key) for key in keys]
+
+    def extra_repr(self) -> str:
+        return f"config={asdict(self.config)}"
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
+        out = self._decide(flat)
+        if not len(batch):
+            out = out.squeeze(0)
+        else:
+            out = out.reshape(batch)
+        tensordict.update(out)
+        return tensordict
+
+    # ------------------------------------------------------------------ internals
+    def _episode_start(self, td: TensorDictBase) -> torch.Tensor:
+        n = td.batch_size[0]
+        keys = td.keys(True, True)
+        if ("reasoner", "decision") not in keys:
+            return torch.ones(n, dtype=torch.bool)
+        if self.init_key in keys:
+            return td.get(self.init_key).reshape(n, -1).any(-1).cpu()
+        if self.step_key in keys:
+            return (td.get(self.step_key).reshape(n, -1)[:, 0] == 0).cpu()
+        if self.chunk_size > 1 or self.config.search_every > 1:
+            raise KeyError(
+                f"the sparse schedule and chunks restart at each episode, but the "
+                f"tensordict has neither {self.init_key!r} nor {self.step_key!r}: add "
+                "torchrl.envs.InitTracker() (or StepCounter()) to the env"
+            )
+        return torch.ones(n, dtype=torch.bool)
+
+    def _decide(self, td: TensorDictBase) -> TensorDictBase:
+        n = td.batch_size[0]
+        H = self.chunk_size
+        start = self._episode_start(td)
+        keys = td.keys(True, True)
+        wm_shape = self.planner.action_shape
+        if ("reasoner", "decision") in keys:
+            decision = td.get(("reasoner", "decision")).clone().cpu()
+            chunk_step = td.get(("reasoner", "chunk_step")).clone().cpu()
+            chunk = td.get(("reasoner", "chunk")).clone()
+            proposal = td.get(("reasoner", "proposal")).clone()
+        else:
+            decision = torch.zeros(n, dtype=torch.long)
+            chunk_step = torch.full((n,), H, dtype=torch.long)
+            chunk = torch.zeros(n, H, *self.step_shape, dtype=self._low.dtype)
+            proposal = torch.zeros(n, *wm_shape, dtype=self._low.dtype)
+        decision[start] = 0
+        chunk_step[start] = H
+        need = chunk_step >= H
+        stats = self.planner.empty_stats(n)
+        searched = torch.zeros(n, dtype=torch.bool)
+        if bool(need.any()):
+            rows = need.nonzero().squeeze(1)
+            sub = td if bool(need.all()) else td[rows]
+            sub = self.base_policy(sub)
+            if self.chunk_size > 1 or self.config.chunk_size is not None:
+                new = sub.get(self.chunk_key)
+                if tuple(new.shape[1:]) != tuple(wm_shape):
+                    raise ValueError(
+                        f"the base policy's chunk {self.chunk_key} has shape "
+                        f"{tuple(new.shape)}, expected [*B, {', '.join(map(str, wm_shape))}]"
+                    )
+            else:
+                new = sub.get(self.action_key)
+                if tuple(new.shape[1:]) != tuple(wm_shape):
+                    raise ValueError(
+                        f"the base policy's {self.action_key!r} has shape "
+                        f"{tuple(new.shape)}, expected [*B, {', '.join(map(str, wm_shape))}]"
+                    )
+            new = new.to(proposal.dtype)
+            proposal[rows] = new
+            refined = new.clone()
+            do_search = (decision[rows] % self.config.search_every) == 0
+            if bool(do_search.any()):
+                srow = do_search.nonzero().squeeze(1)
+                roots = sub if bool(do_search.all()) else sub[srow]
+                roots = roots.clone(recurse=False)
+                roots.set(("reasoner", "proposal"), new[srow])
+                roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[rows][srow]))
+                action, sub_stats = self.planner.search(roots)
+                a_vla = new[srow]
+                alpha = self.config.alpha
+                injected = alpha * a_vla + (1.0 - alpha) * action.reshape(a_vla.shape)
+                refined[srow] = injected
+                stats[rows[srow]] = sub_stats
+                searched[rows[srow]] = True
+            refined = refined.reshape(rows.numel(), H, *self.step_shape)
+            chunk[rows] = torch.maximum(torch.minimum(refined, self._high), self._low)
+            chunk_step[rows] = 0
+            decision[rows] += 1
+        index = chunk_step.clamp(max=H - 1)
+        action = chunk[torch.arange(n), index]
+        chunk_step = chunk_step + 1
+        out = td.empty()
+        out.set(self.action_key, action)
+        out.set(("reasoner", "proposal"), proposal)
+        out.set(("reasoner", "chunk"), chunk)
+        out.set(("reasoner", "chunk_step"), chunk_step)
+        out.set(("reasoner", "decision"), decision)
+        out.set(("reasoner", "searched"), searched)
+        out.set(("reasoner", "search"), stats)
+        return out
+
+    def _rng_key(self, roots: TensorDictBase, decision: torch.Tensor) -> torch.Tensor:
+        n = roots.batch_size[0]
+        if self.episode_key in roots.keys(True, True):
+            episode = roots.get(self.episode_key).reshape(n, -1)[:, 0].long().cpu()
+        else:
+            episode = torch.zeros(n, dtype=torch.long)
+        return stream_key(episode, decision)
+
+
+def _bounds(spec) -> tuple[torch.Tensor, torch.Tensor]:
+    space = getattr(spec, "space", None)
+    low = getattr(space, "low", None)
+    high = getattr(space, "high", None)
+    if low is None or high is None:
+        shape = tuple(spec.shape)
+        inf = torch.full(shape, math.inf)
+        return -inf, inf
+    return low.detach().cpu().float(), high.detach().cpu().float()

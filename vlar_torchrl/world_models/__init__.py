@@ -1,0 +1,7 @@
+"""World models as TorchRL ``ModelBasedEnvBase`` environments (eq. 3 of the paper)."""
+
+from __future__ import annotations
+
+from .simulator import SimulatorTransition, SimulatorWorldModel
+
+__all__ = ["SimulatorTransition", "SimulatorWorldModel"]

@@ -1,0 +1,278 @@
+"""The simulator itself as a world model: the oracle upper bound of every learned one.
+
+Examples:
+    >>> import torch
+    >>> from vlar_torchrl.envs import make_env
+    >>> from vlar_torchrl.world_models import SimulatorWorldModel
+    >>> env = make_env("reach", render=False, return_sim_state=True)
+    >>> world_model = SimulatorWorldModel(
+    ...     lambda: make_env("reach", render=False, return_sim_state=True))
+    >>> root = env.reset()
+    >>> td = root.select("sim_state").unsqueeze(0).expand(2, 3).clone()  # [B=2, k=3]
+    >>> td["action"] = torch.zeros(2, 3, 4)
+    >>> out = world_model.step(td)["next"]
+    >>> out["observation", "state"].shape, out["success"].shape
+    (torch.Size([2, 3, 39]), torch.Size([2, 3, 1]))
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+__all__ = ["SimulatorTransition", "SimulatorWorldModel"]
+
+_REDUCTIONS = ("sum", "last")
+
+
+class SimulatorTransition(TensorDictModuleBase):
+    """Steps a real simulator from exact saved states: eq. (3) with the true dynamics.
+
+    For every row of a batch of any shape it restores ``state_key`` into an env, executes
+    the row's action (or chunk of actions, stopping at the first ``done``) and records what
+    the env observed. Restoring uses ``env.restore_state(state)`` when the env has it, else
+    ``env.reset(TensorDict({state_key: state}))``: the exact-restore contract of the
+    benchmark environments.
+
+    Given an env *factory*, it keeps a pool of up to ``pool_size`` envs and sends each row
+    to the env that last held the same scene (``env.layout_key(state)``, when the env has
+    it): restoring a state into another scene rebuilds the scene (milliseconds, a reset),
+    restoring into the same one takes microseconds. A batch of B roots from B episodes then
+    uses B envs, each staying on its episode's scene.
+
+    A physics engine steps one state at a time, so this module loops over rows: that loop
+    *is* the simulator (MuJoCo on the CPU), and it still runs as one world-model call per
+    search depth. Learned world models replace it with one batched network call.
+
+    Rows whose input ``"done"`` is already set are not stepped: their observation is
+    returned unchanged, still done, with zero reward.
+
+    Args:
+        env: an unbatched environment that restores exact states from ``state_key``, or
+            a callable that builds one (enables the pool).
+        state_key: the key of the exact state (``"sim_state"``).
+        action_key: the key of the action; a chunk has one more dim than the env's action.
+        reward_reduction: ``"sum"`` (TorchRL's convention for macro steps) or ``"last"``
+            (the reward of the last executed step, for state-based rewards) over a chunk.
+        pool_size: most envs kept when ``env`` is a factory.
+    """
+
+    def __init__(
+        self,
+        env: EnvBase | Callable[[], EnvBase],
+        *,
+        state_key: str = "sim_state",
+        action_key: str = "action",
+        reward_reduction: str = "sum",
+        pool_size: int = 32,
+    ):
+        super().__init__()
+        self._factory = None if isinstance(env, EnvBase) else env
+        if self._factory is not None:
+            env = self._factory()
+        if pool_size < 1:
+            raise ValueError(f"pool_size must be >= 1, got {pool_size}")
+        if env.batch_size != torch.Size([]):
+            raise ValueError(
+                f"SimulatorTransition needs an unbatched env (batch size []), got "
+                f"{tuple(env.batch_size)}; pass one instance of the env, not a SerialEnv"
+            )
+        if state_key not in env.observation_spec.keys(True, True):
+            raise ValueError(
+                f"the env does not write {state_key!r}, so its states cannot be restored; "
+                "build it with return_sim_state=True"
+            )
+        if reward_reduction not in _REDUCTIONS:
+            raise ValueError(
+                f"reward_reduction must be one of {_REDUCTIONS}, got {reward_reduction!r}"
+            )
+        self.env = env
+        self.pool_size = pool_size if self._factory is not None else 1
+        # layout key -> env, least recently used first
+        self._pool: OrderedDict[bytes, EnvBase] = OrderedDict()
+        self._spare: list[EnvBase] = [env]
+        self.state_key = state_key
+        self.action_key = action_key
+        self.reward_reduction = reward_reduction
+        self._action_shape = tuple(env.action_spec.shape)
+        spec = env.observation_spec
+        # non-tensor observations (the instruction) are the same before and after a step
+        self._tensor_obs_keys = [
+            key for key in spec.keys(True, True) if not _is_non_tensor(spec[key])
+        ]
+        self._non_tensor_obs_keys = [
+            key for key in spec.keys(True, True) if _is_non_tensor(spec[key])
+        ]
+        self.in_keys = [state_key, action_key]
+        self.out_keys = list(self._tensor_obs_keys) + ["reward", "done", "terminated", "truncated"]
+
+    def env_for(self, state: torch.Tensor) -> EnvBase:
+        """The env of the pool to restore ``state`` into (see the class docstring)."""
+        layout_key = getattr(self.env, "layout_key", None)
+        if layout_key is None or self.pool_size == 1:
+            return self.env
+        key = layout_key(state)
+        env = self._pool.get(key)
+        if env is not None:
+            self._pool.move_to_end(key)
+            return env
+        if self._spare:
+            env = self._spare.pop()
+        elif len(self._pool) < self.pool_size:
+            env = self._factory()
+        else:
+            _, env = self._pool.popitem(last=False)
+        self._pool[key] = env
+        return env
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key)
+        batch = tensordict.batch_size
+        a_nd = len(self._action_shape)
+        tail = tuple(action.shape[len(batch) :])
+        single = tail == self._action_shape
+        chunk = len(tail) == a_nd + 1 and tail[1:] == self._action_shape
+        if not (single or chunk):
+            shape = ", ".join(map(str, self._action_shape))
+            raise ValueError(
+                f"{self.action_key!r} must have shape [*batch, {shape}] or a chunk "
+                f"[*batch, H, {shape}], got {tuple(action.shape)} for batch {tuple(batch)}"
+            )
+        states = tensordict.get(self.state_key)
+        states = states.reshape(-1, states.shape[-1])
+        actions = action.reshape(states.shape[0], -1, *self._action_shape)
+        was_done = tensordict.get("done", None)
+        was_done = (
+            torch.zeros(states.shape[0], dtype=torch.bool)
+            if was_done is None
+            else was_done.reshape(states.shape[0], -1).any(-1).cpu()
+        )
+        rows = []
+        for row in range(states.shape[0]):
+            rows.append(self._step_row(states[row], actions[row], bool(was_done[row])))
+        out = torch.stack(rows).reshape(batch)
+        for key in self._non_tensor_obs_keys:
+            value = tensordict.get(key, None)
+            if value is not None:
+                out.set(key, value)
+        tensordict.update(out)
+        return tensordict
+
+    def observe(self, state: torch.Tensor) -> TensorDict:
+        """Restore ``state`` into an env of the pool and return its observation there."""
+        env = self.env_for(state)
+        return env.reset(TensorDict({self.state_key: state}, batch_size=[], device=env.device))
+
+    def _step_row(self, state: torch.Tensor, actions: torch.Tensor, done: bool) -> TensorDict:
+        reward = torch.zeros(1, dtype=torch.float32)
+        flags = {k: torch.zeros(1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
+        if done:
+            obs = self.observe(state)
+            flags["done"][:] = True
+            flags["terminated"][:] = True
+        else:
+            env = self.env_for(state)
+            if hasattr(env, "restore_state"):  # skips computing an observation
+                env.restore_state(state)
+                obs = TensorDict({}, batch_size=[], device=env.device)
+            else:
+                obs = env.reset(
+                    TensorDict({self.state_key: state}, batch_size=[], device=env.device)
+                )
+            for action in actions:
+                obs = env.step(obs.set("action", action.to(env.device)))["next"]
+                step_reward = obs["reward"].reshape(1).float().cpu()
+                reward = reward + step_reward if self.reward_reduction == "sum" else step_reward
+                if bool(obs["done"].any()):
+                    for key in flags:
+                        flags[key] = obs[key].reshape(1).cpu()
+                    break
+        out = obs.select(*self._tensor_obs_keys).cpu()
+        out.set("reward", reward)
+        for key, value in flags.items():
+            out.set(key, value)
+        return out
+
+
+def _is_non_tensor(spec) -> bool:
+    return type(spec).__name__ in ("NonTensor", "NonTensorSpec")
+
+
+class SimulatorWorldModel(ModelBasedEnvBase):
+    """A TorchRL ``ModelBasedEnvBase`` whose dynamics are the real simulator.
+
+    Given ``[B, k]`` candidate actions (or ``[B, k, H, A]`` chunks) from ``[B, k]`` exact
+    states under ``"sim_state"``, ``step`` returns the ``[B, k]`` next observations (every
+    observation key of ``env``, images included when ``env`` renders them), ``"reward"``,
+    ``"success"`` and the done flags. ``reset(td)`` restores the states of ``td`` and
+    returns their observations. Its batch size is ``()``, so it accepts any leading shape,
+    which is what TorchRL's planners (``CEMPlanner``, ``MPPIPlanner``) and the MCTS planner
+    of :mod:`vlar_torchrl.search` pass it.
+
+    It is the planner's test bed and the upper bound of learned world models: its
+    predictions are exact.
+
+    Args:
+        env: one unbatched env of the task, built with exact states (``return_sim_state``),
+            or a callable that builds one, which lets the model keep a pool of envs, one
+            per scene (see :class:`SimulatorTransition`). Build it with
+            ``terminate_on_success=True`` so a success ends a branch.
+        chunk_size: if set, actions are chunks of this many env actions: the action spec
+            becomes ``[chunk_size, *env_action_shape]`` and ``step`` executes the chunk.
+        reward_reduction: see :class:`SimulatorTransition`.
+        pool_size: most envs kept when ``env`` is a factory.
+        device: device of the outputs.
+    """
+
+    def __init__(
+        self,
+        env: EnvBase | Callable[[], EnvBase],
+        *,
+        chunk_size: int | None = None,
+        reward_reduction: str = "sum",
+        state_key: str = "sim_state",
+        pool_size: int = 32,
+        device: torch.device | str = "cpu",
+    ):
+        transition = SimulatorTransition(
+            env, state_key=state_key, reward_reduction=reward_reduction, pool_size=pool_size
+        )
+        super().__init__(transition, device=device, batch_size=torch.Size([]))
+        self.set_specs_from_env(transition.env)
+        if chunk_size is not None:
+            if chunk_size < 1:
+                raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+            single = env.action_spec
+            self.action_spec = single.expand(chunk_size, *single.shape).clone().to(self.device)
+        self.chunk_size = chunk_size
+        self.state_key = state_key
+        if "reward" not in self.full_reward_spec.keys():
+            self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        assert isinstance(self.observation_spec, Composite)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is None or self.state_key not in tensordict.keys():
+            raise KeyError(
+                f"SimulatorWorldModel.reset needs the states to start from under "
+                f"{self.state_key!r}; it does not sample initial states"
+            )
+        transition: SimulatorTransition = self.world_model
+        states = tensordict.get(self.state_key)
+        batch = tensordict.batch_size
+        rows = [
+            transition.observe(s).select(*transition._tensor_obs_keys)
+            for s in states.reshape(-1, states.shape[-1])
+        ]
+        out = torch.stack(rows).reshape(batch).to(self.device)
+        for key in transition._non_tensor_obs_keys:
+            if key in tensordict.keys(True):
+                out.set(key, tensordict.get(key))
+        out.update(self.full_done_spec.zero(batch))
+        return out
