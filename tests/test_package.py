@@ -60,6 +60,16 @@ def test_import_graph_is_one_way():
             assert not name.startswith("vlar_torchrl.") or name.startswith("vlar_torchrl.envs"), (
                 f"{path} imports {name}: the environments depend on nothing of the library"
             )
+    # the method itself serves any environment: no Meta-World, MuJoCo or benchmark envs
+    core = [ROOT / "vlar_torchrl" / "prior.py", ROOT / "vlar_torchrl" / "reasoner.py"]
+    for folder in ("search", "world_models", "values"):
+        core += list((ROOT / "vlar_torchrl" / folder).rglob("*.py"))
+    for path in core:
+        for name in _imports(path):
+            root = name.lstrip(".").split(".")[0]
+            assert (
+                root not in ("metaworld", "mujoco", "envs") and "vlar_torchrl.envs" not in name
+            ), f"{path} imports {name}: the reasoner's core must not depend on the benchmark"
 
 
 def test_cli_help_and_clear_errors(tmp_path):
@@ -68,6 +78,9 @@ def test_cli_help_and_clear_errors(tmp_path):
     )
     out = run("--help")
     assert out.returncode == 0 and "collect" in out.stdout and "eval" in out.stdout
+    assert "fit-prior" in out.stdout
+    bad = run("fit-prior", "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "p"))
+    assert bad.returncode == 2 and "not a LeRobot dataset" in bad.stderr
     bad = run("eval", "--suite", "nosuch", "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "unknown task or suite 'nosuch'" in bad.stderr
     (tmp_path / "exists").mkdir()
@@ -93,6 +106,8 @@ def test_regular_install_imports_envs_and_trainers(tmp_path):
     assert install.returncode == 0, install.stderr
     code = (
         "import vlar_torchrl.envs as e, vlar_torchrl.trainers.collect as c;"
+        "import vlar_torchrl.search, vlar_torchrl.world_models, vlar_torchrl.values;"
+        "import vlar_torchrl.reasoner, vlar_torchrl.prior, vlar_torchrl.trainers.prior;"
         "print(e.__file__); print(c.__file__); print(len(e.all_tasks()))"
     )
     env = {**os.environ, "PYTHONPATH": str(target)}

@@ -223,6 +223,9 @@ def test_reasoner_in_the_evaluation_runner(tmp_path):
     assert result["overall"]["episodes"] == 2
     saved = json.loads((tmp_path / "eval" / "config.json").read_text())
     assert saved["policy"] == "reasoner"
+    # the runner switched on the exact states the reasoner's world model needs
+    assert result["env_used"]["return_sim_state"] and not saved["env"]["return_sim_state"]
+    assert result["overall"]["episodes"] == 2
 
 
 def test_reasoner_factory_needs_exact_states(tmp_path):

@@ -171,44 +171,46 @@ class VLAReasoner(TensorDictModuleBase):
         return tensordict
 
     # ------------------------------------------------------------------ internals
-    def _episode_start(self, td: TensorDictBase) -> torch.Tensor:
+    def _episode_start(self, td: TensorDictBase, device: torch.device) -> torch.Tensor:
         n = td.batch_size[0]
         keys = td.keys(True, True)
         if ("reasoner", "decision") not in keys:
-            return torch.ones(n, dtype=torch.bool)
+            return torch.ones(n, dtype=torch.bool, device=device)
         if self.init_key in keys:
-            return td.get(self.init_key).reshape(n, -1).any(-1).cpu()
+            return td.get(self.init_key).reshape(n, -1).any(-1).to(device)
         if self.step_key in keys:
-            return (td.get(self.step_key).reshape(n, -1)[:, 0] == 0).cpu()
+            return (td.get(self.step_key).reshape(n, -1)[:, 0] == 0).to(device)
         if self.chunk_size > 1 or self.config.search_every > 1:
             raise KeyError(
                 f"the sparse schedule and chunks restart at each episode, but the "
                 f"tensordict has neither {self.init_key!r} nor {self.step_key!r}: add "
                 "torchrl.envs.InitTracker() (or StepCounter()) to the env"
             )
-        return torch.ones(n, dtype=torch.bool)
+        return torch.ones(n, dtype=torch.bool, device=device)
 
     def _decide(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
         H = self.chunk_size
-        start = self._episode_start(td)
+        device = td.device if td.device is not None else self._low.device
+        start = self._episode_start(td, device)
         keys = td.keys(True, True)
         wm_shape = self.planner.action_shape
         if ("reasoner", "decision") in keys:
-            decision = td.get(("reasoner", "decision")).clone().cpu()
-            chunk_step = td.get(("reasoner", "chunk_step")).clone().cpu()
-            chunk = td.get(("reasoner", "chunk")).clone()
-            proposal = td.get(("reasoner", "proposal")).clone()
+            decision = td.get(("reasoner", "decision")).clone().to(device)
+            chunk_step = td.get(("reasoner", "chunk_step")).clone().to(device)
+            chunk = td.get(("reasoner", "chunk")).clone().to(device)
+            proposal = td.get(("reasoner", "proposal")).clone().to(device)
         else:
-            decision = torch.zeros(n, dtype=torch.long)
-            chunk_step = torch.full((n,), H, dtype=torch.long)
-            chunk = torch.zeros(n, H, *self.step_shape, dtype=self._low.dtype)
-            proposal = torch.zeros(n, *wm_shape, dtype=self._low.dtype)
+            decision = torch.zeros(n, dtype=torch.long, device=device)
+            chunk_step = torch.full((n,), H, dtype=torch.long, device=device)
+            chunk = torch.zeros(n, H, *self.step_shape, dtype=self._low.dtype, device=device)
+            proposal = torch.zeros(n, *wm_shape, dtype=self._low.dtype, device=device)
         decision[start] = 0
         chunk_step[start] = H
         need = chunk_step >= H
-        stats = self.planner.empty_stats(n)
-        searched = torch.zeros(n, dtype=torch.bool)
+        stats = self.planner.empty_stats(n).to(device)
+        searched = torch.zeros(n, dtype=torch.bool, device=device)
+        low, high = self._low.to(device), self._high.to(device)
         if bool(need.any()):
             rows = need.nonzero().squeeze(1)
             sub = td if bool(need.all()) else td[rows]
@@ -227,7 +229,7 @@ class VLAReasoner(TensorDictModuleBase):
                         f"the base policy's {self.action_key!r} has shape "
                         f"{tuple(new.shape)}, expected [*B, {', '.join(map(str, wm_shape))}]"
                     )
-            new = new.to(proposal.dtype)
+            new = new.to(device=device, dtype=proposal.dtype)
             proposal[rows] = new
             refined = new.clone()
             do_search = (decision[rows] % self.config.search_every) == 0
@@ -240,16 +242,17 @@ class VLAReasoner(TensorDictModuleBase):
                 action, sub_stats = self.planner.search(roots)
                 a_vla = new[srow]
                 alpha = self.config.alpha
-                injected = alpha * a_vla + (1.0 - alpha) * action.reshape(a_vla.shape)
+                # eq. 1: a = alpha a_VLA + (1 - alpha) a_Reasoner
+                injected = alpha * a_vla + (1.0 - alpha) * action.to(device).reshape(a_vla.shape)
                 refined[srow] = injected
-                stats[rows[srow]] = sub_stats
+                stats[rows[srow]] = sub_stats.to(device)
                 searched[rows[srow]] = True
             refined = refined.reshape(rows.numel(), H, *self.step_shape)
-            chunk[rows] = torch.maximum(torch.minimum(refined, self._high), self._low)
+            chunk[rows] = torch.maximum(torch.minimum(refined, high), low)
             chunk_step[rows] = 0
             decision[rows] += 1
         index = chunk_step.clamp(max=H - 1)
-        action = chunk[torch.arange(n), index]
+        action = chunk[torch.arange(n, device=device), index]
         chunk_step = chunk_step + 1
         out = td.empty()
         out.set(self.action_key, action)
@@ -264,10 +267,10 @@ class VLAReasoner(TensorDictModuleBase):
     def _rng_key(self, roots: TensorDictBase, decision: torch.Tensor) -> torch.Tensor:
         n = roots.batch_size[0]
         if self.episode_key in roots.keys(True, True):
-            episode = roots.get(self.episode_key).reshape(n, -1)[:, 0].long().cpu()
+            episode = roots.get(self.episode_key).reshape(n, -1)[:, 0].long()
         else:
-            episode = torch.zeros(n, dtype=torch.long)
-        return stream_key(episode, decision)
+            episode = torch.zeros(n, dtype=torch.long, device=decision.device)
+        return stream_key(episode.to(decision.device), decision)
 
 
 def _bounds(spec) -> tuple[torch.Tensor, torch.Tensor]:

@@ -212,6 +212,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
         bar.close()
     result = summarise(done, tasks)
     result["config"] = cfg.to_json()
+    result["env_used"] = dataclasses.asdict(env_cfg)  # with the policy's requirements
     (out / "results.json").write_text(json.dumps(result, indent=2))
     return result
 
