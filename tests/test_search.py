@@ -114,7 +114,9 @@ def _planner(world=None, **cfg):
 @pytest.mark.parametrize("mode", ["descent", "standard"])
 def test_one_world_model_call_per_depth_and_tree_shape(mode):
     world = PointMassWorld()
-    planner = _planner(world, mode=mode, num_simulations=5 if mode == "standard" else None)
+    # (standard: max_depth 5 so no simulation can end on a leaf too deep to expand)
+    extra = {"num_simulations": 5, "max_depth": 5} if mode == "standard" else {}
+    planner = _planner(world, mode=mode, **extra)
     action, stats = planner.search(_roots())
     expected = 3 if mode == "descent" else 5
     assert world.world_model.calls == expected
@@ -237,3 +239,25 @@ def test_module_interface_and_bad_input():
         MCTSConfig(num_samples=4, num_children=8).validate()
     with pytest.raises(ValueError, match="mode"):
         MCTSConfig(mode="beam").validate()
+
+
+def test_minmax_normalisation_lets_small_value_differences_decide():
+    # values 1e-3 apart: eq. 5 as written follows the exploration bonus (the child with
+    # the smaller prior count); normalised, the better value wins
+    tree = _two_child_tree([math.log(1.0), math.log(3.0)], [0.101, 0.100])
+    root = torch.zeros(1, dtype=torch.long)
+    assert phases.select_child(tree, root, C, "none").item() == 1
+    tree = _two_child_tree([math.log(3.0), math.log(1.0)], [0.101, 0.100])
+    assert phases.select_child(tree, root, C, "none").item() == 2
+    assert phases.select_child(tree, root, C, "minmax").item() == 1
+    q = phases.normalized_q(tree, tree.q[:, 1:3])
+    assert q[0].tolist() == pytest.approx([1.0, 0.0])
+
+
+def test_standard_simulations_stop_at_max_depth():
+    world = PointMassWorld()
+    planner = _planner(world, mode="standard", num_simulations=4, max_depth=1)
+    _, stats = planner.search(_roots(2))
+    assert world.world_model.calls == 1  # only the root can be expanded
+    assert stats["expansions"].tolist() == [1, 1]
+    assert stats["child_visits"].sum(-1).tolist() == [3.0, 3.0]  # the other 3 simulations

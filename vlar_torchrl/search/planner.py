@@ -53,9 +53,15 @@ class MCTSConfig:
         num_simulations: S, for ``"standard"`` (``None``: ``max_depth``, the same number
             of world-model steps as ``"descent"``).
         exploration: c of eq. 5.
-        q_normalization: ``"none"`` (eq. 5 as written) or ``"minmax"`` (Q rescaled by the
-            min and max Q of the tree before eq. 5, as MuZero does, so ``c`` is relative
-            to the spread of the values rather than to their absolute scale).
+        q_normalization: ``"minmax"`` (Q rescaled by the min and max Q of the tree before
+            eq. 5, as MuZero does, so ``c`` is relative to the spread of the values rather
+            than to their absolute scale) or ``"none"`` (eq. 5 as written, the paper's).
+            The one default that differs from ALGORITHM.md: with a shaped-reward value a
+            few steps ahead, sibling Q values differ by about 1e-3, so eq. 5's bonus (of
+            order c = 0.71) alone picks the path, by prior count; on mw-dev with the
+            simulator and the oracle value, 160 paired episodes, the drifting expert
+            succeeded 50.6%, the reasoner 54.4% with ``"none"`` and 56.9% with
+            ``"minmax"``.
         visit_prior: ``"kde"`` (sec. 3.3: a child's prior count is ``k p(a) / sum p``
             over its siblings) or ``"uniform"`` (1 per evaluated child).
         include_proposal: the base policy's proposal is always one of the root's k
@@ -72,7 +78,7 @@ class MCTSConfig:
     mode: str = "descent"
     num_simulations: int | None = None
     exploration: float = 1.0 / math.sqrt(2.0)
-    q_normalization: str = "none"
+    q_normalization: str = "minmax"
     visit_prior: str = "kde"
     include_proposal: bool = True
     root_selection: str = "q"
