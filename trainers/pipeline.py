@@ -23,7 +23,7 @@ from pathlib import Path
 from vlar_torchrl.envs import MetaWorldConfig
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
-from vlar_torchrl.evaluation.compare import comparison_table
+from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect
@@ -157,6 +157,12 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[{stage}]\n" + format_table(runs[stage]))
         report[stage] = runs[stage]["overall"]
     table = comparison_table({"base": runs["eval-base"], "reasoner": runs["eval-reasoner"]})
+    paired = paired_outcomes(out / "eval-base", out / "eval-reasoner")
+    table += (
+        f"\npaired by layout: {paired['fixed']} episodes fixed, {paired['broken']} broken of "
+        f"{paired['pairs']} (two-sided sign test p = {paired['p']:.3g})"
+    )
+    report["paired"] = paired
     print("[base vs reasoner]\n" + table)
     (out / "comparison.txt").write_text(table + "\n")
     return report

@@ -16,9 +16,12 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
-__all__ = ["comparison_table", "load_results"]
+from .mcap_log import read_episodes
+
+__all__ = ["comparison_table", "load_results", "paired_outcomes", "sign_test_p"]
 
 
 def load_results(run_dir: str | Path) -> dict:
@@ -61,3 +64,39 @@ def comparison_table(results: dict[str, dict]) -> str:
     lines.insert(1, "-" * len(lines[0]))
     lines.insert(len(lines) - 1, "-" * len(lines[0]))
     return "\n".join(lines)
+
+
+def sign_test_p(fixed: int, broken: int) -> float:
+    """Two-sided exact sign (McNemar) test of paired episodes that changed outcome.
+
+    Under "no difference" each changed episode is as likely to be fixed as broken, so the
+    count fixed is Binomial(fixed + broken, 1/2); this is the probability of a split at
+    least as uneven.
+    """
+    n = fixed + broken
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(fixed, broken) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_outcomes(base_dir: str | Path, other_dir: str | Path) -> dict:
+    """Episodes of two runs paired by (task, episode index), i.e. by layout seed.
+
+    Returns ``pairs`` (episodes in both runs), ``fixed`` (failed in the base run,
+    succeeded in the other), ``broken`` (the reverse) and the sign test's ``p``.
+    """
+    base = {(e["task"], e["episode_index"]): e for e in read_episodes(Path(base_dir) / "eval.mcap")}
+    other = {
+        (e["task"], e["episode_index"]): e for e in read_episodes(Path(other_dir) / "eval.mcap")
+    }
+    common = sorted(set(base) & set(other))
+    for key in common:
+        if base[key]["episode_seed"] != other[key]["episode_seed"]:
+            raise ValueError(
+                f"episode {key} ran seed {base[key]['episode_seed']} in {base_dir} but "
+                f"{other[key]['episode_seed']} in {other_dir}: run both with the same --seed"
+            )
+    fixed = sum(1 for k in common if other[k]["success"] and not base[k]["success"])
+    broken = sum(1 for k in common if base[k]["success"] and not other[k]["success"])
+    return {"pairs": len(common), "fixed": fixed, "broken": broken, "p": sign_test_p(fixed, broken)}
