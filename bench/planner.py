@@ -10,7 +10,12 @@ descent, N = 256 candidates per expansion), prints one table per world model:
 ``bookkeeping`` is the share of the decision spent outside world-model and value calls
 (prior sampling, Top-k, tree updates, selection), measured in the same run.
 
+The prior holds ``--prior-points`` actions (30000: all of a 50-demo mw-dev dataset; a
+per-task prior of the same data holds about 3800); its exact density over every stored
+point is most of the bookkeeping.
+
     python bench/planner.py [--repeats 3] [--world-model both|simulator|mlp] [--quick]
+                            [--prior-points 30000]
 """
 
 from __future__ import annotations
@@ -95,6 +100,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--world-model", default="both", choices=["both", "simulator", "mlp"])
     parser.add_argument("--task", default="push")
+    parser.add_argument("--prior-points", type=int, default=30000)
     parser.add_argument(
         "--quick", action="store_true", help="B in {1, 8}, k in {4, 8}, depth in {1, 3}"
     )
@@ -102,7 +108,8 @@ def main() -> None:
     torch.set_num_threads(1)
     Bs, ks, depths = ([1, 8], [4, 8], [1, 3]) if args.quick else ([1, 8, 32], [4, 8, 16], [1, 3, 5])
     kinds = ["simulator", "mlp"] if args.world_model == "both" else [args.world_model]
-    prior = KDEPrior(torch.rand(30000, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+    g = torch.Generator().manual_seed(0)
+    prior = KDEPrior(torch.rand(args.prior_points, 4, generator=g) * 2 - 1)
     torch.manual_seed(0)
     for kind in kinds:
         if kind == "simulator":
@@ -114,7 +121,10 @@ def main() -> None:
             f"{'B':>3} {'k':>3} {'depth':>5} {'decision ms':>12} {'model ms':>9} "
             f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13}"
         )
-        print(f"\nworld model: {kind} (task {args.task}, N=256, descent, median of {args.repeats})")
+        print(
+            f"\nworld model: {kind} (task {args.task}, N=256, descent, prior of "
+            f"{args.prior_points} actions, median of {args.repeats})"
+        )
         print(header)
         print("-" * len(header))
         for batch in Bs:
