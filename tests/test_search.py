@@ -117,9 +117,12 @@ def test_one_world_model_call_per_depth_and_tree_shape(mode):
     # (standard: max_depth 5 so no simulation can end on a leaf too deep to expand)
     extra = {"num_simulations": 5, "max_depth": 5} if mode == "standard" else {}
     planner = _planner(world, mode=mode, **extra)
+    value_calls = []
+    planner.value.register_forward_pre_hook(lambda m, args: value_calls.append(args[0].batch_size))
     action, stats = planner.search(_roots())
     expected = 3 if mode == "descent" else 5
     assert world.world_model.calls == expected
+    assert value_calls == [torch.Size([3, 4])] * expected  # one batched call per expansion
     assert stats["expansions"].tolist() == [expected] * 3
     assert action.shape == (3, 2)
     # the returned action is the chosen root child's, the one with the highest Q
