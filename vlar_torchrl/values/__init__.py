@@ -3,5 +3,6 @@
 from __future__ import annotations
 
 from .oracle import OracleRewardValue
+from .progress_labels import keyframes, progress_labels
 
-__all__ = ["OracleRewardValue"]
+__all__ = ["OracleRewardValue", "keyframes", "progress_labels"]
