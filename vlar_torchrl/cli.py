@@ -8,6 +8,7 @@ Examples::
     vlar collect --suite mw-dev --episodes-per-task 50 --out data/mw-dev
     vlar eval --policy expert --suite mw-dev --episodes 20 --out runs/expert
     vlar fit-prior --dataset data/mw-dev --prior.per-task --out runs/prior
+    vlar train value --data data/mw-dev --out runs/value
     vlar eval --policy reasoner --policy-args '{"prior": "runs/prior"}' --out runs/reasoner
     vlar run                      # the main job on its small default
 """
@@ -24,14 +25,22 @@ __all__ = ["main"]
 
 
 def _commands():
+    from typing import Annotated, Union
+
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
+    from vlar_torchrl.trainers.value import TrainValueConfig
 
+    train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
+        Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
+        Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
+    ]
     return {
         "collect": CollectConfig,
         "fit-prior": FitPriorConfig,
+        "train": train,
         "eval": EvalConfig,
         "run": PipelineConfig,
     }
@@ -52,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
+    from vlar_torchrl.trainers.value import TrainValueConfig, train_value
 
     try:
         if isinstance(cfg, CollectConfig):
@@ -68,6 +78,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"fitted a KDE prior of dim {info['dim']} on {sum(info['num_points'])} "
                 f"actions ({len(info['num_points'])} KDE(s)) in {info['seconds']:.1f} s -> "
                 f"{info['out']}"
+            )
+        elif isinstance(cfg, TrainValueConfig):
+            info = train_value(cfg)
+            print(
+                f"trained a {cfg.value.input} progress value in {info['seconds']:.1f} s: "
+                f"held-out MSE {info['val_mse']:.4f}, Spearman {info['val_spearman']:.3f} "
+                f"({info['val_episodes']} episodes) -> {info['out']}"
             )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)

@@ -463,37 +463,19 @@ class KDEPrior(TensorDictModuleBase):
             action_key: the dataset feature holding the actions.
             **kw: the constructor's keyword arguments.
         """
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from vlar_torchrl.data import read_columns
 
-        root = Path(root)
-        if not (root / "meta" / "info.json").is_file():
-            raise FileNotFoundError(
-                f"{root} is not a LeRobot dataset folder (no meta/info.json); pass the folder "
-                "that `vlar collect` wrote"
-            )
-        dataset = LeRobotDataset(f"local/{root.name}", root=root)
-        if action_key not in dataset.meta.features:
-            raise KeyError(
-                f"the dataset has no feature {action_key!r}; it has "
-                f"{sorted(dataset.meta.features)}; pass action_key="
-            )
-        columns = [action_key, "episode_index", "frame_index", "task_index"]
-        table = dataset.hf_dataset.select_columns(columns).with_format("numpy")[:]
-        actions = (
-            torch.as_tensor(table[action_key]).float().reshape(len(table["episode_index"]), -1)
-        )
-        episode = torch.as_tensor(table["episode_index"]).reshape(-1).long()
-        frame = torch.as_tensor(table["frame_index"]).reshape(-1).long()
-        task = torch.as_tensor(table["task_index"]).reshape(-1).long()
-        order = torch.argsort(frame, stable=True)
-        order = order[torch.argsort(episode[order], stable=True)]
-        names = {
-            int(i): str(s)
-            for s, i in zip(dataset.meta.tasks.index, dataset.meta.tasks["task_index"])
-        }
-        tasks = [names.get(i, f"task {i}") for i in range(max(names, default=-1) + 1)]
+        try:
+            cols = read_columns(root, [action_key])
+        except KeyError as err:
+            raise KeyError(f"{err.args[0]}; pass action_key=")
         return cls.from_episodes(
-            actions[order], episode[order], config, task_index=task[order], tasks=tasks, **kw
+            cols[action_key],
+            cols["episode_index"],
+            config,
+            task_index=cols["task_index"],
+            tasks=cols["tasks"],
+            **kw,
         )
 
     # ----------------------------------------------------------------- accessors

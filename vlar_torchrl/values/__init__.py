@@ -4,5 +4,12 @@ from __future__ import annotations
 
 from .oracle import OracleRewardValue
 from .progress_labels import keyframes, progress_labels
+from .progress_value import ProgressValue, ProgressValueConfig
 
-__all__ = ["OracleRewardValue", "keyframes", "progress_labels"]
+__all__ = [
+    "OracleRewardValue",
+    "ProgressValue",
+    "ProgressValueConfig",
+    "keyframes",
+    "progress_labels",
+]

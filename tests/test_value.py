@@ -1,0 +1,149 @@
+"""The progress value network and its trainer (sec. 3.4, eq. 7)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from scipy.stats import spearmanr
+from tensordict import TensorDict
+from vlar_torchrl.envs import MetaWorldConfig
+from vlar_torchrl.trainers.collect import CollectConfig, collect
+from vlar_torchrl.trainers.value import TrainValueConfig, spearman, train_value
+
+from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("value") / "demos"
+    env = MetaWorldConfig(image_size=32, max_steps=200, steps_after_success=3)
+    collect(
+        CollectConfig(suite="reach,push", episodes_per_task=5, out=out, num_envs=5, env=env),
+        progress=False,
+    )
+    return out
+
+
+def _cfg(demos, out, **kw):
+    return TrainValueConfig(data=demos, out=out, steps=300, checkpoint_every=100, **kw)
+
+
+def test_state_value_learns_progress_and_loads_back(demos, tmp_path):
+    info = train_value(_cfg(demos, tmp_path / "v"), progress=False)
+    assert info["val_spearman"] > 0.6  # held-out episodes, true progress labels
+    assert not (tmp_path / "v.partial").exists()
+    value = ProgressValue.from_pretrained(tmp_path / "v")
+    meta = json.loads((tmp_path / "v" / "config.json").read_text())
+    assert meta["metrics"]["val_spearman"] == info["val_spearman"]
+    assert (tmp_path / "v" / "train_value_config.json").exists()
+    td = TensorDict({("observation", "state"): torch.zeros(2, 3, 39)}, [2, 3])
+    assert value(td)["state_value"].shape == (2, 3, 1)  # the planner's [B, k] children
+    # the same seed gives the same weights
+    train_value(_cfg(demos, tmp_path / "v2"), progress=False)
+    again = ProgressValue.from_pretrained(tmp_path / "v2")
+    for a, b in zip(value.state_dict().values(), again.state_dict().values()):
+        assert torch.equal(a, b)
+    with pytest.raises(FileExistsError, match="already exists"):
+        train_value(_cfg(demos, tmp_path / "v"), progress=False)
+
+
+def test_killed_training_resumes_to_the_same_weights(demos, tmp_path):
+    steps = 4000
+    code = (
+        "import torch; torch.set_num_threads(1);"
+        "from pathlib import Path;"
+        "from vlar_torchrl.trainers.value import TrainValueConfig, train_value;"
+        f"train_value(TrainValueConfig(data=Path({str(demos)!r}),"
+        f" out=Path({str(tmp_path / 'k')!r}), steps={steps}, checkpoint_every=100),"
+        " progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ})
+    checkpoint = tmp_path / "k.partial" / "checkpoint.pt"
+    deadline = time.time() + 120
+    while not checkpoint.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert checkpoint.exists() and not (tmp_path / "k").exists()
+    resumed_from = torch.load(checkpoint, weights_only=False)["step"]
+    assert 0 < resumed_from < steps
+    cfg = TrainValueConfig(data=demos, out=tmp_path / "k", steps=steps, checkpoint_every=100)
+    train_value(cfg, progress=False)
+    straight = replace(cfg, out=tmp_path / "straight")
+    train_value(straight, progress=False)
+    a = ProgressValue.from_pretrained(tmp_path / "k").state_dict()
+    b = ProgressValue.from_pretrained(tmp_path / "straight").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # an interrupted run is resumed only with the same options
+    (tmp_path / "other.partial").mkdir()
+    other = replace(cfg, out=tmp_path / "other")
+    (tmp_path / "other.partial" / "train_value_config.json").write_text(
+        json.dumps({**other.to_json(), "lr": 0.5})
+    )
+    with pytest.raises(FileExistsError, match="lr"):
+        train_value(other, progress=False)
+
+
+def test_image_value_with_a_small_conv_encoder(demos, tmp_path):
+    cfg = _cfg(demos, tmp_path / "img", value=ProgressValueConfig(input="image", image_size=32))
+    info = train_value(cfg, progress=False)
+    assert info["val_frames"] > 0 and info["val_spearman"] == info["val_spearman"]  # not NaN
+    value = ProgressValue.from_pretrained(tmp_path / "img")
+    td = TensorDict({("observation", "image"): torch.zeros(4, 3, 32, 32, dtype=torch.uint8)}, [4])
+    v = value(td)["state_value"]
+    assert v.shape == (4, 1) and ((v >= 0) & (v <= 1)).all()
+
+
+def test_resnet34_needs_local_weights(tmp_path):
+    with pytest.raises(ValueError, match="cannot be downloaded"):
+        ProgressValue(ProgressValueConfig(input="image", encoder="resnet34"))
+    bogus = tmp_path / "resnet34.pth"
+    torch.save({"conv1.weight": torch.zeros(1)}, bogus)
+    with pytest.raises(ValueError, match="not a ResNet-34"):
+        ProgressValue(
+            ProgressValueConfig(input="image", encoder="resnet34", backbone_weights=str(bogus))
+        )
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "config.json").write_text("{not json")
+    (tmp_path / "broken" / "model.safetensors").write_bytes(b"")
+    with pytest.raises(ValueError, match="corrupt"):
+        ProgressValue.from_pretrained(tmp_path / "broken")
+    with pytest.raises(FileNotFoundError, match="train-value|train value"):
+        ProgressValue.from_pretrained(tmp_path / "missing")
+
+
+def test_spearman_matches_scipy_with_ties():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randint(0, 5, (50,), generator=g).float()
+    b = a + torch.randn(50, generator=g)
+    assert spearman(a, b) == pytest.approx(spearmanr(a.numpy(), b.numpy()).statistic)
+
+
+def test_bad_config(demos, tmp_path):
+    with pytest.raises(ValueError, match="val_fraction"):
+        train_value(_cfg(demos, tmp_path / "x", val_fraction=1.5), progress=False)
+    with pytest.raises(FileNotFoundError, match="LeRobot dataset"):
+        train_value(_cfg(Path(tmp_path / "none"), tmp_path / "y"), progress=False)
+
+
+def test_resnet34_backbone_loads_a_local_file_and_stays_frozen(tmp_path):
+    from torchvision.models import resnet34
+
+    weights = tmp_path / "resnet34-local.pth"  # torchvision's format (random init here)
+    torch.save(resnet34(weights=None).state_dict(), weights)
+    cfg = ProgressValueConfig(input="image", encoder="resnet34", backbone_weights=str(weights))
+    value = ProgressValue(cfg).train()
+    assert not value.encoder.training  # batch norm keeps the file's statistics
+    assert not any(p.requires_grad for p in value.encoder.parameters())
+    assert all(p.requires_grad for p in value.head.parameters())
+    td = TensorDict({("observation", "image"): torch.zeros(2, 3, 64, 64, dtype=torch.uint8)}, [2])
+    assert value(td)["state_value"].shape == (2, 1)

@@ -1,0 +1,213 @@
+"""Train the progress value network (sec. 3.4) on a LeRobot demonstration dataset.
+
+Each demonstration is reduced to its keyframes (frames with visible change, see
+:mod:`vlar_torchrl.values.progress_labels`), kept frame t of T is labelled t / (T - 1),
+and a :class:`~vlar_torchrl.values.ProgressValue` is fitted with an MSE loss (eq. 7) on a
+split by episode. The run writes into ``<out>.partial`` (its config, periodic checkpoints)
+and renames it to ``out`` when finished, with ``model.safetensors``, ``config.json``
+(architecture and held-out metrics) and ``train_value_config.json``; the same command
+resumes an interrupted run from its last checkpoint.
+
+Examples:
+    >>> from vlar_torchrl.trainers.value import TrainValueConfig
+    >>> TrainValueConfig().value.input
+    'state'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from vlar_torchrl.data import read_columns
+from vlar_torchrl.data.lerobot_columns import open_dataset
+from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
+
+__all__ = ["TrainValueConfig", "spearman", "train_value"]
+
+RUN_CONFIG = "train_value_config.json"
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass
+class TrainValueConfig:
+    """A value-network training run.
+
+    Attributes:
+        data: the LeRobot dataset folder (as written by ``vlar collect``).
+        out: the folder of the trained value (must not exist, unless resuming).
+        value: the architecture (state or image input, encoder).
+        min_change: visible change between kept frames (mean absolute difference; images
+            in [0, 1]); ``None``: 0.01 for images, 0.002 for states.
+        steps: optimiser steps.
+        batch_size: frames per step.
+        lr: Adam's learning rate.
+        val_fraction: share of the episodes held out.
+        checkpoint_every: steps between checkpoints.
+        seed: seeds the split, the initialisation and the batches.
+    """
+
+    data: Path = Path("data/mw-dev")
+    out: Path = Path("runs/value")
+    value: ProgressValueConfig = field(default_factory=ProgressValueConfig)
+    min_change: float | None = None
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    val_fraction: float = 0.2
+    checkpoint_every: int = 500
+    seed: int = 0
+
+    def validate(self) -> None:
+        self.value.validate()
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("steps", "batch_size", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["data"], data["out"] = str(self.data), str(self.out)
+        return data
+
+
+def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Spearman's rank correlation of two 1-D tensors (ties get their average rank)."""
+
+    def ranks(x):
+        order = torch.argsort(x, stable=True)
+        r = torch.empty_like(x, dtype=torch.float64)
+        r[order] = torch.arange(x.numel(), dtype=torch.float64)
+        values, inverse = torch.unique(x, return_inverse=True)
+        sums = torch.zeros(values.numel(), dtype=torch.float64).index_add_(0, inverse, r)
+        counts = torch.bincount(inverse, minlength=values.numel()).double()
+        return (sums / counts)[inverse]
+
+    ra, rb = ranks(a.reshape(-1)), ranks(b.reshape(-1))
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = math.sqrt(float((ra * ra).sum() * (rb * rb).sum()))
+    return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
+
+
+def _frames(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    if cfg.value.input == "state":
+        cols = read_columns(cfg.data, ["observation.state"])
+        return cols["observation.state"], cols["episode_index"]
+    dataset = open_dataset(cfg.data)
+    if "observation.image" not in dataset.meta.features:
+        raise KeyError("the dataset has no 'observation.image' to train an image value on")
+    table = dataset.hf_dataset.select_columns(
+        ["observation.image", "episode_index", "frame_index"]
+    ).with_format("torch")
+    images, episodes, frames = [], [], []
+    for row in tqdm(table, desc="decode images", unit="frame", leave=False):
+        images.append(row["observation.image"])
+        episodes.append(int(row["episode_index"]))
+        frames.append(int(row["frame_index"]))
+    images = torch.stack(images)
+    if images.is_floating_point():  # LeRobot gives float images in [0, 1], [C, H, W]
+        images = (images * 255).round().to(torch.uint8)
+    episode, frame = torch.tensor(episodes), torch.tensor(frames)
+    order = torch.argsort(frame, stable=True)
+    order = order[torch.argsort(episode[order], stable=True)]
+    return images[order], episode[order]
+
+
+def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
+    """Train (or resume) a progress value; returns metrics, times and the output folder."""
+    cfg.validate()
+    out, partial = Path(cfg.out), Path(str(cfg.out) + ".partial")
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose another --out or delete it")
+    run = cfg.to_json()
+    if (partial / RUN_CONFIG).exists():
+        saved = json.loads((partial / RUN_CONFIG).read_text())
+        if saved != run:
+            diff = sorted(k for k in set(saved) | set(run) if saved.get(k) != run.get(k))
+            raise FileExistsError(
+                f"{partial} holds an interrupted run with other options ({', '.join(diff)}); "
+                "resume it with the same options or delete it"
+            )
+    else:
+        partial.mkdir(parents=True, exist_ok=True)
+        (partial / RUN_CONFIG).write_text(json.dumps(run, indent=2))
+    t0 = time.perf_counter()
+    frames, episode = _frames(cfg)
+    min_change = cfg.min_change
+    if min_change is None:
+        min_change = 0.01 if cfg.value.input == "image" else 0.002
+    index, label = progress_labels(frames, episode, min_change)
+    x, y, ep = frames[index], label, episode[index]
+    episodes = torch.unique(ep)
+    g = torch.Generator().manual_seed(cfg.seed)
+    shuffled = episodes[torch.randperm(episodes.numel(), generator=g)]
+    n_val = max(1, round(cfg.val_fraction * episodes.numel()))
+    if n_val >= episodes.numel():
+        raise ValueError(f"{episodes.numel()} episodes leave none for training; add episodes")
+    val = torch.isin(ep, shuffled[:n_val])
+    x_train, y_train, x_val, y_val = x[~val], y[~val], x[val], y[val]
+
+    torch.manual_seed(cfg.seed)
+    model = ProgressValue(cfg.value)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optim = torch.optim.Adam(params, lr=cfg.lr)
+    step = 0
+    if (partial / CHECKPOINT).exists():
+        ckpt = torch.load(partial / CHECKPOINT, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optim.load_state_dict(ckpt["optimizer"])
+        step = ckpt["step"]
+        g.set_state(ckpt["generator"])
+    else:
+        g = torch.Generator().manual_seed(cfg.seed + 1)
+    bar = tqdm(total=cfg.steps, initial=step, desc="train value", disable=not progress)
+    model.train()
+    while step < cfg.steps:
+        batch = torch.randint(0, x_train.shape[0], (cfg.batch_size,), generator=g)
+        pred = torch.sigmoid(model.logits(x_train[batch])).squeeze(-1)
+        loss = torch.nn.functional.mse_loss(pred, y_train[batch])  # eq. 7
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        step += 1
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            state = {
+                "model": model.state_dict(),
+                "optimizer": optim.state_dict(),
+                "step": step,
+                "generator": g.get_state(),
+            }
+            torch.save(state, partial / (CHECKPOINT + ".tmp"))
+            (partial / (CHECKPOINT + ".tmp")).replace(partial / CHECKPOINT)
+    bar.close()
+    model.eval()
+    with torch.no_grad():
+        pred = torch.cat([torch.sigmoid(model.logits(c)) for c in x_val.split(1024)]).squeeze(-1)
+    metrics = {
+        "val_mse": float(torch.mean((pred - y_val) ** 2)),
+        "val_spearman": spearman(pred, y_val),
+        "train_frames": int(x_train.shape[0]),
+        "val_frames": int(x_val.shape[0]),
+        "val_episodes": int(n_val),
+        "keyframes_per_episode": float(index.numel() / episodes.numel()),
+        "min_change": min_change,
+        "seconds": time.perf_counter() - t0,
+    }
+    model.save_pretrained(partial, extra={"metrics": metrics})
+    (partial / CHECKPOINT).unlink()
+    shutil.move(str(partial), str(out))
+    return {"out": str(out), **metrics}

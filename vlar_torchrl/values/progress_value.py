@@ -1,0 +1,212 @@
+"""The progress value network of sec. 3.4: ``v = MLP(phi(s))`` in [0, 1] (eq. 7).
+
+``phi`` is the identity for a state value, a small convolutional encoder trained end to
+end, or the paper's torchvision ResNet-34, frozen, with ImageNet weights loaded from a
+local file (they cannot be downloaded here).
+
+Examples:
+    >>> import torch, tempfile
+    >>> from tensordict import TensorDict
+    >>> from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+    >>> value = ProgressValue(ProgressValueConfig(input="state", state_dim=39))
+    >>> td = TensorDict({("observation", "state"): torch.zeros(5, 39)}, batch_size=[5])
+    >>> v = value(td)["state_value"]
+    >>> v.shape, bool(((v >= 0) & (v <= 1)).all())
+    (torch.Size([5, 1]), True)
+    >>> folder = tempfile.mkdtemp() + "/value"
+    >>> value.save_pretrained(folder)
+    >>> again = ProgressValue.from_pretrained(folder)
+    >>> torch.equal(again(td.clone())["state_value"], v)
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data.vla import IMAGE_KEY, STATE_KEY
+
+__all__ = ["ProgressValue", "ProgressValueConfig"]
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+_FORMAT = "vlar_torchrl.ProgressValue"
+INPUTS = ("state", "image")
+ENCODERS = ("conv", "resnet34")
+
+
+@dataclass
+class ProgressValueConfig:
+    """Architecture of a :class:`ProgressValue`.
+
+    Attributes:
+        input: ``"state"`` (reads ``("observation", "state")``) or ``"image"`` (reads
+            ``("observation", "image")`` uint8 ``[3, H, W]``).
+        state_dim: width of the state.
+        image_size: side of the images.
+        encoder: for images, ``"conv"`` (4 strided convolutions, trained end to end) or
+            ``"resnet34"`` (torchvision's, frozen; needs ``backbone_weights``).
+        backbone_weights: a local file of ImageNet ResNet-34 weights (torchvision's
+            ``resnet34-*.pth``), for ``encoder="resnet34"``.
+        hidden: width of the 2-layer MLP head.
+    """
+
+    input: str = "state"
+    state_dim: int = 39
+    image_size: int = 64
+    encoder: str = "conv"
+    backbone_weights: str | None = None
+    hidden: int = 256
+
+    def validate(self) -> None:
+        if self.input not in INPUTS:
+            raise ValueError(f"input must be one of {INPUTS}, got {self.input!r}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        if self.input == "image" and self.encoder == "resnet34":
+            if self.backbone_weights is None:
+                raise ValueError(
+                    "encoder='resnet34' needs ImageNet weights, which cannot be downloaded "
+                    "here: pass backbone_weights=<local resnet34 .pth file>, or use "
+                    "encoder='conv' (a small encoder trained end to end)"
+                )
+            if not Path(self.backbone_weights).is_file():
+                raise FileNotFoundError(f"backbone_weights {self.backbone_weights} does not exist")
+        for name in ("state_dim", "image_size", "hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def _conv_encoder(image_size: int) -> tuple[nn.Module, int]:
+    layers, channels = [], 3
+    for width in (32, 64, 64, 128):
+        layers += [nn.Conv2d(channels, width, 4, stride=2, padding=1), nn.ELU()]
+        channels = width
+    side = image_size
+    for _ in range(4):
+        side = (side + 2 - 4) // 2 + 1
+    return nn.Sequential(*layers, nn.Flatten()), channels * side * side
+
+
+def _resnet34_encoder(weights: str) -> tuple[nn.Module, int]:
+    from torchvision.models import resnet34
+
+    net = resnet34(weights=None)
+    fix = "pass torchvision's ImageNet resnet34 weights (resnet34-*.pth)"
+    try:
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+        missing, _ = net.load_state_dict(state, strict=False)
+    except (RuntimeError, AttributeError, TypeError) as err:
+        raise ValueError(f"{weights} is not a ResNet-34 checkpoint ({err}); {fix}")
+    if missing:
+        raise ValueError(
+            f"{weights} is not a ResNet-34 checkpoint: {len(missing)} weights are missing "
+            f"(first: {missing[0]}); {fix}"
+        )
+    net.fc = nn.Identity()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net.eval(), 512
+
+
+class ProgressValue(TensorDictModuleBase):
+    """``state_value = sigmoid(MLP(phi(obs)))``, trained on progress labels (sec. 3.4).
+
+    Reads ``("observation", "state")`` or ``("observation", "image")`` and writes
+    ``"state_value"`` ``[*B, 1]`` in [0, 1]; any leading batch shape, so the planner can
+    score ``[B, k]`` imagined children at once. A frozen ResNet-34 stays in eval mode and
+    sees ImageNet-normalised 224 px images, as it was trained.
+    """
+
+    def __init__(self, config: ProgressValueConfig | None = None):
+        super().__init__()
+        config = config or ProgressValueConfig()
+        config.validate()
+        self.config = config
+        if config.input == "state":
+            self.encoder, features = nn.Identity(), config.state_dim
+            self.in_keys = [STATE_KEY]
+        elif config.encoder == "conv":
+            self.encoder, features = _conv_encoder(config.image_size)
+            self.in_keys = [IMAGE_KEY]
+        else:
+            self.encoder, features = _resnet34_encoder(config.backbone_weights)
+            self.in_keys = [IMAGE_KEY]
+        self.out_keys = ["state_value"]
+        self.head = nn.Sequential(
+            nn.Linear(features, config.hidden), nn.ELU(), nn.Linear(config.hidden, 1)
+        )
+        self.register_buffer("_mean", torch.tensor([0.485, 0.456, 0.406]).reshape(3, 1, 1))
+        self.register_buffer("_std", torch.tensor([0.229, 0.224, 0.225]).reshape(3, 1, 1))
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.config.encoder == "resnet34" and self.config.input == "image":
+            self.encoder.eval()  # frozen: its batch-norm statistics stay ImageNet's
+        return self
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """``phi(obs)`` for ``[N, ...]`` observations."""
+        if self.config.input == "state":
+            return obs.float()
+        image = obs.float() / 255.0
+        if self.config.encoder == "resnet34":
+            image = nn.functional.interpolate(image, size=224, mode="bilinear")
+            image = (image - self._mean) / self._std
+        return self.encoder(image)
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        tail = 1 if self.config.input == "state" else 3
+        batch = obs.shape[: obs.dim() - tail]
+        flat = obs.reshape(-1, *obs.shape[obs.dim() - tail :])
+        return self.head(self.features(flat)).reshape(*batch, 1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.in_keys[0])
+        tensordict.set("state_value", torch.sigmoid(self.logits(obs)))
+        return tensordict
+
+    # ------------------------------------------------------------ save / load
+    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
+        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` metadata)."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(tensors, str(directory / WEIGHTS_NAME))
+        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
+        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, *, device=None) -> ProgressValue:
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        config_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
+        if not config_path.is_file() or not weights_path.is_file():
+            raise FileNotFoundError(
+                f"{directory} holds no saved ProgressValue ({CONFIG_NAME} and {WEIGHTS_NAME}); "
+                "train one with `vlar train value`"
+            )
+        try:
+            meta = json.loads(config_path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{config_path} is corrupt: {err}")
+        if meta.get("format") != _FORMAT:
+            raise ValueError(f"{directory} does not hold a ProgressValue ({meta.get('format')})")
+        value = cls(ProgressValueConfig(**meta["config"]))
+        missing, unexpected = value.load_state_dict(load_file(str(weights_path)), strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"the weights in {weights_path} do not match the config (missing {missing[:3]}, "
+                f"unexpected {unexpected[:3]}): the folder is corrupt"
+            )
+        return value.to(device) if device is not None else value
