@@ -237,3 +237,19 @@ def test_reasoner_factory_needs_exact_states(tmp_path):
     env = make_batched_env("reach", 1, MetaWorldConfig(render=False, return_sim_state=True))
     with pytest.raises(FileNotFoundError, match="fit-prior"):
         make_simulated_reasoner("reach", env, prior=str(tmp_path))
+
+
+def test_reasoner_factory_with_a_learned_value(tmp_path):
+    from vlar_torchrl.policies.simulated_reasoner import make_simulated_reasoner
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+
+    KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(tmp_path / "prior")
+    ProgressValue(ProgressValueConfig(input="state")).save_pretrained(tmp_path / "value")
+    env = _mw_env(2, 5)
+    policy = make_simulated_reasoner(
+        "reach", env, prior=str(tmp_path / "prior"), value=str(tmp_path / "value"), search=TINY
+    )
+    assert isinstance(policy.planner.value, ProgressValue)
+    td = env.rollout(3, policy, break_when_any_done=False)
+    values = td["reasoner", "search", "child_value"]
+    assert values.shape == (2, 3, 4) and ((values > 0) & (values < 1)).all()

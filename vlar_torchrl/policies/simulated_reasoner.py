@@ -27,7 +27,7 @@ from vlar_torchrl.envs import make_env
 from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
-from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.values import OracleRewardValue, ProgressValue
 from vlar_torchrl.world_models import SimulatorWorldModel
 
 from .registry import load_policy_factory
@@ -64,6 +64,7 @@ def make_simulated_reasoner(
     search_every: int = 1,
     search: dict | None = None,
     per_task_prior: bool = True,
+    value: str = "oracle",
 ):
     """Policy factory ``reasoner``: ``VLAReasoner(base, prior, simulator, oracle value)``.
 
@@ -77,6 +78,8 @@ def make_simulated_reasoner(
         search_every: run the search at every m-th step.
         search: fields of :class:`~vlar_torchrl.search.MCTSConfig` (``num_children``...).
         per_task_prior: when fitting from a dataset, one KDE per instruction.
+        value: ``"oracle"`` (the simulator's shaped reward) or the folder of a trained
+            :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``).
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
         raise ValueError(
@@ -103,12 +106,13 @@ def make_simulated_reasoner(
     # a pool of one env per episode being searched (each stays on its episode's scene)
     batch = 1 if env is None else max(1, env.batch_size.numel())
     world_model = SimulatorWorldModel(world_env, pool_size=batch)
+    scorer = (
+        OracleRewardValue(reward_scale=10.0)
+        if value == "oracle"
+        else ProgressValue.from_pretrained(value).eval()
+    )
     return VLAReasoner(
-        base_policy,
-        load_prior(prior, per_task=per_task_prior),
-        world_model,
-        OracleRewardValue(reward_scale=10.0),
-        config,
+        base_policy, load_prior(prior, per_task=per_task_prior), world_model, scorer, config
     )
 
 

@@ -230,8 +230,12 @@ class MCTSPlanner(TensorDictModuleBase):
         tensordict.set(self.stats_key, stats.reshape(batch))
         return tensordict
 
+    @torch.no_grad()
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
-        """Search from the ``[B]`` roots of ``roots``; returns the action and the statistics."""
+        """Search from the ``[B]`` roots of ``roots``; returns the action and the statistics.
+
+        Runs without autograd: the search only evaluates its models.
+        """
         cfg = self.config
         start = time.perf_counter()
         model_time = value_time = 0.0
