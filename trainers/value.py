@@ -17,9 +17,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,10 +29,11 @@ from vlar_torchrl.data import read_columns
 from vlar_torchrl.data.lerobot_columns import open_dataset
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
 
+from .run_dir import RunDir
+
 __all__ = ["TrainValueConfig", "spearman", "train_value"]
 
 RUN_CONFIG = "train_value_config.json"
-CHECKPOINT = "checkpoint.pt"
 
 
 @dataclass
@@ -127,21 +126,7 @@ def _frames(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor]:
 def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     """Train (or resume) a progress value; returns metrics, times and the output folder."""
     cfg.validate()
-    out, partial = Path(cfg.out), Path(str(cfg.out) + ".partial")
-    if out.exists():
-        raise FileExistsError(f"{out} already exists; choose another --out or delete it")
-    run = cfg.to_json()
-    if (partial / RUN_CONFIG).exists():
-        saved = json.loads((partial / RUN_CONFIG).read_text())
-        if saved != run:
-            diff = sorted(k for k in set(saved) | set(run) if saved.get(k) != run.get(k))
-            raise FileExistsError(
-                f"{partial} holds an interrupted run with other options ({', '.join(diff)}); "
-                "resume it with the same options or delete it"
-            )
-    else:
-        partial.mkdir(parents=True, exist_ok=True)
-        (partial / RUN_CONFIG).write_text(json.dumps(run, indent=2))
+    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
     t0 = time.perf_counter()
     frames, episode = _frames(cfg)
     min_change = cfg.min_change
@@ -163,8 +148,8 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=cfg.lr)
     step = 0
-    if (partial / CHECKPOINT).exists():
-        ckpt = torch.load(partial / CHECKPOINT, map_location="cpu", weights_only=False)
+    ckpt = run.load_checkpoint()
+    if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optim.load_state_dict(ckpt["optimizer"])
         step = ckpt["step"]
@@ -191,8 +176,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
                 "step": step,
                 "generator": g.get_state(),
             }
-            torch.save(state, partial / (CHECKPOINT + ".tmp"))
-            (partial / (CHECKPOINT + ".tmp")).replace(partial / CHECKPOINT)
+            run.save_checkpoint(state)
     bar.close()
     model.eval()
     with torch.no_grad():
@@ -207,7 +191,5 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         "min_change": min_change,
         "seconds": time.perf_counter() - t0,
     }
-    model.save_pretrained(partial, extra={"metrics": metrics})
-    (partial / CHECKPOINT).unlink()
-    shutil.move(str(partial), str(out))
-    return {"out": str(out), **metrics}
+    model.save_pretrained(run.partial, extra={"metrics": metrics})
+    return {"out": str(run.finish()), **metrics}

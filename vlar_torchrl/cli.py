@@ -32,9 +32,11 @@ def _commands():
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
     from vlar_torchrl.trainers.value import TrainValueConfig
+    from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
 
     train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
+        Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
     ]
     return {
@@ -62,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
     from vlar_torchrl.trainers.value import TrainValueConfig, train_value
+    from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
     try:
         if isinstance(cfg, CollectConfig):
@@ -85,6 +88,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"trained a {cfg.value.input} progress value in {info['seconds']:.1f} s: "
                 f"held-out MSE {info['val_mse']:.4f}, Spearman {info['val_spearman']:.3f} "
                 f"({info['val_episodes']} episodes) -> {info['out']}"
+            )
+        elif isinstance(cfg, TrainWorldModelConfig):
+            info = train_world_model(cfg)
+            print(
+                f"trained a state world model in {info['seconds']:.1f} s: held-out MSE "
+                f"1 step {info['val_mse_1']:.3g} (copy last {info['val_mse_1_copy_last']:.3g}), "
+                f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
+                f" -> {info['out']}"
             )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)

@@ -28,7 +28,7 @@ from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
 from vlar_torchrl.values import OracleRewardValue, ProgressValue
-from vlar_torchrl.world_models import SimulatorWorldModel
+from vlar_torchrl.world_models import SimulatorWorldModel, StateEnsembleWorldModel
 
 from .registry import load_policy_factory
 
@@ -65,6 +65,7 @@ def make_simulated_reasoner(
     search: dict | None = None,
     per_task_prior: bool = True,
     value: str = "oracle",
+    world_model: str = "simulator",
 ):
     """Policy factory ``reasoner``: ``VLAReasoner(base, prior, simulator, oracle value)``.
 
@@ -80,6 +81,9 @@ def make_simulated_reasoner(
         per_task_prior: when fitting from a dataset, one KDE per instruction.
         value: ``"oracle"`` (the simulator's shaped reward) or the folder of a trained
             :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``).
+        world_model: ``"simulator"`` (exact Meta-World branches) or the folder of a
+            trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
+            (``vlar train world-model``); the oracle value needs the simulator.
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
         raise ValueError(
@@ -103,16 +107,24 @@ def make_simulated_reasoner(
             steps_after_success=0,
         )
 
-    # a pool of one env per episode being searched (each stays on its episode's scene)
-    batch = 1 if env is None else max(1, env.batch_size.numel())
-    world_model = SimulatorWorldModel(world_env, pool_size=batch)
+    if world_model == "simulator":
+        # a pool of one env per episode being searched (each stays on its episode's scene)
+        batch = 1 if env is None else max(1, env.batch_size.numel())
+        model = SimulatorWorldModel(world_env, pool_size=batch)
+    else:
+        if value == "oracle":
+            raise ValueError(
+                "the oracle value reads the simulator's reward, which a learned world model "
+                'does not predict; pass a trained value ("value": FOLDER)'
+            )
+        model = StateEnsembleWorldModel.from_pretrained(world_model)
     scorer = (
         OracleRewardValue(reward_scale=10.0)
         if value == "oracle"
         else ProgressValue.from_pretrained(value).eval()
     )
     return VLAReasoner(
-        base_policy, load_prior(prior, per_task=per_task_prior), world_model, scorer, config
+        base_policy, load_prior(prior, per_task=per_task_prior), model, scorer, config
     )
 
 

@@ -241,12 +241,20 @@ class MCTSPlanner(TensorDictModuleBase):
         model_time = value_time = 0.0
         batch = roots.batch_size[0]
         device = self.world_model.device
-        missing = [key for key in self.in_keys if key not in roots.keys(True, True)]
-        if missing:
-            raise KeyError(
-                f"the planner needs {missing} in the tensordict (the world model's state and "
-                f"the proposal); the env must write the world model's observation keys"
-            )
+        if self.proposal_key not in roots.keys(True, True):
+            raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
+        if any(key not in roots.keys(True, True) for key in self.state_keys):
+            # a model whose state is not the env's observation (a learned model's extra
+            # outputs, a latent) builds its root state from the observation: TorchRL's
+            # ModelBasedEnvBase.reset(tensordict)
+            try:
+                roots = roots.clone(False).update(self.world_model.reset(roots.clone(False)))
+            except (KeyError, NotImplementedError) as err:
+                missing = [k for k in self.state_keys if k not in roots.keys(True, True)]
+                raise KeyError(
+                    f"the planner needs {missing} in the tensordict (the world model's state), "
+                    f"and the world model could not build them with reset(): {err}"
+                )
         proposal = roots.get(self.proposal_key).to(device)
         proposal = proposal.reshape(batch, -1).float()
         if proposal.shape[-1] != self.action_dim:

@@ -3,5 +3,12 @@
 from __future__ import annotations
 
 from .simulator import SimulatorTransition, SimulatorWorldModel
+from .state_ensemble import StateEnsemble, StateEnsembleConfig, StateEnsembleWorldModel
 
-__all__ = ["SimulatorTransition", "SimulatorWorldModel"]
+__all__ = [
+    "SimulatorTransition",
+    "SimulatorWorldModel",
+    "StateEnsemble",
+    "StateEnsembleConfig",
+    "StateEnsembleWorldModel",
+]

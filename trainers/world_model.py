@@ -1,0 +1,190 @@
+"""Train the state world model (an MLP ensemble) on LeRobot demonstrations, and score it.
+
+Transitions ``(s_t, a_t .. a_{t+H-1}) -> (s_{t+H}, success_{t+H})`` are cut inside each
+episode; episodes are split into train and held-out sets (seeded). Each member sees its
+own bootstrap of the training batch. Held-out 1-step and 5-step (open loop, the model
+fed its own predictions) state errors are reported next to the copy-the-last-state
+baseline. Runs write into ``<out>.partial``, checkpoint, and resume (see
+:mod:`vlar_torchrl.trainers.run_dir`).
+
+Examples:
+    >>> from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
+    >>> TrainWorldModelConfig().model.members
+    5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from vlar_torchrl.data import read_columns
+from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+
+from .run_dir import RunDir
+
+__all__ = ["TrainWorldModelConfig", "rollout_errors", "train_world_model"]
+
+RUN_CONFIG = "train_world_model_config.json"
+
+
+@dataclass
+class TrainWorldModelConfig:
+    """A state world-model training run.
+
+    Attributes:
+        data: the LeRobot dataset folder (``observation.state``, ``action``,
+            ``next.success``).
+        out: the folder of the trained model (must not exist, unless resuming).
+        model: the ensemble's architecture (its ``chunk_size`` is the H of a step).
+        steps: optimiser steps.
+        batch_size: transitions per step (per member).
+        lr: Adam's learning rate.
+        val_fraction: share of the episodes held out.
+        checkpoint_every: steps between checkpoints.
+        seed: seeds the split, the initialisation and the batches.
+    """
+
+    data: Path = Path("data/mw-dev")
+    out: Path = Path("runs/world-model")
+    model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
+    steps: int = 5000
+    batch_size: int = 256
+    lr: float = 1e-3
+    val_fraction: float = 0.2
+    checkpoint_every: int = 500
+    seed: int = 0
+
+    def validate(self) -> None:
+        self.model.validate()
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("steps", "batch_size", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["data"], data["out"] = str(self.data), str(self.out)
+        return data
+
+
+def _transitions(state, action, success, episode, horizon: int):
+    """Indices t with t + horizon in the same episode, and the H actions from t."""
+    n = state.shape[0]
+    t = torch.arange(max(0, n - horizon))
+    t = t[episode[t] == episode[t + horizon]]
+    actions = torch.stack([action[t + i] for i in range(horizon)], 1)
+    return t, actions
+
+
+def rollout_errors(
+    model: StateEnsembleWorldModel, state, action, episode, steps: int
+) -> tuple[float, float]:
+    """Mean squared error of the model's ``steps``-step open-loop prediction, and of
+    copying the last state, over every start with ``steps`` actions left in its episode."""
+    h = model.config.chunk_size or 1
+    t, _ = _transitions(state, action, None, episode, steps * h)
+    s = state[t]
+    with torch.no_grad():
+        for i in range(steps):
+            a = torch.stack([action[t + i * h + j] for j in range(h)], 1)
+            s, _, _ = model.ensemble(s, a)
+    target = state[t + steps * h]
+    return float(((s - target) ** 2).mean()), float(((state[t] - target) ** 2).mean())
+
+
+def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
+    """Train (or resume) the world model; returns held-out errors, times and the folder."""
+    cfg.validate()
+    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
+    t0 = time.perf_counter()
+    cols = read_columns(cfg.data, ["observation.state", "action", "next.success"])
+    state, action = cols["observation.state"], cols["action"]
+    success, episode = cols["next.success"].reshape(-1) > 0.5, cols["episode_index"]
+    mc = cfg.model
+    if state.shape[1] != mc.state_dim or action.shape[1] != mc.action_dim:
+        raise ValueError(
+            f"the dataset has states of {state.shape[1]} and actions of {action.shape[1]} "
+            f"values; the model expects {mc.state_dim} and {mc.action_dim} (--model.state-dim, "
+            "--model.action-dim)"
+        )
+    h = mc.chunk_size or 1
+    episodes = torch.unique(episode)
+    g = torch.Generator().manual_seed(cfg.seed)
+    held = episodes[torch.randperm(episodes.numel(), generator=g)]
+    held = held[: max(1, round(cfg.val_fraction * episodes.numel()))]
+    if held.numel() >= episodes.numel():
+        raise ValueError(f"{episodes.numel()} episodes leave none for training; add episodes")
+    train_rows = ~torch.isin(episode, held)
+    t, actions = _transitions(state, action, success, episode, h)
+    t_train, a_train = t[train_rows[t]], actions[train_rows[t]]
+    # success of the step: any success among the H frames the chunk runs through
+    hit = torch.stack([success[t_train + i] for i in range(h)], 1).any(1).float()
+    delta = state[t_train + h] - state[t_train]
+
+    torch.manual_seed(cfg.seed)
+    model = StateEnsembleWorldModel(mc)
+    ens = model.ensemble
+    inputs = torch.cat([state[t_train], a_train.reshape(a_train.shape[0], -1)], -1)
+    ens.input_mean.copy_(inputs.mean(0))
+    ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
+    ens.delta_mean.copy_(delta.mean(0))
+    ens.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+    target = (delta - ens.delta_mean) / ens.delta_std
+    optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
+    step, g = 0, torch.Generator().manual_seed(cfg.seed + 1)
+    ckpt = run.load_checkpoint()
+    if ckpt is not None:
+        ens.load_state_dict(ckpt["model"])
+        optim.load_state_dict(ckpt["optimizer"])
+        step = ckpt["step"]
+        g.set_state(ckpt["generator"])
+    bar = tqdm(total=cfg.steps, initial=step, desc="train world model", disable=not progress)
+    while step < cfg.steps:
+        # one bootstrap batch per member: [E, batch]
+        idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
+        x = inputs[idx]
+        h_ = (x - ens.input_mean) / ens.input_std
+        for layer in ens.hidden:
+            h_ = torch.nn.functional.silu(layer(h_))
+        out = ens.out(h_)
+        loss = torch.nn.functional.mse_loss(out[..., :-1], target[idx])
+        loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(out[..., -1], hit[idx])
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        step += 1
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            run.save_checkpoint(
+                {
+                    "model": ens.state_dict(),
+                    "optimizer": optim.state_dict(),
+                    "step": step,
+                    "generator": g.get_state(),
+                }
+            )
+    bar.close()
+    val = torch.isin(episode, held)
+    sv, av, ev = state[val], action[val], episode[val]
+    m1, c1 = rollout_errors(model, sv, av, ev, 1)
+    m5, c5 = rollout_errors(model, sv, av, ev, 5)
+    metrics = {
+        "val_mse_1": m1,
+        "val_mse_1_copy_last": c1,
+        "val_mse_5": m5,
+        "val_mse_5_copy_last": c5,
+        "train_transitions": int(t_train.shape[0]),
+        "val_episodes": int(held.numel()),
+        "seconds": time.perf_counter() - t0,
+    }
+    model.save_pretrained(run.partial, extra={"metrics": metrics})
+    return {"out": str(run.finish()), **metrics}

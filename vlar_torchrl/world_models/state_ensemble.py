@@ -1,0 +1,240 @@
+"""A learned state world model: an ensemble of MLPs predicting the next state and success.
+
+Each member maps ``[state, action]`` (the action flattened, or a chunk of H actions) to a
+normalised state *delta* and a success logit; the prediction is the members' mean and
+their disagreement is kept as ``("observation", "state_std")`` (a measure of how far the
+query is from the training data). Members are evaluated together as batched matrix
+products over an ensemble dim, never one by one.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+    >>> model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=39, action_dim=4))
+    >>> td = TensorDict({("observation", "state"): torch.zeros(2, 8, 39),
+    ...                  "action": torch.zeros(2, 8, 4)}, batch_size=[2, 8])
+    >>> out = model.step(td)["next"]
+    >>> out["observation", "state"].shape, out["success"].shape
+    (torch.Size([2, 8, 39]), torch.Size([2, 8, 1]))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+__all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
+
+STATE = ("observation", "state")
+STATE_STD = ("observation", "state_std")
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+_FORMAT = "vlar_torchrl.StateEnsembleWorldModel"
+
+
+@dataclass
+class StateEnsembleConfig:
+    """Architecture of a :class:`StateEnsembleWorldModel`.
+
+    Attributes:
+        state_dim: width of ``("observation", "state")``.
+        action_dim: width of one action.
+        chunk_size: H, actions per step (``None``: one action per step).
+        members: ensemble size.
+        hidden: width of each member's hidden layers.
+        layers: hidden layers per member.
+        success_threshold: predicted success probability at which a branch ends.
+    """
+
+    state_dim: int = 39
+    action_dim: int = 4
+    chunk_size: int | None = None
+    members: int = 5
+    hidden: int = 256
+    layers: int = 2
+    success_threshold: float = 0.5
+
+    def validate(self) -> None:
+        for name in ("state_dim", "action_dim", "members", "hidden", "layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
+        if not 0.0 < self.success_threshold < 1.0:
+            raise ValueError(f"success_threshold must be in (0, 1), got {self.success_threshold}")
+
+    @property
+    def input_dim(self) -> int:
+        return self.state_dim + self.action_dim * (self.chunk_size or 1)
+
+
+class _EnsembleLinear(nn.Module):
+    """``E`` independent linear layers applied to ``[E, N, in]`` at once."""
+
+    def __init__(self, members: int, fan_in: int, fan_out: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(fan_in)
+        self.weight = nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, fan_out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class StateEnsemble(nn.Module):
+    """The ensemble's networks and the data normalisation (buffers set by the trainer)."""
+
+    def __init__(self, config: StateEnsembleConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        e, width = config.members, config.hidden
+        dims = [config.input_dim] + [width] * config.layers
+        self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.out = _EnsembleLinear(e, dims[-1], config.state_dim + 1)
+        self.register_buffer("input_mean", torch.zeros(config.input_dim))
+        self.register_buffer("input_std", torch.ones(config.input_dim))
+        self.register_buffer("delta_mean", torch.zeros(config.state_dim))
+        self.register_buffer("delta_std", torch.ones(config.state_dim))
+
+    def members_forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
+        """Per-member normalised delta ``[E, N, S]`` and success logit ``[E, N]``."""
+        x = torch.cat([state, action.reshape(action.shape[0], -1)], -1)
+        x = ((x - self.input_mean) / self.input_std).expand(self.config.members, -1, -1)
+        for layer in self.hidden:
+            x = nn.functional.silu(layer(x))
+        out = self.out(x)
+        return out[..., :-1], out[..., -1]
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
+        """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``."""
+        delta, logit = self.members_forward(state, action)
+        nxt = state + delta * self.delta_std + self.delta_mean
+        return nxt.mean(0), nxt.std(0, correction=0), torch.sigmoid(logit).mean(0)
+
+
+class _Transition(TensorDictModuleBase):
+    def __init__(self, ensemble: StateEnsemble):
+        super().__init__()
+        self.ensemble = ensemble
+        self.in_keys = [STATE, "action"]
+        self.out_keys = [STATE, STATE_STD, "success", "reward", "done", "terminated", "truncated"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        cfg = self.ensemble.config
+        batch = td.batch_size
+        state = td.get(STATE).reshape(-1, cfg.state_dim).float()
+        action = td.get("action").reshape(state.shape[0], -1).float()
+        if action.shape[-1] != cfg.action_dim * (cfg.chunk_size or 1):
+            shape = (
+                (cfg.action_dim,) if cfg.chunk_size is None else (cfg.chunk_size, cfg.action_dim)
+            )
+            raise ValueError(
+                f"'action' must have shape [*batch, {', '.join(map(str, shape))}], got "
+                f"{tuple(td.get('action').shape)}"
+            )
+        nxt, std, p_success = self.ensemble(state, action)
+        success = (p_success >= cfg.success_threshold).reshape(*batch, 1)
+        td.set(STATE, nxt.reshape(*batch, cfg.state_dim))
+        td.set(STATE_STD, std.reshape(*batch, cfg.state_dim))
+        td.set("success", success)
+        td.set("reward", p_success.reshape(*batch, 1))
+        td.set("done", success.clone())
+        td.set("terminated", success.clone())
+        td.set("truncated", torch.zeros_like(success))
+        return td
+
+
+class StateEnsembleWorldModel(ModelBasedEnvBase):
+    """A learned ``ModelBasedEnvBase`` on ``("observation", "state")`` (eq. 3).
+
+    Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
+    success probability; ``"success"`` and ``"done"`` are set above
+    ``success_threshold``. Train it with ``vlar train world-model``; load it with
+    :meth:`from_pretrained`.
+    """
+
+    def __init__(self, config: StateEnsembleConfig | None = None, *, device="cpu"):
+        config = config or StateEnsembleConfig()
+        ensemble = StateEnsemble(config)
+        super().__init__(_Transition(ensemble), device=device, batch_size=torch.Size([]))
+        self.config = config
+        self.observation_spec = Composite(
+            observation=Composite(
+                state=Unbounded(shape=(config.state_dim,)),
+                state_std=Unbounded(shape=(config.state_dim,)),
+            ),
+            success=Categorical(2, shape=(1,), dtype=torch.bool),
+        )
+        shape = (
+            (config.action_dim,)
+            if config.chunk_size is None
+            else (
+                config.chunk_size,
+                config.action_dim,
+            )
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=shape)
+        self.reward_spec = Unbounded(shape=(1,))
+
+    @property
+    def ensemble(self) -> StateEnsemble:
+        return self.world_model.ensemble
+
+    def _reset(self, tensordict=None, **kwargs):
+        if tensordict is None or STATE not in tensordict.keys(True, True):
+            raise KeyError(
+                "StateEnsembleWorldModel.reset needs the states to start from under "
+                "('observation', 'state'); it does not sample initial states"
+            )
+        out = tensordict.select(STATE).clone()
+        out.set(STATE_STD, torch.zeros_like(out.get(STATE)))
+        out.set("success", torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool))
+        out.update(self.full_done_spec.zero(tensordict.batch_size))
+        return out
+
+    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.ensemble.state_dict().items()}
+        save_file(tensors, str(directory / WEIGHTS_NAME))
+        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
+        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, *, device="cpu") -> StateEnsembleWorldModel:
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        if not (directory / CONFIG_NAME).is_file() or not (directory / WEIGHTS_NAME).is_file():
+            raise FileNotFoundError(
+                f"{directory} holds no saved world model ({CONFIG_NAME}, {WEIGHTS_NAME}); train "
+                "one with `vlar train world-model`"
+            )
+        try:
+            meta = json.loads((directory / CONFIG_NAME).read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{directory / CONFIG_NAME} is corrupt: {err}")
+        if meta.get("format") != _FORMAT:
+            raise ValueError(
+                f"{directory} does not hold a state world model ({meta.get('format')})"
+            )
+        model = cls(StateEnsembleConfig(**meta["config"]), device=device)
+        missing, unexpected = model.ensemble.load_state_dict(
+            load_file(str(directory / WEIGHTS_NAME)), strict=False
+        )
+        if missing or unexpected:
+            raise ValueError(f"the weights in {directory} do not match its config: it is corrupt")
+        return model
