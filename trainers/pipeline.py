@@ -1,16 +1,18 @@
 """The project's main job, as a pipeline of stages that later issues extend.
 
 Stages: collect scripted demonstrations of a suite (a LeRobot dataset); evaluate the
-scripted expert; fit the KDE action prior on the demonstrations; evaluate the weak base
-policy (the drifting expert); evaluate the reasoner (that base policy, the prior, the
-simulator world model and the oracle value) on the same layouts, and print both side by
-side. Every stage writes into its own folder under ``out`` and is skipped, or resumed,
-when run again.
+scripted expert; fit the KDE action prior, train the state progress value and the state
+world model on the demonstrations; evaluate the weak base policy (the drifting expert),
+the reasoner around it with the simulator world model and the oracle value, and the
+reasoner on the learned world model and learned value, all on the same layouts; print
+them side by side with paired outcomes. Every stage writes into its own folder under
+``out`` and is skipped, or resumed, when run again.
 
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
-    >>> PipelineConfig().stages
-    ('collect', 'eval-expert', 'fit-prior', 'eval-base', 'eval-reasoner')
+    >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
+    ('collect', 'eval-expert', 'fit-prior', 'train-value', 'train-world-model', 'eval-base',
+     'eval-reasoner', 'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect
 from .prior import FitPriorConfig, fit_prior
+from .value import TrainValueConfig, train_value
+from .world_model import TrainWorldModelConfig, train_world_model
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -63,7 +67,16 @@ class PipelineConfig:
 
     @property
     def stages(self) -> tuple[str, ...]:
-        return ("collect", "eval-expert", "fit-prior", "eval-base", "eval-reasoner")
+        return (
+            "collect",
+            "eval-expert",
+            "fit-prior",
+            "train-value",
+            "train-world-model",
+            "eval-base",
+            "eval-reasoner",
+            "eval-reasoner-learned",
+        )
 
     def json_args(self, name: str) -> dict:
         try:
@@ -130,15 +143,31 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[fit-prior] {sum(info['num_points'])} actions, dim {info['dim']} -> {prior}")
     report["fit-prior"] = {"out": str(prior)}
 
-    # the base policy and the reasoner see the same layouts, unseen in the demonstrations
+    value, world_model = out / "value", out / "world-model"
+    if (value / "model.safetensors").exists():
+        print(f"[train-value] {value} exists, skipping")
+    else:
+        info = train_value(TrainValueConfig(data=demos, out=value), progress=progress)
+        print(f"[train-value] held-out Spearman {info['val_spearman']:.3f} -> {value}")
+    if (world_model / "model.safetensors").exists():
+        print(f"[train-world-model] {world_model} exists, skipping")
+    else:
+        info = train_world_model(
+            TrainWorldModelConfig(data=demos, out=world_model), progress=progress
+        )
+        print(
+            f"[train-world-model] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
+            f"{info['val_mse_5_copy_last']:.3g}) -> {world_model}"
+        )
+
+    # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     runs = {}
+    common = {"prior": str(prior), "base": cfg.base_policy, "base_args": base_args}
+    learned = {"value": str(value), "world_model": str(world_model)}
     for stage, policy, args in (
         ("eval-base", cfg.base_policy, base_args),
-        (
-            "eval-reasoner",
-            "reasoner",
-            {"prior": str(prior), "base": cfg.base_policy, "base_args": base_args, **reasoner_args},
-        ),
+        ("eval-reasoner", "reasoner", {**common, **reasoner_args}),
+        ("eval-reasoner-learned", "reasoner", {**common, **learned, **reasoner_args}),
     ):
         runs[stage] = evaluate(
             EvalConfig(
@@ -156,13 +185,20 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         )
         print(f"[{stage}]\n" + format_table(runs[stage]))
         report[stage] = runs[stage]["overall"]
-    table = comparison_table({"base": runs["eval-base"], "reasoner": runs["eval-reasoner"]})
-    paired = paired_outcomes(out / "eval-base", out / "eval-reasoner")
-    table += (
-        f"\npaired by layout: {paired['fixed']} episodes fixed, {paired['broken']} broken of "
-        f"{paired['pairs']} (two-sided sign test p = {paired['p']:.3g})"
+    table = comparison_table(
+        {
+            "base": runs["eval-base"],
+            "learned models": runs["eval-reasoner-learned"],
+            "simulator+oracle": runs["eval-reasoner"],
+        }
     )
-    report["paired"] = paired
+    for stage in ("eval-reasoner-learned", "eval-reasoner"):
+        paired = paired_outcomes(out / "eval-base", out / stage)
+        table += (
+            f"\n{stage} vs base, paired by layout: {paired['fixed']} fixed, "
+            f"{paired['broken']} broken of {paired['pairs']} (sign test p = {paired['p']:.3g})"
+        )
+        report[f"paired {stage}"] = paired
     print("[base vs reasoner]\n" + table)
     (out / "comparison.txt").write_text(table + "\n")
     return report
