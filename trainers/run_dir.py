@@ -8,15 +8,64 @@ leaves a half-written one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-__all__ = ["RunDir"]
+__all__ = ["RunDir", "TrainingOptions", "held_out_episodes"]
 
 CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass
+class TrainingOptions:
+    """Options every trainer shares (its config dataclass inherits them).
+
+    Attributes:
+        steps: optimiser steps.
+        batch_size: samples per step.
+        lr: Adam's learning rate.
+        val_fraction: share of the episodes held out.
+        checkpoint_every: steps between checkpoints.
+        seed: seeds the split, the initialisation and the batches.
+    """
+
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    val_fraction: float = 0.2
+    checkpoint_every: int = 500
+    seed: int = 0
+
+    def validate_training(self) -> None:
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("steps", "batch_size", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        return {k: str(v) if isinstance(v, Path) else v for k, v in data.items()}
+
+
+def held_out_episodes(
+    episode: torch.Tensor, val_fraction: float, generator: torch.Generator
+) -> torch.Tensor:
+    """A seeded random ``val_fraction`` of the episodes in ``episode`` (at least one, and
+    never all)."""
+    episodes = torch.unique(episode)
+    shuffled = episodes[torch.randperm(episodes.numel(), generator=generator)]
+    held = shuffled[: max(1, round(val_fraction * episodes.numel()))]
+    if held.numel() >= episodes.numel():
+        raise ValueError(f"{episodes.numel()} episodes leave none for training; add episodes")
+    return held
 
 
 class RunDir:
@@ -42,12 +91,26 @@ class RunDir:
             self.partial.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(run_config, indent=2))
 
-    def load_checkpoint(self) -> dict | None:
+    def resume(self, model, optimizer, generator: torch.Generator) -> int:
+        """Load the last checkpoint into the model, optimiser and batch generator, if any;
+        returns the step to continue from (0 for a fresh run)."""
         path = self.partial / CHECKPOINT
-        return torch.load(path, map_location="cpu", weights_only=False) if path.exists() else None
+        if not path.exists():
+            return 0
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        return state["step"]
 
-    def save_checkpoint(self, state: dict) -> None:
+    def save_checkpoint(self, model, optimizer, generator: torch.Generator, step: int) -> None:
         tmp = self.partial / (CHECKPOINT + ".tmp")
+        state = {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            "step": step,
+        }
         torch.save(state, tmp)
         tmp.replace(self.partial / CHECKPOINT)
 

@@ -16,7 +16,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ from vlar_torchrl.data import read_columns
 from vlar_torchrl.data.lerobot_columns import open_dataset
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
 
-from .run_dir import RunDir
+from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
 __all__ = ["TrainValueConfig", "spearman", "train_value"]
 
@@ -37,8 +36,8 @@ RUN_CONFIG = "train_value_config.json"
 
 
 @dataclass
-class TrainValueConfig:
-    """A value-network training run.
+class TrainValueConfig(TrainingOptions):
+    """A value-network training run (plus :class:`TrainingOptions`).
 
     Attributes:
         data: the LeRobot dataset folder (as written by ``vlar collect``).
@@ -46,39 +45,16 @@ class TrainValueConfig:
         value: the architecture (state or image input, encoder).
         min_change: visible change between kept frames (mean absolute difference; images
             in [0, 1]); ``None``: 0.01 for images, 0.002 for states.
-        steps: optimiser steps.
-        batch_size: frames per step.
-        lr: Adam's learning rate.
-        val_fraction: share of the episodes held out.
-        checkpoint_every: steps between checkpoints.
-        seed: seeds the split, the initialisation and the batches.
     """
 
     data: Path = Path("data/mw-dev")
     out: Path = Path("runs/value")
     value: ProgressValueConfig = field(default_factory=ProgressValueConfig)
     min_change: float | None = None
-    steps: int = 3000
-    batch_size: int = 256
-    lr: float = 1e-3
-    val_fraction: float = 0.2
-    checkpoint_every: int = 500
-    seed: int = 0
 
     def validate(self) -> None:
         self.value.validate()
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
-        for name in ("steps", "batch_size", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-
-    def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["data"], data["out"] = str(self.data), str(self.out)
-        return data
+        self.validate_training()
 
 
 def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -134,28 +110,16 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         min_change = 0.01 if cfg.value.input == "image" else 0.002
     index, label = progress_labels(frames, episode, min_change)
     x, y, ep = frames[index], label, episode[index]
-    episodes = torch.unique(ep)
-    g = torch.Generator().manual_seed(cfg.seed)
-    shuffled = episodes[torch.randperm(episodes.numel(), generator=g)]
-    n_val = max(1, round(cfg.val_fraction * episodes.numel()))
-    if n_val >= episodes.numel():
-        raise ValueError(f"{episodes.numel()} episodes leave none for training; add episodes")
-    val = torch.isin(ep, shuffled[:n_val])
+    held = held_out_episodes(ep, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
+    val = torch.isin(ep, held)
     x_train, y_train, x_val, y_val = x[~val], y[~val], x[val], y[val]
 
     torch.manual_seed(cfg.seed)
     model = ProgressValue(cfg.value)
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=cfg.lr)
-    step = 0
-    ckpt = run.load_checkpoint()
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optim.load_state_dict(ckpt["optimizer"])
-        step = ckpt["step"]
-        g.set_state(ckpt["generator"])
-    else:
-        g = torch.Generator().manual_seed(cfg.seed + 1)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    step = run.resume(model, optim, g)
     bar = tqdm(total=cfg.steps, initial=step, desc="train value", disable=not progress)
     model.train()
     while step < cfg.steps:
@@ -170,13 +134,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            state = {
-                "model": model.state_dict(),
-                "optimizer": optim.state_dict(),
-                "step": step,
-                "generator": g.get_state(),
-            }
-            run.save_checkpoint(state)
+            run.save_checkpoint(model, optim, g, step)
     bar.close()
     model.eval()
     with torch.no_grad():
@@ -186,8 +144,8 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         "val_spearman": spearman(pred, y_val),
         "train_frames": int(x_train.shape[0]),
         "val_frames": int(x_val.shape[0]),
-        "val_episodes": int(n_val),
-        "keyframes_per_episode": float(index.numel() / episodes.numel()),
+        "val_episodes": int(held.numel()),
+        "keyframes_per_episode": float(index.numel() / torch.unique(ep).numel()),
         "min_change": min_change,
         "seconds": time.perf_counter() - t0,
     }

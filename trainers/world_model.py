@@ -15,7 +15,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ from tqdm.auto import tqdm
 from vlar_torchrl.data import read_columns
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
 
-from .run_dir import RunDir
+from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
 __all__ = ["TrainWorldModelConfig", "rollout_errors", "train_world_model"]
 
@@ -34,8 +33,9 @@ RUN_CONFIG = "train_world_model_config.json"
 
 
 @dataclass
-class TrainWorldModelConfig:
-    """A state world-model training run.
+class TrainWorldModelConfig(TrainingOptions):
+    """A state world-model training run (plus :class:`TrainingOptions`; ``batch_size`` is
+    per member).
 
     Attributes:
         data: the LeRobot dataset folder (``observation.state``, ``action``,
@@ -43,38 +43,19 @@ class TrainWorldModelConfig:
         out: the folder of the trained model (must not exist, unless resuming).
         model: the ensemble's architecture (its ``chunk_size`` is the H of a step).
         steps: optimiser steps.
-        batch_size: transitions per step (per member).
-        lr: Adam's learning rate.
-        val_fraction: share of the episodes held out.
-        checkpoint_every: steps between checkpoints.
-        seed: seeds the split, the initialisation and the batches.
     """
 
     data: Path = Path("data/mw-dev")
     out: Path = Path("runs/world-model")
     model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
     steps: int = 5000
-    batch_size: int = 256
-    lr: float = 1e-3
-    val_fraction: float = 0.2
-    checkpoint_every: int = 500
-    seed: int = 0
 
     def validate(self) -> None:
         self.model.validate()
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
-        for name in ("steps", "batch_size", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-    def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["data"], data["out"] = str(self.data), str(self.out)
-        return data
+        self.validate_training()
 
 
-def _transitions(state, action, success, episode, horizon: int):
+def _transitions(state, action, episode, horizon: int):
     """Indices t with t + horizon in the same episode, and the H actions from t."""
     n = state.shape[0]
     t = torch.arange(max(0, n - horizon))
@@ -89,7 +70,7 @@ def rollout_errors(
     """Mean squared error of the model's ``steps``-step open-loop prediction, and of
     copying the last state, over every start with ``steps`` actions left in its episode."""
     h = model.config.chunk_size or 1
-    t, _ = _transitions(state, action, None, episode, steps * h)
+    t, _ = _transitions(state, action, episode, steps * h)
     s = state[t]
     with torch.no_grad():
         for i in range(steps):
@@ -115,14 +96,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             "--model.action-dim)"
         )
     h = mc.chunk_size or 1
-    episodes = torch.unique(episode)
-    g = torch.Generator().manual_seed(cfg.seed)
-    held = episodes[torch.randperm(episodes.numel(), generator=g)]
-    held = held[: max(1, round(cfg.val_fraction * episodes.numel()))]
-    if held.numel() >= episodes.numel():
-        raise ValueError(f"{episodes.numel()} episodes leave none for training; add episodes")
+    held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     train_rows = ~torch.isin(episode, held)
-    t, actions = _transitions(state, action, success, episode, h)
+    t, actions = _transitions(state, action, episode, h)
     t_train, a_train = t[train_rows[t]], actions[train_rows[t]]
     # success of the step: any success among the H frames the chunk runs through
     hit = torch.stack([success[t_train + i] for i in range(h)], 1).any(1).float()
@@ -138,24 +114,15 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     ens.delta_std.copy_(delta.std(0).clamp_min(1e-6))
     target = (delta - ens.delta_mean) / ens.delta_std
     optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
-    step, g = 0, torch.Generator().manual_seed(cfg.seed + 1)
-    ckpt = run.load_checkpoint()
-    if ckpt is not None:
-        ens.load_state_dict(ckpt["model"])
-        optim.load_state_dict(ckpt["optimizer"])
-        step = ckpt["step"]
-        g.set_state(ckpt["generator"])
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    step = run.resume(ens, optim, g)
     bar = tqdm(total=cfg.steps, initial=step, desc="train world model", disable=not progress)
     while step < cfg.steps:
         # one bootstrap batch per member: [E, batch]
         idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
-        x = inputs[idx]
-        h_ = (x - ens.input_mean) / ens.input_std
-        for layer in ens.hidden:
-            h_ = torch.nn.functional.silu(layer(h_))
-        out = ens.out(h_)
-        loss = torch.nn.functional.mse_loss(out[..., :-1], target[idx])
-        loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(out[..., -1], hit[idx])
+        delta_pred, logit = ens.member_outputs(inputs[idx])
+        loss = torch.nn.functional.mse_loss(delta_pred, target[idx])
+        loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(logit, hit[idx])
         optim.zero_grad()
         loss.backward()
         optim.step()
@@ -164,14 +131,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            run.save_checkpoint(
-                {
-                    "model": ens.state_dict(),
-                    "optimizer": optim.state_dict(),
-                    "step": step,
-                    "generator": g.get_state(),
-                }
-            )
+            run.save_checkpoint(ens, optim, g, step)
     bar.close()
     val = torch.isin(episode, held)
     sv, av, ev = state[val], action[val], episode[val]

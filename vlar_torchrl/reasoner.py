@@ -215,20 +215,13 @@ class VLAReasoner(TensorDictModuleBase):
             rows = need.nonzero().squeeze(1)
             sub = td if bool(need.all()) else td[rows]
             sub = self.base_policy(sub)
-            if self.chunk_size > 1 or self.config.chunk_size is not None:
-                new = sub.get(self.chunk_key)
-                if tuple(new.shape[1:]) != tuple(wm_shape):
-                    raise ValueError(
-                        f"the base policy's chunk {self.chunk_key} has shape "
-                        f"{tuple(new.shape)}, expected [*B, {', '.join(map(str, wm_shape))}]"
-                    )
-            else:
-                new = sub.get(self.action_key)
-                if tuple(new.shape[1:]) != tuple(wm_shape):
-                    raise ValueError(
-                        f"the base policy's {self.action_key!r} has shape "
-                        f"{tuple(new.shape)}, expected [*B, {', '.join(map(str, wm_shape))}]"
-                    )
+            key = self.action_key if self.config.chunk_size is None else self.chunk_key
+            new = sub.get(key)
+            if tuple(new.shape[1:]) != tuple(wm_shape):
+                raise ValueError(
+                    f"the base policy's {key!r} has shape {tuple(new.shape)}, expected "
+                    f"[*B, {', '.join(map(str, wm_shape))}]"
+                )
             new = new.to(device=device, dtype=proposal.dtype)
             proposal[rows] = new
             refined = new.clone()

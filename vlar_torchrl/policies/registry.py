@@ -45,8 +45,10 @@ def _reasoner(task: str, env=None, **kwargs):
     return make_simulated_reasoner(task, env, **kwargs)
 
 
-# the evaluation runner builds the env with these options switched on
-_reasoner.env_requirements = {"return_sim_state": True}
+#: what the reasoner needs from the evaluation env (the runner switches it on): exact
+#: states for its simulator world model
+REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
+_reasoner.env_requirements = REASONER_ENV_REQUIREMENTS
 
 POLICIES: dict[str, PolicyFactory] = {
     "expert": _expert,

@@ -30,12 +30,9 @@ from vlar_torchrl.search import MCTSConfig
 from vlar_torchrl.values import OracleRewardValue, ProgressValue
 from vlar_torchrl.world_models import SimulatorWorldModel, StateEnsembleWorldModel
 
-from .registry import load_policy_factory
+from .registry import REASONER_ENV_REQUIREMENTS, load_policy_factory
 
 __all__ = ["load_prior", "make_simulated_reasoner"]
-
-#: what the reasoner needs from the evaluation env: exact states for the world model
-ENV_REQUIREMENTS = {"return_sim_state": True}
 
 
 def load_prior(path: str | Path, chunk_size: int = 1, per_task: bool = True) -> KDEPrior:
@@ -128,4 +125,4 @@ def make_simulated_reasoner(
     )
 
 
-make_simulated_reasoner.env_requirements = ENV_REQUIREMENTS
+make_simulated_reasoner.env_requirements = REASONER_ENV_REQUIREMENTS

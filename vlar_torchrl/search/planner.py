@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import NestedKey, NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import NonTensor
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
@@ -204,7 +205,7 @@ class MCTSPlanner(TensorDictModuleBase):
                 "chunk_size matching the world model's chunk"
             )
         spec = world_model.full_observation_spec
-        is_text = {key: _is_non_tensor(spec[key]) for key in spec.keys(True, True)}
+        is_text = {key: isinstance(spec[key], NonTensor) for key in spec.keys(True, True)}
         self.state_keys = [key for key, text in is_text.items() if not text] + [
             key for key in world_model.state_spec.keys(True, True) if key != "action"
         ]
@@ -440,10 +441,6 @@ class MCTSPlanner(TensorDictModuleBase):
                 "the tensordict"
             )
         return self.prior.task_index(_strings(roots.get(self.instruction_key), roots.shape[0]))
-
-
-def _is_non_tensor(spec) -> bool:
-    return type(spec).__name__ in ("NonTensor", "NonTensorSpec")
 
 
 def _finite_rows(td: TensorDictBase, rows: int) -> torch.Tensor:

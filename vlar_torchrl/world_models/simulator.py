@@ -23,7 +23,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import NonTensor
 from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
@@ -105,10 +105,10 @@ class SimulatorTransition(TensorDictModuleBase):
         spec = env.observation_spec
         # non-tensor observations (the instruction) are the same before and after a step
         self._tensor_obs_keys = [
-            key for key in spec.keys(True, True) if not _is_non_tensor(spec[key])
+            key for key in spec.keys(True, True) if not isinstance(spec[key], NonTensor)
         ]
         self._non_tensor_obs_keys = [
-            key for key in spec.keys(True, True) if _is_non_tensor(spec[key])
+            key for key in spec.keys(True, True) if isinstance(spec[key], NonTensor)
         ]
         self.in_keys = [state_key, action_key]
         self.out_keys = list(self._tensor_obs_keys) + ["reward", "done", "terminated", "truncated"]
@@ -201,10 +201,6 @@ class SimulatorTransition(TensorDictModuleBase):
         return out
 
 
-def _is_non_tensor(spec) -> bool:
-    return type(spec).__name__ in ("NonTensor", "NonTensorSpec")
-
-
 class SimulatorWorldModel(ModelBasedEnvBase):
     """A TorchRL ``ModelBasedEnvBase`` whose dynamics are the real simulator.
 
@@ -253,9 +249,6 @@ class SimulatorWorldModel(ModelBasedEnvBase):
             self.action_spec = single.expand(chunk_size, *single.shape).clone().to(self.device)
         self.chunk_size = chunk_size
         self.state_key = state_key
-        if "reward" not in self.full_reward_spec.keys():
-            self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        assert isinstance(self.observation_spec, Composite)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is None or self.state_key not in tensordict.keys():

@@ -107,14 +107,20 @@ class StateEnsemble(nn.Module):
         self.register_buffer("delta_mean", torch.zeros(config.state_dim))
         self.register_buffer("delta_std", torch.ones(config.state_dim))
 
-    def members_forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
-        """Per-member normalised delta ``[E, N, S]`` and success logit ``[E, N]``."""
-        x = torch.cat([state, action.reshape(action.shape[0], -1)], -1)
-        x = ((x - self.input_mean) / self.input_std).expand(self.config.members, -1, -1)
+    def member_outputs(self, inputs: torch.Tensor) -> tuple:
+        """Normalised delta ``[E, N, S]`` and success logit ``[E, N]`` of every member, for
+        raw ``[state, flat action]`` inputs ``[N, in]`` (the same for all members) or
+        ``[E, N, in]`` (one batch per member, as in bootstrapped training)."""
+        x = (inputs - self.input_mean) / self.input_std
+        x = x.expand(self.config.members, *x.shape[-2:])
         for layer in self.hidden:
             x = nn.functional.silu(layer(x))
         out = self.out(x)
         return out[..., :-1], out[..., -1]
+
+    def members_forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
+        """:meth:`member_outputs` of ``state`` ``[N, S]`` and ``action`` ``[N, ...]``."""
+        return self.member_outputs(torch.cat([state, action.reshape(action.shape[0], -1)], -1))
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
         """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``."""
