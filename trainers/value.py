@@ -24,8 +24,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from vlar_torchrl.data import read_columns
-from vlar_torchrl.data.lerobot_columns import open_dataset
+from vlar_torchrl.data import read_columns, read_images
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
@@ -79,24 +78,8 @@ def _frames(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor]:
     if cfg.value.input == "state":
         cols = read_columns(cfg.data, ["observation.state"])
         return cols["observation.state"], cols["episode_index"]
-    dataset = open_dataset(cfg.data)
-    if "observation.image" not in dataset.meta.features:
-        raise KeyError("the dataset has no 'observation.image' to train an image value on")
-    table = dataset.hf_dataset.select_columns(
-        ["observation.image", "episode_index", "frame_index"]
-    ).with_format("torch")
-    images, episodes, frames = [], [], []
-    for row in tqdm(table, desc="decode images", unit="frame", leave=False):
-        images.append(row["observation.image"])
-        episodes.append(int(row["episode_index"]))
-        frames.append(int(row["frame_index"]))
-    images = torch.stack(images)
-    if images.is_floating_point():  # LeRobot gives float images in [0, 1], [C, H, W]
-        images = (images * 255).round().to(torch.uint8)
-    episode, frame = torch.tensor(episodes), torch.tensor(frames)
-    order = torch.argsort(frame, stable=True)
-    order = order[torch.argsort(episode[order], stable=True)]
-    return images[order], episode[order]
+    cols = read_images(cfg.data)
+    return cols["observation.image"], cols["episode_index"]
 
 
 def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:

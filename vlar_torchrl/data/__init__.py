@@ -2,6 +2,6 @@
 
 from __future__ import annotations
 
-from .lerobot_columns import read_columns
+from .lerobot_columns import open_dataset, read_columns, read_images
 
-__all__ = ["read_columns"]
+__all__ = ["open_dataset", "read_columns", "read_images"]
