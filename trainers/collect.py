@@ -1,4 +1,10 @@
-"""Scripted demonstrations of Meta-World tasks, written as a LeRobot dataset (v3 format).
+"""Episodes of Meta-World tasks, written as a LeRobot dataset (v3 format).
+
+By default these are the scripted expert's demonstrations, on chosen layouts (seeds
+``seed, seed + 1, ...``). With ``policy`` set to any registered policy (the learned base
+policy, say), episodes are gathered with a TorchRL ``Collector`` that resets each env
+to a new layout drawn from its seeded generator, and ``keep="failures"`` keeps only the
+episodes the policy failed: the world model's extra training data (sec. 4.1).
 
 Each task's episodes are collected into a LeRobot dataset of their own in a staging folder
 ``<out>.partial/`` and finalized there; when every task is done, LeRobot's
@@ -27,17 +33,25 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 from vlar_torchrl.envs import MetaWorldConfig, instruction_for, make_batched_env, resolve_tasks
 
 from vlar_torchrl.evaluation.episodes import run_episodes
-from vlar_torchrl.policies import ScriptedExpert
+from vlar_torchrl.evaluation.runner import policy_env_config
+from vlar_torchrl.policies import ScriptedExpert, load_policy_factory
 
 __all__ = ["CollectConfig", "collect", "dataset_features"]
 
 FPS = 80  # Meta-World's control rate
+KEEP = ("successes", "failures", "all")
+
+
+def _wanted(success: bool, keep: str) -> bool:
+    return keep == "all" or (keep == "successes") == success
 
 
 @dataclass
@@ -50,8 +64,11 @@ class CollectConfig:
         out: the dataset folder (must not exist unless ``append``).
         seed: episode seeds of a task start here (after the existing ones with ``append``).
         action_noise: standard deviation of Gaussian noise on the expert's actions.
-        keep_failures: also keep episodes where the expert failed.
-        max_attempts: at most this many episodes per kept demonstration are tried.
+        policy: ``"expert"`` (the scripted expert on seeded layouts), or a registered
+            policy name or ``module:factory``, run through a TorchRL ``Collector``.
+        policy_args: the policy factory's options, a JSON object string.
+        keep: which episodes to keep: ``"successes"``, ``"failures"`` or ``"all"``.
+        max_attempts: at most this many episodes per kept episode are tried.
         video: store images as video (AV1 via LeRobot) instead of PNG frames.
         append: add episodes to an existing dataset with the same features.
         num_envs: environments stepped together.
@@ -65,7 +82,9 @@ class CollectConfig:
     out: Path = Path("data/mw-dev-demos")
     seed: int = 0
     action_noise: float = 0.0
-    keep_failures: bool = False
+    policy: str = "expert"
+    policy_args: str = "{}"
+    keep: Literal["successes", "failures", "all"] = "successes"
     max_attempts: int = 3
     video: bool = False
     append: bool = False
@@ -84,6 +103,22 @@ class CollectConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.max_attempts < 1 or self.num_envs < 1:
             raise ValueError("max_attempts and num_envs must be >= 1")
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
+        if self.policy != "expert":
+            load_policy_factory(self.policy)
+            if self.action_noise:
+                raise ValueError("action_noise applies to the scripted expert only")
+        self.policy_kwargs()
+
+    def policy_kwargs(self) -> dict:
+        try:
+            kwargs = json.loads(self.policy_args)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"policy_args is not valid JSON ({err}): {self.policy_args!r}")
+        if not isinstance(kwargs, dict):
+            raise ValueError(f"policy_args must be a JSON object, got {self.policy_args!r}")
+        return kwargs
 
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)
@@ -164,7 +199,7 @@ def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar)
         tried += n
         for traj in run_episodes(env, policy, seeds, cfg.env.max_steps):
             success = bool(traj.get(("next", "success")).any())
-            if (not success and not cfg.keep_failures) or kept >= cfg.episodes_per_task:
+            if not _wanted(success, cfg.keep) or kept >= cfg.episodes_per_task:
                 continue
             frames += _add_episode(dataset, traj, instruction_for(task))
             kept += 1
@@ -174,10 +209,70 @@ def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar)
     dataset.finalize()
     if kept < cfg.episodes_per_task:
         bar.write(
-            f"{task}: only {kept} of {cfg.episodes_per_task} episodes succeeded in {tried} "
-            "tries; raise --max-attempts or lower --action-noise"
+            f"{task}: only {kept} of {cfg.episodes_per_task} episodes were {cfg.keep} in "
+            f"{tried} tries; raise --max-attempts or lower --action-noise"
         )
     return {"task": task, "episodes": kept, "tried": tried, "frames": frames}
+
+
+def _stage_task_collected(task: str, cfg: CollectConfig, root: Path, seed: int, bar) -> dict:
+    """A task's episodes of ``cfg.policy``, gathered with a TorchRL ``Collector``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from torchrl.collectors import Collector
+
+    factory = load_policy_factory(cfg.policy)
+    env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
+    dataset = LeRobotDataset.create(
+        cfg.repo_id, FPS, dataset_features(cfg.env, cfg.video), root=root, use_videos=cfg.video
+    )
+    env = make_batched_env(task, cfg.num_envs, env_cfg)
+    env.set_seed(seed)  # the layouts: each env draws its episode seeds from this
+    policy = factory(task, env, **cfg.policy_kwargs())
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.num_envs * min(100, cfg.env.max_steps),
+        total_frames=-1,
+    )
+    kept = tried = frames = successes = 0
+    budget = cfg.max_attempts * cfg.episodes_per_task
+    pending: list[list] = [[] for _ in range(cfg.num_envs)]  # each env's unfinished episode
+    try:
+        for batch in collector:
+            done = batch.get(("next", "done")).reshape(cfg.num_envs, -1)
+            for i in range(cfg.num_envs):
+                ends = (done[i].nonzero().reshape(-1) + 1).tolist()
+                start = 0
+                for end in ends:
+                    pieces = pending[i] + [batch[i, start:end]]
+                    pending[i], start = [], end
+                    traj = torch.cat(pieces) if len(pieces) > 1 else pieces[0]
+                    tried += 1
+                    success = bool(traj.get(("next", "success")).any())
+                    successes += success
+                    if _wanted(success, cfg.keep) and kept < cfg.episodes_per_task:
+                        frames += _add_episode(dataset, traj, instruction_for(task))
+                        kept += 1
+                        bar.update(1)
+                if start < done.shape[1]:
+                    pending[i].append(batch[i, start:])
+            if kept >= cfg.episodes_per_task or tried >= budget:
+                break
+    finally:
+        collector.shutdown()
+    dataset.finalize()
+    if kept < cfg.episodes_per_task:
+        bar.write(
+            f"{task}: only {kept} of {cfg.episodes_per_task} episodes were {cfg.keep} in "
+            f"{tried} tries; raise --max-attempts"
+        )
+    return {
+        "task": task,
+        "episodes": kept,
+        "tried": tried,
+        "frames": frames,
+        "success_rate": successes / tried if tried else float("nan"),
+    }
 
 
 def _add_episode(dataset, traj, instruction: str) -> int:
@@ -244,7 +339,11 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
             continue
         if part.exists():
             shutil.rmtree(part)  # an unfinished task from an interrupted run
-        stats.append(_stage_task(task, cfg, part, seed_start, bar))
+        if cfg.policy == "expert":
+            stats.append(_stage_task(task, cfg, part, seed_start, bar))
+        else:
+            task_seed = seed_start + 1_000_003 * tasks.index(task)
+            stats.append(_stage_task_collected(task, cfg, part, task_seed, bar))
         marker.write_text(json.dumps(stats[-1]))
     bar.close()
     seconds = time.perf_counter() - t0

@@ -30,6 +30,7 @@ def _commands():
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
+    from vlar_torchrl.trainers.policy import TrainPolicyConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
     from vlar_torchrl.trainers.value import TrainValueConfig
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
@@ -38,6 +39,7 @@ def _commands():
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
         Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
+        Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
     ]
     return {
         "collect": CollectConfig,
@@ -62,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
+    from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
     from vlar_torchrl.trainers.value import TrainValueConfig, train_value
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
@@ -96,6 +99,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"1 step {info['val_mse_1']:.3g} (copy last {info['val_mse_1_copy_last']:.3g}), "
                 f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
                 f" -> {info['out']}"
+            )
+        elif isinstance(cfg, TrainPolicyConfig):
+            info = train_policy(cfg)
+            print(
+                f"trained a visuomotor policy in {info['seconds']:.1f} s: held-out action MSE "
+                f"{info['val_action_mse']:.4f} (mean action "
+                f"{info['val_action_mse_mean_baseline']:.4f}), chunk MSE "
+                f"{info['val_chunk_mse']:.4f} -> {info['out']}"
             )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)

@@ -179,7 +179,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     finished = {(e["task"], e["episode_index"]) for e in done}
     factory = load_policy_factory(cfg.policy)
     kwargs = cfg.policy_kwargs()
-    env_cfg = policy_env_config(cfg.env, factory)
+    env_cfg = policy_env_config(cfg.env, factory, kwargs)
     total = len(tasks) * cfg.episodes
     bar = tqdm(total=total, initial=len(finished), desc="eval", unit="ep", disable=not progress)
     log = EpisodeLogWriter(
@@ -217,10 +217,16 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     return result
 
 
-def policy_env_config(env: MetaWorldConfig, factory) -> MetaWorldConfig:
-    """``env`` with what the policy factory declares it needs (``factory.env_requirements``,
-    e.g. exact states for a simulator world model) switched on."""
+def policy_env_config(env: MetaWorldConfig, factory, kwargs: dict | None = None) -> MetaWorldConfig:
+    """``env`` with what the policy factory declares it needs switched on (exact states
+    for a simulator world model, images for a visuomotor policy).
+
+    ``factory.env_requirements`` is a dict of :class:`MetaWorldConfig` fields, or a
+    function of the factory's ``kwargs`` returning one (a wrapper whose needs depend on
+    the policy it wraps)."""
     required = getattr(factory, "env_requirements", None) or {}
+    if callable(required):
+        required = required(kwargs or {})
     unknown = set(required) - {f.name for f in dataclasses.fields(MetaWorldConfig)}
     if unknown:
         raise ValueError(f"policy factory requires unknown env options {sorted(unknown)}")

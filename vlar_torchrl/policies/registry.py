@@ -45,15 +45,46 @@ def _reasoner(task: str, env=None, **kwargs):
     return make_simulated_reasoner(task, env, **kwargs)
 
 
+def _visuomotor(task: str, env=None, *, path: str, device=None):
+    """A trained :class:`~vlar_torchrl.policies.visuomotor.VisuomotorPolicy` (``vlar train
+    policy``) from the folder ``path``; it must know the task's instruction."""
+    from vlar_torchrl.envs import instruction_for
+
+    from .visuomotor import VisuomotorPolicy
+
+    policy = VisuomotorPolicy.from_pretrained(path, device=device)
+    instruction = instruction_for(task)
+    if instruction not in policy.config.instructions:
+        raise ValueError(
+            f"the policy in {path} was not trained on {task} ({instruction!r}); it knows "
+            f"{policy.config.instructions}"
+        )
+    return policy
+
+
+_visuomotor.env_requirements = {"render": True}  # it sees the camera image
+
 #: what the reasoner needs from the evaluation env (the runner switches it on): exact
 #: states for its simulator world model
 REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
-_reasoner.env_requirements = REASONER_ENV_REQUIREMENTS
+
+
+def reasoner_env_requirements(kwargs: dict) -> dict:
+    """What the reasoner needs (exact states) and what its base policy needs."""
+    base = load_policy_factory(kwargs.get("base", "drifting-expert"))
+    required = getattr(base, "env_requirements", None) or {}
+    if callable(required):
+        required = required(kwargs.get("base_args") or {})
+    return {**required, **REASONER_ENV_REQUIREMENTS}
+
+
+_reasoner.env_requirements = reasoner_env_requirements
 
 POLICIES: dict[str, PolicyFactory] = {
     "expert": _expert,
     "drifting-expert": _drifting_expert,
     "reasoner": _reasoner,
+    "visuomotor": _visuomotor,
 }
 
 

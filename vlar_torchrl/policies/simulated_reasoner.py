@@ -30,7 +30,7 @@ from vlar_torchrl.search import MCTSConfig
 from vlar_torchrl.values import OracleRewardValue, ProgressValue
 from vlar_torchrl.world_models import SimulatorWorldModel, StateEnsembleWorldModel
 
-from .registry import REASONER_ENV_REQUIREMENTS, load_policy_factory
+from .registry import load_policy_factory, reasoner_env_requirements
 
 __all__ = ["load_prior", "make_simulated_reasoner"]
 
@@ -125,4 +125,4 @@ def make_simulated_reasoner(
     )
 
 
-make_simulated_reasoner.env_requirements = REASONER_ENV_REQUIREMENTS
+make_simulated_reasoner.env_requirements = reasoner_env_requirements

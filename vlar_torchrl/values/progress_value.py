@@ -33,6 +33,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data.vla import IMAGE_KEY, STATE_KEY
 
+from vlar_torchrl.encoders import conv_encoder
+
 __all__ = ["ProgressValue", "ProgressValueConfig"]
 
 CONFIG_NAME = "config.json"
@@ -84,17 +86,6 @@ class ProgressValueConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
-def _conv_encoder(image_size: int) -> tuple[nn.Module, int]:
-    layers, channels = [], 3
-    for width in (32, 64, 64, 128):
-        layers += [nn.Conv2d(channels, width, 4, stride=2, padding=1), nn.ELU()]
-        channels = width
-    side = image_size
-    for _ in range(4):
-        side = (side + 2 - 4) // 2 + 1
-    return nn.Sequential(*layers, nn.Flatten()), channels * side * side
-
-
 def _resnet34_encoder(weights: str) -> tuple[nn.Module, int]:
     from torchvision.models import resnet34
 
@@ -134,7 +125,7 @@ class ProgressValue(TensorDictModuleBase):
             self.encoder, features = nn.Identity(), config.state_dim
             self.in_keys = [STATE_KEY]
         elif config.encoder == "conv":
-            self.encoder, features = _conv_encoder(config.image_size)
+            self.encoder, features = conv_encoder(config.image_size)
             self.in_keys = [IMAGE_KEY]
         else:
             self.encoder, features = _resnet34_encoder(config.backbone_weights)
