@@ -4,6 +4,7 @@ own failed rollouts with a TorchRL collector."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -12,18 +13,20 @@ from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
 from vlar_torchrl.trainers import policy as policy_trainer
-from vlar_torchrl.trainers.collect import CollectConfig, collect
+from vlar_torchrl.trainers.collect import CollectConfig, collect, split_by_outcome
 from vlar_torchrl.trainers.policy import (
     TrainPolicyConfig,
     chunk_targets,
     random_shift,
     train_policy,
 )
+from vlar_torchrl.trainers.value import auroc, final_state_auroc
 
 from vlar_torchrl.data import read_columns
 from vlar_torchrl.evaluation import EvalConfig, evaluate
 from vlar_torchrl.policies import load_policy_factory
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
+from vlar_torchrl.values import ProgressValue, ProgressValueConfig
 
 REACH = "Reach a goal position"
 
@@ -232,3 +235,53 @@ def test_collector_keeps_only_a_policys_failures_and_is_seeded(tmp_path):
         CollectConfig(keep="some").validate()
     with pytest.raises(ValueError, match="unknown policy"):
         CollectConfig(policy="nope").validate()
+
+
+def test_split_by_outcome_and_the_values_final_state_auroc(tmp_path):
+    collect(
+        CollectConfig(
+            suite="reach",
+            policy="drifting-expert",
+            keep="all",
+            episodes_per_task=6,
+            max_attempts=1,
+            num_envs=3,
+            seed=1,
+            out=tmp_path / "rollouts",
+            env=MetaWorldConfig(render=False, max_steps=150),
+        ),
+        progress=False,
+    )
+    cols = read_columns(tmp_path / "rollouts", ["observation.state", "next.success"])
+    episode, success = cols["episode_index"], cols["next.success"].reshape(-1) > 0.5
+    won = torch.tensor([bool(success[episode == e].any()) for e in range(6)])
+    assert 0 < int(won.sum()) < 6  # both outcomes (fixed by the seed)
+    splits = split_by_outcome(tmp_path / "rollouts", tmp_path / "split")
+    assert splits == {
+        "failures": (~won).nonzero().reshape(-1).tolist(),
+        "successes": won.nonzero().reshape(-1).tolist(),
+    }
+    failures = read_columns(tmp_path / "split" / "failures", ["next.success"])
+    assert not bool(failures["next.success"].any())
+    assert failures["episode_index"].unique().numel() == int((~won).sum())
+    with pytest.raises(FileExistsError):
+        split_by_outcome(tmp_path / "rollouts", tmp_path / "split")
+    # the AUROC of a value's score of each episode's last state
+    torch.manual_seed(0)
+    value = ProgressValue(ProgressValueConfig(input="state"))
+    report = final_state_auroc(value, [tmp_path / "rollouts"])
+    last = torch.tensor([int((episode == e).nonzero().max()) for e in range(6)])
+    with torch.no_grad():
+        scores = torch.sigmoid(value.logits(cols["observation.state"][last])).reshape(-1)
+    assert report["auroc"] == pytest.approx(auroc(scores, won))
+    assert report["episodes"] == 6 and report["successes"] == int(won.sum())
+
+
+def test_auroc_counts_ordered_pairs():
+    g = torch.Generator().manual_seed(0)
+    scores = torch.randint(0, 5, (40,), generator=g).float()  # many ties
+    labels = torch.rand(40, generator=g) < 0.4
+    pos, neg = scores[labels], scores[~labels]
+    pairs = (pos[:, None] > neg[None]).float() + 0.5 * (pos[:, None] == neg[None]).float()
+    assert auroc(scores, labels) == pytest.approx(float(pairs.mean()))
+    assert math.isnan(auroc(scores, torch.ones(40, dtype=torch.bool)))  # one class only

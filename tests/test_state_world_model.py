@@ -27,13 +27,13 @@ def demos(tmp_path_factory):
 
 
 def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
-    cfg = TrainWorldModelConfig(data=demos, out=tmp_path / "wm", steps=400)
+    cfg = TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm", steps=400)
     info = train_world_model(cfg, progress=False)
     assert info["val_mse_1"] < info["val_mse_1_copy_last"]
     assert info["val_mse_5"] < info["val_mse_5_copy_last"]
     model = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
     again = train_world_model(
-        TrainWorldModelConfig(data=demos, out=tmp_path / "wm2", steps=400), progress=False
+        TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm2", steps=400), progress=False
     )
     assert again["val_mse_1"] == info["val_mse_1"]  # seeded
     td = TensorDict(
@@ -49,7 +49,7 @@ def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
 
 def test_chunked_model_and_bad_input(demos, tmp_path):
     cfg = TrainWorldModelConfig(
-        data=demos, out=tmp_path / "c", steps=100, model=StateEnsembleConfig(chunk_size=3)
+        data=(demos,), out=tmp_path / "c", steps=100, model=StateEnsembleConfig(chunk_size=3)
     )
     info = train_world_model(cfg, progress=False)
     model = StateEnsembleWorldModel.from_pretrained(info["out"])
@@ -60,14 +60,14 @@ def test_chunked_model_and_bad_input(demos, tmp_path):
     with pytest.raises(ValueError, match="action"):
         model.step(td)
     bad = TrainWorldModelConfig(
-        data=demos, out=tmp_path / "b", model=StateEnsembleConfig(state_dim=10)
+        data=(demos,), out=tmp_path / "b", model=StateEnsembleConfig(state_dim=10)
     )
     with pytest.raises(ValueError, match="state-dim"):
         train_world_model(bad, progress=False)
 
 
 def test_reasoner_runs_on_learned_world_model_and_value(demos, tmp_path):
-    cfg = TrainWorldModelConfig(data=demos, out=tmp_path / "wm", steps=300)
+    cfg = TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm", steps=300)
     model = StateEnsembleWorldModel.from_pretrained(train_world_model(cfg, progress=False)["out"])
     value = ProgressValue(ProgressValueConfig(input="state"))
     reasoner = VLAReasoner(

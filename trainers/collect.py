@@ -44,7 +44,7 @@ from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
 from vlar_torchrl.policies import ScriptedExpert, load_policy_factory
 
-__all__ = ["CollectConfig", "collect", "dataset_features"]
+__all__ = ["CollectConfig", "collect", "dataset_features", "split_by_outcome"]
 
 FPS = 80  # Meta-World's control rate
 KEEP = ("successes", "failures", "all")
@@ -379,3 +379,31 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
         "tasks": stats,
         "out": str(out),
     }
+
+
+def split_by_outcome(root: str | Path, out: str | Path) -> dict:
+    """Split a dataset of a policy's episodes into ``out/failures`` and ``out/successes``
+    (an episode succeeded when ``next.success`` is set at any frame), with LeRobot's
+    ``split_dataset``. A split with no episode is not written. Returns the episode
+    indices of each split."""
+    from lerobot.datasets.dataset_tools import split_dataset
+
+    from vlar_torchrl.data import open_dataset, read_columns
+
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose another folder or delete it")
+    cols = read_columns(root, ["next.success"])
+    episode = cols["episode_index"]
+    won = set(episode[cols["next.success"].reshape(-1) > 0.5].tolist())
+    splits = {
+        "failures": sorted(set(episode.tolist()) - won),
+        "successes": sorted(won),
+    }
+    splits = {k: v for k, v in splits.items() if v}
+    staging = out.with_name(out.name + ".partial")
+    if staging.exists():
+        shutil.rmtree(staging)
+    split_dataset(open_dataset(root), splits, output_dir=staging)
+    staging.rename(out)
+    return splits

@@ -1,18 +1,21 @@
 """The project's main job, as a pipeline of stages that later issues extend.
 
 Stages: collect scripted demonstrations of a suite (a LeRobot dataset); evaluate the
-scripted expert; fit the KDE action prior, train the state progress value and the state
-world model on the demonstrations; evaluate the weak base policy (the drifting expert),
-the reasoner around it with the simulator world model and the oracle value, and the
-reasoner on the learned world model and learned value, all on the same layouts; print
-them side by side with paired outcomes. Every stage writes into its own folder under
-``out`` and is skipped, or resumed, when run again.
+scripted expert; train the visuomotor base policy on the demonstrations by behaviour
+cloning; collect the base policy's own episodes with a TorchRL collector and split them
+into failures and successes; fit the KDE action prior, train the state progress value
+(scored by AUROC on the base policy's final states) and the state world model (on the
+demonstrations plus the base policy's failures); evaluate the base policy, the reasoner
+around it on the simulator world model with the learned value, and the reasoner on the
+learned world model and learned value, all on the same layouts; print them side by side
+with paired outcomes. Every stage writes into its own folder under ``out`` and is
+skipped, or resumed, when run again.
 
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
     >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
-    ('collect', 'eval-expert', 'fit-prior', 'train-value', 'train-world-model', 'eval-base',
-     'eval-reasoner', 'eval-reasoner-learned')
+    ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'fit-prior', 'train-value',
+     'train-world-model', 'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.prior import KDEPriorConfig
 
-from .collect import CollectConfig, collect
+from .collect import CollectConfig, collect, split_by_outcome
+from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .value import TrainValueConfig, train_value
 from .world_model import TrainWorldModelConfig, train_world_model
@@ -46,8 +50,13 @@ class PipelineConfig:
         eval_episodes: evaluation episodes per task.
         num_envs: environments stepped together.
         seed: base seed of collection and evaluation.
-        base_policy: the weak base policy the reasoner wraps (a registered name).
-        base_args: its factory's options, a JSON object string.
+        base_policy: the base policy the reasoner wraps: ``"visuomotor"`` (trained here
+            on the demonstrations) or any registered name (``"drifting-expert"``...).
+        base_args: its factory's options, a JSON object string (for ``"visuomotor"``,
+            the trained folder is filled in).
+        policy_steps: behaviour-cloning steps of the visuomotor base policy.
+        rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
+            collector) for the world model's failures and the value's AUROC.
         reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
             ``search_every``, ``search``...), a JSON object string.
         max_steps: episode step limit of the evaluations.
@@ -59,8 +68,10 @@ class PipelineConfig:
     eval_episodes: int = 5
     num_envs: int = 4
     seed: int = 0
-    base_policy: str = "drifting-expert"
+    base_policy: str = "visuomotor"
     base_args: str = "{}"
+    policy_steps: int = 3000
+    rollouts_per_task: int = 3
     reasoner_args: str = "{}"
     max_steps: int = 500
     out: Path = Path("runs/main")
@@ -70,6 +81,8 @@ class PipelineConfig:
         return (
             "collect",
             "eval-expert",
+            "train-policy",
+            "collect-rollouts",
             "fit-prior",
             "train-value",
             "train-world-model",
@@ -133,6 +146,53 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     print("[eval-expert]\n" + format_table(result))
     report["eval-expert"] = result["overall"]
 
+    if cfg.base_policy == "visuomotor":
+        policy = out / "policy"
+        if (policy / "model.safetensors").exists():
+            print(f"[train-policy] {policy} exists, skipping")
+        else:
+            info = train_policy(
+                TrainPolicyConfig(data=(demos,), out=policy, steps=cfg.policy_steps, seed=cfg.seed),
+                progress=progress,
+            )
+            print(
+                f"[train-policy] {info['seconds']:.0f} s, held-out action MSE "
+                f"{info['val_action_mse']:.4f} (mean action "
+                f"{info['val_action_mse_mean_baseline']:.4f}) -> {policy}"
+            )
+        base_args = {**base_args, "path": str(policy)}
+
+    rollouts, split = out / "rollouts", out / "rollouts-split"
+    if (rollouts / "meta" / "info.json").exists():
+        print(f"[collect-rollouts] {rollouts} exists, skipping")
+    else:
+        info = collect(
+            CollectConfig(
+                suite=cfg.suite,
+                policy=cfg.base_policy,
+                policy_args=json.dumps(base_args, sort_keys=True),
+                keep="all",
+                episodes_per_task=cfg.rollouts_per_task,
+                max_attempts=1,
+                out=rollouts,
+                seed=cfg.seed + 30_000,
+                num_envs=cfg.num_envs,
+                env=MetaWorldConfig(max_steps=cfg.max_steps),
+            ),
+            progress=progress,
+        )
+        rate = sum(t["success_rate"] * t["tried"] for t in info["tasks"]) / max(
+            1, sum(t["tried"] for t in info["tasks"])
+        )
+        print(
+            f"[collect-rollouts] {info['episodes']} episodes of {cfg.base_policy} "
+            f"({rate:.0%} successful), {info['frames']} frames -> {rollouts}"
+        )
+    if not split.exists():
+        split_by_outcome(rollouts, split)
+    failures = split / "failures"
+    report["collect-rollouts"] = {"out": str(rollouts), "failures": failures.exists()}
+
     prior = out / "prior"
     if (prior / "prior.safetensors").exists():
         print(f"[fit-prior] {prior} exists, skipping")
@@ -147,13 +207,23 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     if (value / "model.safetensors").exists():
         print(f"[train-value] {value} exists, skipping")
     else:
-        info = train_value(TrainValueConfig(data=demos, out=value), progress=progress)
-        print(f"[train-value] held-out Spearman {info['val_spearman']:.3f} -> {value}")
+        info = train_value(
+            TrainValueConfig(data=demos, out=value, rollouts=(rollouts,)), progress=progress
+        )
+        scored = info["rollouts"]
+        print(
+            f"[train-value] held-out Spearman {info['val_spearman']:.3f}; AUROC of the final "
+            f"states of {scored['episodes']} base-policy episodes ({scored['successes']} "
+            f"successful) {scored['auroc']:.3f} -> {value}"
+        )
     if (world_model / "model.safetensors").exists():
         print(f"[train-world-model] {world_model} exists, skipping")
     else:
         info = train_world_model(
-            TrainWorldModelConfig(data=demos, out=world_model), progress=progress
+            TrainWorldModelConfig(
+                data=(demos, failures) if failures.exists() else (demos,), out=world_model
+            ),
+            progress=progress,
         )
         print(
             f"[train-world-model] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
@@ -162,12 +232,20 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     runs = {}
-    common = {"prior": str(prior), "base": cfg.base_policy, "base_args": base_args}
-    learned = {"value": str(value), "world_model": str(world_model)}
+    common = {
+        "prior": str(prior),
+        "base": cfg.base_policy,
+        "base_args": base_args,
+        "value": str(value),
+    }
     for stage, policy, args in (
         ("eval-base", cfg.base_policy, base_args),
         ("eval-reasoner", "reasoner", {**common, **reasoner_args}),
-        ("eval-reasoner-learned", "reasoner", {**common, **learned, **reasoner_args}),
+        (
+            "eval-reasoner-learned",
+            "reasoner",
+            {**common, "world_model": str(world_model), **reasoner_args},
+        ),
     ):
         runs[stage] = evaluate(
             EvalConfig(
@@ -188,11 +266,11 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     table = comparison_table(
         {
             "base": runs["eval-base"],
-            "learned models": runs["eval-reasoner-learned"],
-            "simulator+oracle": runs["eval-reasoner"],
+            "simulator+value": runs["eval-reasoner"],
+            "learned wm+value": runs["eval-reasoner-learned"],
         }
     )
-    for stage in ("eval-reasoner-learned", "eval-reasoner"):
+    for stage in ("eval-reasoner", "eval-reasoner-learned"):
         paired = paired_outcomes(out / "eval-base", out / stage)
         table += (
             f"\n{stage} vs base, paired by layout: {paired['fixed']} fixed, "

@@ -64,11 +64,6 @@ class TrainPolicyConfig(TrainingOptions):
                 "policy.instructions is filled in from the data's task strings; leave it empty"
             )
 
-    def to_json(self) -> dict:
-        data = super().to_json()
-        data["data"] = [str(p) for p in self.data]
-        return data
-
 
 def chunk_targets(action: torch.Tensor, episode: torch.Tensor, horizon: int):
     """The ``[n, H, A]`` chunks starting at every frame and their ``[n, H]`` validity mask

@@ -51,8 +51,9 @@ class TrainingOptions:
             raise ValueError(f"lr must be > 0, got {self.lr}")
 
     def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        return {k: str(v) if isinstance(v, Path) else v for k, v in data.items()}
+        """The options as JSON values (paths as strings, tuples as lists), so that they
+        compare equal to what ``json.loads`` gives back."""
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
 
 
 def held_out_episodes(

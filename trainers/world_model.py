@@ -38,14 +38,15 @@ class TrainWorldModelConfig(TrainingOptions):
     per member).
 
     Attributes:
-        data: the LeRobot dataset folder (``observation.state``, ``action``,
-            ``next.success``).
+        data: one or more LeRobot dataset folders (``observation.state``, ``action``,
+            ``next.success``): the demonstrations, and the base policy's failed rollouts
+            (``vlar collect --policy P --keep failures``).
         out: the folder of the trained model (must not exist, unless resuming).
         model: the ensemble's architecture (its ``chunk_size`` is the H of a step).
         steps: optimiser steps.
     """
 
-    data: Path = Path("data/mw-dev")
+    data: tuple[Path, ...] = (Path("data/mw-dev"),)
     out: Path = Path("runs/world-model")
     model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
     steps: int = 5000

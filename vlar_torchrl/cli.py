@@ -29,6 +29,8 @@ def _commands():
 
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.trainers.collect import CollectConfig
+    from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
+    from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.policy import TrainPolicyConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
@@ -38,8 +40,10 @@ def _commands():
     train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
         Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
+        Annotated[TrainImageWorldModelConfig, tyro.conf.subcommand("image-world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
         Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
+        Annotated[TrainLeRobotConfig, tyro.conf.subcommand("lerobot")],
     ]
     return {
         "collect": CollectConfig,
@@ -63,6 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.trainers.collect import CollectConfig, collect
+    from vlar_torchrl.trainers.image_world_model import (
+        TrainImageWorldModelConfig,
+        train_image_world_model,
+    )
+    from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
@@ -92,6 +101,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"held-out MSE {info['val_mse']:.4f}, Spearman {info['val_spearman']:.3f} "
                 f"({info['val_episodes']} episodes) -> {info['out']}"
             )
+            if "rollouts" in info:
+                r = info["rollouts"]
+                print(
+                    f"final states of {r['episodes']} rollouts ({r['successes']} successful): "
+                    f"AUROC {r['auroc']:.3f}, mean value {r['mean_value_success']:.3f} "
+                    f"(successes) vs {r['mean_value_failure']:.3f} (failures)"
+                )
         elif isinstance(cfg, TrainWorldModelConfig):
             info = train_world_model(cfg)
             print(
@@ -100,6 +116,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
                 f" -> {info['out']}"
             )
+        elif isinstance(cfg, TrainLeRobotConfig):
+            info = train_lerobot(cfg)
+            loss = "n/a" if info["last_loss"] is None else f"{info['last_loss']:.4g}"
+            print(
+                f"trained a LeRobot {cfg.policy} policy with LeRobot's trainer: {info['steps']} "
+                f"steps ({info['steps'] - info['resumed_from']} in this run, "
+                f"{info['seconds']:.1f} s), last logged loss {loss}, "
+                f"{info['model_bytes'] / 2**20:.1f} MiB -> {info['pretrained_model']}"
+            )
         elif isinstance(cfg, TrainPolicyConfig):
             info = train_policy(cfg)
             print(
@@ -107,6 +132,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{info['val_action_mse']:.4f} (mean action "
                 f"{info['val_action_mse_mean_baseline']:.4f}), chunk MSE "
                 f"{info['val_chunk_mse']:.4f} -> {info['out']}"
+            )
+        elif isinstance(cfg, TrainImageWorldModelConfig):
+            info = train_image_world_model(cfg)
+            print(
+                f"trained an image world model in {info['seconds']:.1f} s: held-out image MSE "
+                f"1 step {info['val_mse_1']:.3g} (copy last {info['val_mse_1_copy_last']:.3g}), "
+                f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
+                f" over {info['val_windows']} windows of {info['val_episodes']} episodes; "
+                f"frames: {info['out']}/strip.png -> {info['out']}"
             )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)
