@@ -285,3 +285,21 @@ def test_auroc_counts_ordered_pairs():
     pairs = (pos[:, None] > neg[None]).float() + 0.5 * (pos[:, None] == neg[None]).float()
     assert auroc(scores, labels) == pytest.approx(float(pairs.mean()))
     assert math.isnan(auroc(scores, torch.ones(40, dtype=torch.bool)))  # one class only
+
+
+def test_chunks_run_open_loop_through_torchrls_multistep_wrapper():
+    from torchrl.envs import InitTracker, TransformedEnv
+    from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
+
+    torch.manual_seed(0)
+    policy = VisuomotorPolicy(VisuomotorConfig(instructions=[REACH], image_size=32))
+    env = TransformedEnv(
+        make_batched_env("reach", 2, MetaWorldConfig(image_size=32, max_steps=12)), InitTracker()
+    )
+    td = env.rollout(12, MultiStepActorWrapper(policy, n_steps=4), break_when_any_done=False)
+    action, chunk = td["action"], td["vla_action", "chunk"]
+    # steps 0-3 play the chunk predicted at step 0, step 4 asks the policy again
+    assert torch.equal(action[:, :4], chunk[:, 0].clone())
+    fresh = policy(td[:, 4].clone())["vla_action", "chunk"]
+    assert torch.equal(action[:, 4], fresh[:, 0])
+    assert not torch.equal(action[:, 4], chunk[:, 0, 0])

@@ -135,17 +135,31 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             run.save_checkpoint(ens, optim, g, step)
     bar.close()
     val = torch.isin(episode, held)
-    sv, av, ev = state[val], action[val], episode[val]
-    m1, c1 = rollout_errors(model, sv, av, ev, 1)
-    m5, c5 = rollout_errors(model, sv, av, ev, 5)
+
+    def errors(rows: torch.Tensor) -> dict:
+        sv, av, ev = state[rows], action[rows], episode[rows]
+        m1, c1 = rollout_errors(model, sv, av, ev, 1)
+        m5, c5 = rollout_errors(model, sv, av, ev, 5)
+        return {
+            "val_mse_1": m1,
+            "val_mse_1_copy_last": c1,
+            "val_mse_5": m5,
+            "val_mse_5_copy_last": c5,
+        }
+
     metrics = {
-        "val_mse_1": m1,
-        "val_mse_1_copy_last": c1,
-        "val_mse_5": m5,
-        "val_mse_5_copy_last": c5,
+        **errors(val),
         "train_transitions": int(t_train.shape[0]),
         "val_episodes": int(held.numel()),
         "seconds": time.perf_counter() - t0,
     }
+    roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
+    if len(roots) > 1:  # each dataset's held-out episodes alone (demos vs failures)
+        source = cols["dataset_index"]
+        metrics["val_by_data"] = {
+            str(root): errors(val & (source == i))
+            for i, root in enumerate(roots)
+            if bool((val & (source == i)).any())
+        }
     model.save_pretrained(run.partial, extra={"metrics": metrics})
     return {"out": str(run.finish()), **metrics}

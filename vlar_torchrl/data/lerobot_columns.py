@@ -93,10 +93,12 @@ def _one(root: Path, features: list[str], decode) -> dict:
 
 
 def _merge(parts: list[dict], features: list[str]) -> dict:
+    for i, part in enumerate(parts):
+        part["dataset_index"] = torch.full_like(part["episode_index"], i)
     if len(parts) == 1:
         return parts[0]
     tasks: list[str] = []
-    merged = {key: [] for key in (*features, *_INDEX)}
+    merged = {key: [] for key in (*features, *_INDEX, "dataset_index")}
     offset = 0
     for part in parts:
         # renumber episodes after the previous datasets', and tasks by their string
@@ -110,6 +112,7 @@ def _merge(parts: list[dict], features: list[str]) -> dict:
         offset += int(episode.max()) + 1 if episode.numel() else 0
         merged["task_index"].append(torch.tensor(remap, dtype=torch.long)[part["task_index"]])
         merged["frame_index"].append(part["frame_index"])
+        merged["dataset_index"].append(part["dataset_index"])
         for feature in features:
             merged[feature].append(part[feature])
     shapes = {tuple(t.shape[1:]) for t in merged[features[0]]} if features else set()
@@ -131,8 +134,8 @@ def read_columns(roots, features: list[str]) -> dict:
         features: numeric feature names (``"observation.state"``, ``"action"``...).
 
     Returns a dict with each feature, ``episode_index``, ``frame_index``, ``task_index``
-    (int64 ``[n]``), rows sorted by (episode, frame), and ``tasks``: the task strings in
-    task-index order.
+    and ``dataset_index`` (which of ``roots`` the frame is from; int64 ``[n]``), rows
+    sorted by (episode, frame), and ``tasks``: the task strings in task-index order.
     """
     return _merge([_one(root, features, decode=False) for root in _roots(roots)], features)
 
