@@ -28,7 +28,7 @@ from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
 from vlar_torchrl.values import OracleRewardValue, ProgressValue
-from vlar_torchrl.world_models import SimulatorWorldModel, StateEnsembleWorldModel
+from vlar_torchrl.world_models import SimulatorWorldModel, load_world_model
 
 from .registry import load_policy_factory, reasoner_env_requirements
 
@@ -80,7 +80,9 @@ def make_simulated_reasoner(
             :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``).
         world_model: ``"simulator"`` (exact Meta-World branches) or the folder of a
             trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
-            (``vlar train world-model``); the oracle value needs the simulator.
+            (``vlar train world-model``) or
+            :class:`~vlar_torchrl.world_models.ImageWorldModel` (``vlar train
+            image-world-model``); the oracle value needs the simulator.
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
         raise ValueError(
@@ -114,7 +116,7 @@ def make_simulated_reasoner(
                 "the oracle value reads the simulator's reward, which a learned world model "
                 'does not predict; pass a trained value ("value": FOLDER)'
             )
-        model = StateEnsembleWorldModel.from_pretrained(world_model)
+        model = load_world_model(world_model)  # a state or an image world model
     scorer = (
         OracleRewardValue(reward_scale=10.0)
         if value == "oracle"

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from .image_latent import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
+from .pretrained import WORLD_MODEL_FORMATS, load_world_model
 from .simulator import SimulatorTransition, SimulatorWorldModel
 from .state_ensemble import StateEnsemble, StateEnsembleConfig, StateEnsembleWorldModel
 
 __all__ = [
+    "ImageLatentModel",
+    "ImageWorldModel",
+    "ImageWorldModelConfig",
     "SimulatorTransition",
     "SimulatorWorldModel",
     "StateEnsemble",
     "StateEnsembleConfig",
     "StateEnsembleWorldModel",
+    "WORLD_MODEL_FORMATS",
+    "load_world_model",
 ]

@@ -1,0 +1,417 @@
+"""Train the image world model (encoder, latent dynamics, decoder) on LeRobot episodes.
+
+Each sample is a window of one episode: the frame ``o_t``, the next ``horizon`` steps'
+actions (one action or a chunk of H per step) and their frames ``o_{t+H}, ...``. The
+first frame is encoded, the latent is rolled forward through the dynamics with the
+window's actions (open loop), and every latent is decoded over ``o_t``; the loss sums
+
+* the image error of every decoded frame (reconstruction of ``o_t`` and prediction of
+  the later ones; squared error summed over pixels, in [0, 1]),
+* ``consistency_weight`` times the distance of each predicted latent to the encoding of
+  the true frame (not back-propagated into that encoding),
+* ``success_weight`` times the success BCE of every predicted step (any success among
+  the H frames the step runs through),
+* ``state_weight`` times the squared error of the open-loop state (rolled from the true
+  first state, each error divided by the std of one step's change), when the model
+  predicts it.
+
+Episodes are split into train and held-out sets (seeded); the held-out 1-step and
+open-loop 5-step image MSE are reported next to copying the last frame, and
+``strip.png`` shows real frames over the model's open-loop predictions of a held-out
+episode. Several dataset folders (the demonstrations and the base policy's failed
+rollouts) are read as one. Runs write into ``<out>.partial``, checkpoint, and resume
+(see :mod:`vlar_torchrl.trainers.run_dir`).
+
+Examples:
+    >>> from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
+    >>> TrainImageWorldModelConfig().model.image_size
+    64
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch.nn import functional as F
+from tqdm.auto import tqdm
+
+from vlar_torchrl.data import read_images
+from vlar_torchrl.world_models import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
+
+from .run_dir import RunDir, TrainingOptions, held_out_episodes
+
+__all__ = [
+    "TrainImageWorldModelConfig",
+    "image_rollout_errors",
+    "open_loop",
+    "save_strip",
+    "train_image_world_model",
+]
+
+RUN_CONFIG = "train_image_world_model_config.json"
+STRIP_NAME = "strip.png"
+
+
+@dataclass
+class TrainImageWorldModelConfig(TrainingOptions):
+    """An image world-model training run (plus :class:`TrainingOptions`).
+
+    Attributes:
+        data: one or more LeRobot dataset folders (``observation.image``,
+            ``observation.state``, ``action``, ``next.success``), read as one.
+        out: the folder of the trained model (must not exist, unless resuming).
+        model: the architecture (its ``chunk_size`` is the H of a step).
+        steps: optimiser steps.
+        batch_size: windows per step.
+        lr: Adam's learning rate.
+        horizon: model steps of the open-loop latent rollout in the loss.
+        consistency_weight: weight of the predicted-latent to encoded-latent distance.
+        success_weight: weight of the success BCE.
+        state_weight: weight of the state error (with ``model.predict_state``).
+        grad_clip: gradient norm clipping.
+        eval_starts: held-out windows scored (evenly spaced over all of them).
+        strip_steps: open-loop steps shown in ``strip.png``.
+        device: where the model trains (``"cpu"``, ``"cuda"``).
+    """
+
+    data: tuple[Path, ...] = (Path("data/mw-dev"),)
+    out: Path = Path("runs/image-world-model")
+    model: ImageWorldModelConfig = field(default_factory=ImageWorldModelConfig)
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 6e-4
+    horizon: int = 3
+    consistency_weight: float = 1.0
+    success_weight: float = 1.0
+    state_weight: float = 1.0
+    grad_clip: float = 100.0
+    eval_starts: int = 1024
+    strip_steps: int = 8
+    device: str = "cpu"
+
+    def validate(self) -> None:
+        self.model.validate()
+        self.validate_training()
+        if not self.data:
+            raise ValueError("data must name at least one dataset folder (--data DIR [DIR ...])")
+        for name in ("horizon", "eval_starts", "strip_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("consistency_weight", "success_weight", "state_weight", "grad_clip"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    def to_json(self) -> dict:
+        data = super().to_json()
+        data["data"] = [str(p) for p in self.data]
+        return data
+
+
+def _windows(episode: torch.Tensor, span: int) -> torch.Tensor:
+    """Start rows t with row t + span in the same episode."""
+    n = episode.shape[0]
+    t = torch.arange(max(0, n - span))
+    return t[episode[t] == episode[t + span]]
+
+
+def _step_actions(action: torch.Tensor, t: torch.Tensor, step: int, h: int) -> torch.Tensor:
+    """Flat actions ``[len(t), H * A]`` of model step ``step`` of windows starting at t."""
+    rows = t.unsqueeze(1) + step * h + torch.arange(h)
+    return action[rows].reshape(t.shape[0], -1)
+
+
+def _rollout(nets: ImageLatentModel, context, state, action, t, steps: int):
+    """Latents ``[B, steps + 1, Z]`` and states ``[B, steps + 1, S]`` (or ``None``) of
+    the open-loop rollout from frames ``context`` and states ``state`` at rows ``t``."""
+    device = context.device
+    h = nets.config.chunk_size or 1
+    z = nets.encode(context)
+    latents, states = [z], None
+    if state is not None and nets.config.predict_state:
+        states = [state]
+    for i in range(steps):
+        a = _step_actions(action, t, i, h).to(device)
+        z = nets.transition(z, a)
+        latents.append(z)
+        if states is not None:
+            states.append(nets.next_state(z, states[-1], a))
+    return torch.stack(latents, 1), None if states is None else torch.stack(states, 1)
+
+
+def _decode(nets: ImageLatentModel, zs, context, states) -> torch.Tensor:
+    """Frames ``[B * (K + 1), 3, S, S]`` of latents ``[B, K + 1, Z]`` over the first
+    frames ``[B, 3, S, S]``, from the rolled states' change (not back-propagated into the
+    state head)."""
+    change = None
+    if nets.config.predict_state:
+        change = (states - states[:, :1]).detach().flatten(0, 1)
+    repeat = zs.shape[1]
+    return nets.decode(zs.flatten(0, 1), context.repeat_interleave(repeat, 0), change)
+
+
+@torch.no_grad()
+def open_loop(
+    nets: ImageLatentModel,
+    images: torch.Tensor,
+    action: torch.Tensor,
+    t: torch.Tensor,
+    steps: int,
+    state: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The model's frames ``[len(t), steps + 1, 3, S, S]`` uint8 (and, when it predicts
+    the state, states ``[len(t), steps + 1, S]``, else ``None``), starting from the true
+    frames (and states ``state``, needed then) at rows ``t`` (index 0: the frame's
+    reconstruction) and rolled ``steps`` model steps forward open loop with the actions
+    ``action`` of the following rows."""
+    device = next(nets.parameters()).device
+    if nets.config.predict_state and state is None:
+        raise ValueError("this model rolls the state forward: pass the states of the rows")
+    context = images[t].to(device)
+    first = state[t].to(device) if nets.config.predict_state else None
+    zs, states = _rollout(nets, context, first, action, t, steps)
+    frames = _decode(nets, zs, context, states)
+    frames = ImageLatentModel.to_uint8(frames).reshape(t.numel(), steps + 1, *frames.shape[1:])
+    return frames.cpu(), None if states is None else states.cpu()
+
+
+def image_rollout_errors(
+    nets: ImageLatentModel,
+    images: torch.Tensor,
+    action: torch.Tensor,
+    episode: torch.Tensor,
+    steps: int,
+    max_starts: int,
+    state: torch.Tensor | None = None,
+    chunk: int = 256,
+) -> dict:
+    """Errors of the model's open-loop predictions after 1 .. ``steps`` model steps and
+    of copying the first frame, over at most ``max_starts`` evenly spaced windows with
+    ``steps`` steps left in their episode.
+
+    Returns ``image`` and ``image_copy_last`` (per-step image MSE, pixels in [0, 1]);
+    when the model predicts the state (``state`` is then needed), ``state`` and
+    ``state_copy_last`` (per-step state MSE); ``action_effect``, the image MSE between
+    the last predicted frames under the recorded actions and under their negatives (0
+    for a model that ignores its actions), and ``windows`` (the number scored)."""
+    h = nets.config.chunk_size or 1
+    t = _windows(episode, steps * h)
+    if t.numel() == 0:
+        raise ValueError(f"no held-out episode is longer than {steps * h} frames")
+    if t.numel() > max_starts:
+        t = t[torch.linspace(0, t.numel() - 1, max_starts).round().long()]
+    with_state = nets.config.predict_state
+    sums = {
+        key: torch.zeros(steps, dtype=torch.float64)
+        for key in ("image", "image_copy_last", "state", "state_copy_last")
+    }
+    effect = 0.0
+    for part in t.split(chunk):
+        frames, states = open_loop(nets, images, action, part, steps, state)
+        pred = frames.float() / 255.0
+        first = images[part].float() / 255.0
+        for i in range(1, steps + 1):
+            real = images[part + i * h].float() / 255.0
+            sums["image"][i - 1] += ((pred[:, i] - real) ** 2).mean((1, 2, 3)).sum().double()
+            sums["image_copy_last"][i - 1] += ((first - real) ** 2).mean((1, 2, 3)).sum().double()
+            if with_state:
+                true = state[part + i * h]
+                sums["state"][i - 1] += ((states[:, i] - true) ** 2).mean(-1).sum().double()
+                copy = (state[part] - true) ** 2
+                sums["state_copy_last"][i - 1] += copy.mean(-1).sum().double()
+        flipped, _ = open_loop(nets, images, -action, part, steps, state)
+        last = flipped[:, -1].float() / 255.0
+        effect += float(((pred[:, -1] - last) ** 2).mean((1, 2, 3)).sum())
+    n = t.numel()
+    out = {key: (value / n).tolist() for key, value in sums.items()}
+    if not with_state:
+        del out["state"], out["state_copy_last"]
+    return {**out, "action_effect": effect / n, "windows": n}
+
+
+def save_strip(rows: list[torch.Tensor], path: str | Path, scale: int = 2, gap: int = 2):
+    """Write rows of frames (each ``[T, 3, S, S]`` uint8) as one PNG grid, each frame
+    scaled ``scale`` times, ``gap`` white pixels between frames; returns its (width,
+    height)."""
+    from PIL import Image
+
+    count, side = rows[0].shape[0], rows[0].shape[-1] * scale
+    width, height = count * side + (count - 1) * gap, len(rows) * side + (len(rows) - 1) * gap
+    canvas = Image.new("RGB", (width, height), (255, 255, 255))
+    for r, frames in enumerate(rows):
+        for c, frame in enumerate(frames):
+            tile = Image.fromarray(frame.permute(1, 2, 0).contiguous().numpy())
+            tile = tile.resize((side, side), Image.NEAREST)
+            canvas.paste(tile, (c * (side + gap), r * (side + gap)))
+    canvas.save(str(path))
+    return width, height
+
+
+def _strip(nets, images, state, action, episode, held, steps: int, path: Path) -> dict:
+    """Real frames, the model's open-loop frames and 4x their absolute error, for a
+    held-out episode long enough, from a third into it."""
+    h = nets.config.chunk_size or 1
+    span = steps * h
+    for e in held.tolist():
+        rows = (episode == e).nonzero().reshape(-1)
+        if rows.numel() > span:
+            break
+    else:
+        return {}
+    start = int(rows[0]) + min(rows.numel() // 3, rows.numel() - 1 - span)
+    t = torch.tensor([start])
+    pred = open_loop(nets, images, action, t, steps, state)[0][0]
+    real = images[start + h * torch.arange(steps + 1)]
+    error = ((pred.float() - real.float()).abs() * 4).clamp(0, 255).to(torch.uint8)
+    size = save_strip([real, pred, error], path)
+    return {"strip_episode": int(e), "strip_start_frame": start - int(rows[0]), "strip_size": size}
+
+
+def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool = True) -> dict:
+    """Train (or resume) the image world model; returns held-out errors, times and the
+    folder."""
+    cfg.validate()
+    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
+    t0 = time.perf_counter()
+    cols = read_images(
+        cfg.data, "observation.image", extra=["observation.state", "action", "next.success"]
+    )
+    images, state, action = cols["observation.image"], cols["observation.state"], cols["action"]
+    success, episode = cols["next.success"].reshape(-1) > 0.5, cols["episode_index"]
+    mc = cfg.model
+    if tuple(images.shape[1:]) != (3, mc.image_size, mc.image_size):
+        raise ValueError(
+            f"the dataset's frames are {tuple(images.shape[1:])}; the model expects "
+            f"(3, {mc.image_size}, {mc.image_size}) (--model.image-size)"
+        )
+    if action.shape[1] != mc.action_dim or (mc.predict_state and state.shape[1] != mc.state_dim):
+        raise ValueError(
+            f"the dataset has states of {state.shape[1]} and actions of {action.shape[1]} "
+            f"values; the model expects {mc.state_dim} and {mc.action_dim} (--model.state-dim, "
+            "--model.action-dim)"
+        )
+    for name, values in (("observation.state", state), ("action", action)):
+        if not torch.isfinite(values).all():
+            raise ValueError(f"the dataset's {name!r} holds NaN or infinite values; fix the data")
+    h, k = mc.chunk_size or 1, cfg.horizon
+    held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
+    train_rows = ~torch.isin(episode, held)
+    t_all = _windows(episode, k * h)
+    t_train = t_all[train_rows[t_all]]
+    if t_train.numel() == 0:
+        raise ValueError(
+            f"no training episode is longer than horizon x chunk = {k * h} frames; lower "
+            "--horizon or --model.chunk-size"
+        )
+    frame_steps = h * torch.arange(k + 1)  # frame offsets of the window's model steps
+    # success of model step i: any success among the H frames it runs through
+    hit_rows = torch.arange(k * h).reshape(k, h)
+
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    model = ImageWorldModel(mc, device=device)
+    nets = model.networks
+    if mc.predict_state:
+        nets.state_mean.copy_(state[train_rows].mean(0).to(device))
+        nets.state_std.copy_(state[train_rows].std(0).clamp_min(1e-6).to(device))
+        t_one = _windows(episode, h)
+        t_one = t_one[train_rows[t_one]]
+        delta = state[t_one + h] - state[t_one]
+        nets.delta_mean.copy_(delta.mean(0).to(device))
+        nets.delta_std.copy_(delta.std(0).clamp_min(1e-6).to(device))
+    optim = torch.optim.Adam(nets.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    step = run.resume(nets, optim, g)
+    bar = tqdm(total=cfg.steps, initial=step, desc="train image world model", disable=not progress)
+    nets.train()
+    losses = []
+    while step < cfg.steps:
+        t = t_train[torch.randint(0, t_train.shape[0], (cfg.batch_size,), generator=g)]
+        frames = images[t.unsqueeze(1) + frame_steps].to(device)  # [B, K + 1, 3, S, S]
+        target = frames.float() / 255.0
+        context = frames[:, 0]
+        true_state = state[t.unsqueeze(1) + frame_steps].to(device)  # [B, K + 1, S]
+        first_state = true_state[:, 0] if mc.predict_state else None
+        zs, states = _rollout(nets, context, first_state, action, t, k)  # [B, K + 1, ...]
+        pred = _decode(nets, zs, context, states)
+        image_loss = ((pred - target.reshape(pred.shape)) ** 2).sum((1, 2, 3)).mean()
+        with torch.no_grad():
+            encoded = nets.encode(frames[:, 1:].reshape(-1, *frames.shape[2:]))
+        consistency = ((zs[:, 1:].reshape(encoded.shape) - encoded) ** 2).sum(-1).mean()
+        hit = success[t.unsqueeze(1).unsqueeze(2) + hit_rows].any(-1).float().to(device)
+        logit = nets.success_logit(zs[:, 1:].reshape(-1, mc.latent_dim)).reshape(hit.shape)
+        loss = (
+            image_loss
+            + cfg.consistency_weight * consistency
+            + cfg.success_weight * F.binary_cross_entropy_with_logits(logit, hit)
+        )
+        if mc.predict_state:
+            error = (states[:, 1:] - true_state[:, 1:]) / nets.delta_std
+            loss = loss + cfg.state_weight * (error**2).mean()
+        optim.zero_grad()
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(nets.parameters(), cfg.grad_clip)
+        optim.step()
+        step += 1
+        losses.append(loss.detach())
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(
+                loss=f"{loss.item():.2f}", image=f"{image_loss.item():.2f}", refresh=False
+            )
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            run.save_checkpoint(nets, optim, g, step)
+    bar.close()
+    train_seconds = time.perf_counter() - t0
+    nets.eval()
+    val = torch.isin(episode, held)
+
+    def held_out(rows: torch.Tensor) -> dict:
+        e = image_rollout_errors(
+            nets, images[rows], action[rows], episode[rows], 5, cfg.eval_starts, state=state[rows]
+        )
+        out = {
+            "val_mse_1": e["image"][0],
+            "val_mse_1_copy_last": e["image_copy_last"][0],
+            "val_mse_5": e["image"][4],
+            "val_mse_5_copy_last": e["image_copy_last"][4],
+        }
+        if "state" in e:
+            out.update(
+                val_state_mse_1=e["state"][0],
+                val_state_mse_1_copy_last=e["state_copy_last"][0],
+                val_state_mse_5=e["state"][4],
+                val_state_mse_5_copy_last=e["state_copy_last"][4],
+            )
+        return {
+            **out,
+            "val_mse_per_step": e["image"],
+            "val_mse_per_step_copy_last": e["image_copy_last"],
+            "val_action_effect_5": e["action_effect"],
+            "val_windows": e["windows"],
+        }
+
+    metrics = held_out(val)
+    if len(cfg.data) > 1:  # each dataset's held-out episodes alone (demos vs failures)
+        source = cols["dataset_index"]
+        metrics["val_by_data"] = {
+            str(root): held_out(val & (source == i))
+            for i, root in enumerate(cfg.data)
+            if bool((val & (source == i)).any())
+        }
+    metrics.update(
+        val_episodes=int(held.numel()),
+        train_windows=int(t_train.shape[0]),
+        train_frames=int(train_rows.sum()),
+        first_loss=float(torch.stack(losses[:50]).mean()) if losses else None,
+        final_loss=float(torch.stack(losses[-50:]).mean()) if losses else None,
+        train_seconds=train_seconds,
+    )
+    strip = run.partial / STRIP_NAME
+    metrics.update(_strip(nets, images, state, action, episode, held, cfg.strip_steps, strip))
+    metrics["seconds"] = time.perf_counter() - t0
+    model.save_pretrained(run.partial, extra={"metrics": metrics})
+    return {"out": str(run.finish()), **metrics}
