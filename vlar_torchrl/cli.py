@@ -116,6 +116,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
                 f" -> {info['out']}"
             )
+            for root, e in info.get("val_by_data", {}).items():
+                print(
+                    f"  held-out episodes of {root}: 1 step {e['val_mse_1']:.3g} (copy last "
+                    f"{e['val_mse_1_copy_last']:.3g}), 5 steps {e['val_mse_5']:.3g} (copy last "
+                    f"{e['val_mse_5_copy_last']:.3g})"
+                )
         elif isinstance(cfg, TrainLeRobotConfig):
             info = train_lerobot(cfg)
             loss = "n/a" if info["last_loss"] is None else f"{info['last_loss']:.4g}"
@@ -142,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
                 f" over {info['val_windows']} windows of {info['val_episodes']} episodes; "
                 f"frames: {info['out']}/strip.png -> {info['out']}"
             )
+            for root, e in info.get("val_by_data", {}).items():
+                print(
+                    f"  held-out episodes of {root}: 1 step {e['val_mse_1']:.3g} (copy last "
+                    f"{e['val_mse_1_copy_last']:.3g}), 5 steps {e['val_mse_5']:.3g} (copy last "
+                    f"{e['val_mse_5_copy_last']:.3g})"
+                )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)
             print(format_table(result))

@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from .drifting import DriftingExpert
 from .expert import ScriptedExpert
+from .lerobot_policy import LeRobotPolicy
 from .registry import POLICIES, load_policy_factory, register_policy
 
-__all__ = ["POLICIES", "DriftingExpert", "ScriptedExpert", "load_policy_factory", "register_policy"]
+__all__ = [
+    "POLICIES",
+    "DriftingExpert",
+    "LeRobotPolicy",
+    "ScriptedExpert",
+    "load_policy_factory",
+    "register_policy",
+]

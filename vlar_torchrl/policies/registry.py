@@ -64,6 +64,24 @@ def _visuomotor(task: str, env=None, *, path: str, device=None):
 
 _visuomotor.env_requirements = {"render": True}  # it sees the camera image
 
+
+def _lerobot(task: str, env=None, *, path: str | None = None, **options):
+    """A LeRobot policy (ACT, Diffusion... trained by ``vlar train lerobot`` or
+    ``lerobot-train``) from the folder ``path``, see
+    :meth:`vlar_torchrl.policies.lerobot_policy.LeRobotPolicy.from_pretrained` for the
+    ``options`` (``device``, ``n_action_steps``, ``chunk_output``, ``seed``...)."""
+    if path is None:
+        raise ValueError(
+            "the lerobot policy needs its folder (--policy-args with a 'path': the "
+            "pretrained_model folder, or the folder of `vlar train lerobot`)"
+        )
+    from .lerobot_policy import LeRobotPolicy
+
+    return LeRobotPolicy.from_pretrained(path, env=env, **options)
+
+
+_lerobot.env_requirements = {"render": True}  # LeRobot's visuomotor policies see the camera
+
 #: what the reasoner needs from the evaluation env (the runner switches it on): exact
 #: states for its simulator world model
 REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
@@ -85,6 +103,7 @@ POLICIES: dict[str, PolicyFactory] = {
     "drifting-expert": _drifting_expert,
     "reasoner": _reasoner,
     "visuomotor": _visuomotor,
+    "lerobot": _lerobot,
 }
 
 
