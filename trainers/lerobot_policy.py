@@ -74,7 +74,9 @@ class TrainLeRobotConfig:
         n_action_steps: actions of each chunk executed before predicting again.
         n_obs_steps: Diffusion's observation history (ACT takes 1 frame).
         width: ACT's transformer width ``dim_model`` (feed-forward 4x, one head per 64);
-            Diffusion's first U-Net width (``down_dims`` doubles per level).
+            Diffusion's first U-Net width (``down_dims`` doubles per level). ``None``: 256
+            for ACT, 64 for Diffusion (both train 3000 steps on the 50-demonstration
+            mw-dev set in about 14 minutes on 2 busy cores).
         layers: ACT's encoder layers (and VAE encoder layers); Diffusion's U-Net levels.
         noise_scheduler: Diffusion's sampler, ``DDIM`` (few deterministic steps) or ``DDPM``.
         num_inference_steps: Diffusion's denoising steps per chunk (DDIM).
@@ -86,7 +88,7 @@ class TrainLeRobotConfig:
     policy: Literal["act", "diffusion"] = "act"
     data: Path = Path("data/mw-dev")
     out: Path = Path("runs/lerobot-act")
-    steps: int = 5000
+    steps: int = 3000
     batch_size: int = 8
     lr: float | None = None
     seed: int = 0
@@ -97,11 +99,18 @@ class TrainLeRobotConfig:
     chunk_size: int = 16
     n_action_steps: int = 8
     n_obs_steps: int = 2
-    width: int = 256
+    width: int | None = None
     layers: int = 2
     noise_scheduler: Literal["DDIM", "DDPM"] = "DDIM"
     num_inference_steps: int = 10
     lerobot_args: tuple[str, ...] = ()
+
+    @property
+    def model_width(self) -> int:
+        """``width``, or the policy's default."""
+        if self.width is not None:
+            return self.width
+        return 256 if self.policy == "act" else 64
 
     def validate(self) -> None:
         if self.policy not in ("act", "diffusion"):
@@ -109,7 +118,7 @@ class TrainLeRobotConfig:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("n_action_steps", "n_obs_steps", "width", "layers"):
+        for name in ("n_action_steps", "n_obs_steps", "model_width", "layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_workers < 0:
@@ -130,7 +139,7 @@ class TrainLeRobotConfig:
                     f"n_action_steps={self.n_action_steps} exceeds chunk_size={self.chunk_size}: "
                     "ACT executes at most the chunk it predicts"
                 )
-            if self.width % _act_heads(self.width):
+            if self.model_width % _act_heads(self.model_width):
                 raise ValueError(f"width={self.width} must be a multiple of 64 (or below 64)")
         else:
             limit = self.chunk_size - self.n_obs_steps + 1
@@ -188,16 +197,16 @@ def lerobot_train_args(cfg: TrainLeRobotConfig, output_dir: str | Path) -> list[
         args += [
             "--policy.pretrained_backbone_weights=null",  # the default downloads ImageNet weights
             f"--policy.chunk_size={cfg.chunk_size}",
-            f"--policy.dim_model={cfg.width}",
-            f"--policy.dim_feedforward={4 * cfg.width}",
-            f"--policy.n_heads={_act_heads(cfg.width)}",
+            f"--policy.dim_model={cfg.model_width}",
+            f"--policy.dim_feedforward={4 * cfg.model_width}",
+            f"--policy.n_heads={_act_heads(cfg.model_width)}",
             f"--policy.n_encoder_layers={cfg.layers}",
             f"--policy.n_vae_encoder_layers={cfg.layers}",
         ]
         if cfg.lr is not None:
             args += [f"--policy.optimizer_lr={cfg.lr}", f"--policy.optimizer_lr_backbone={cfg.lr}"]
     else:
-        down = ", ".join(str(cfg.width * 2**i) for i in range(cfg.layers))
+        down = ", ".join(str(cfg.model_width * 2**i) for i in range(cfg.layers))
         args += [
             "--policy.pretrained_backbone_weights=null",
             f"--policy.horizon={cfg.chunk_size}",

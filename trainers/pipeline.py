@@ -55,6 +55,8 @@ class PipelineConfig:
         base_args: its factory's options, a JSON object string (for ``"visuomotor"``,
             the trained folder is filled in).
         policy_steps: behaviour-cloning steps of the visuomotor base policy.
+        value_steps: training steps of the progress value.
+        world_model_steps: training steps of the state world model.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model's failures and the value's AUROC.
         reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
@@ -71,6 +73,8 @@ class PipelineConfig:
     base_policy: str = "visuomotor"
     base_args: str = "{}"
     policy_steps: int = 3000
+    value_steps: int = 3000
+    world_model_steps: int = 5000
     rollouts_per_task: int = 3
     reasoner_args: str = "{}"
     max_steps: int = 500
@@ -208,7 +212,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[train-value] {value} exists, skipping")
     else:
         info = train_value(
-            TrainValueConfig(data=demos, out=value, rollouts=(rollouts,)), progress=progress
+            TrainValueConfig(data=demos, out=value, rollouts=(rollouts,), steps=cfg.value_steps),
+            progress=progress,
         )
         scored = info["rollouts"]
         print(
@@ -221,7 +226,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     else:
         info = train_world_model(
             TrainWorldModelConfig(
-                data=(demos, failures) if failures.exists() else (demos,), out=world_model
+                data=(demos, failures) if failures.exists() else (demos,),
+                out=world_model,
+                steps=cfg.world_model_steps,
             ),
             progress=progress,
         )

@@ -1,0 +1,57 @@
+"""The main job's pipeline end to end, on a tiny configuration."""
+
+from __future__ import annotations
+
+import json
+
+from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
+
+from vlar_torchrl.data import read_columns
+from vlar_torchrl.policies.visuomotor import VisuomotorPolicy
+
+
+def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsys):
+    cfg = PipelineConfig(
+        suite="reach",
+        demos_per_task=2,
+        eval_episodes=1,
+        num_envs=1,
+        policy_steps=30,
+        rollouts_per_task=1,
+        value_steps=50,
+        world_model_steps=50,
+        max_steps=30,
+        reasoner_args=json.dumps(
+            {"search": {"num_samples": 16, "num_children": 2, "max_depth": 1}}
+        ),
+        out=tmp_path / "main",
+    )
+    report = run_pipeline(cfg, progress=False)
+    out = tmp_path / "main"
+    policy = VisuomotorPolicy.from_pretrained(out / "policy")
+    assert policy.config.instructions == ["Reach a goal position"]
+    rollouts = read_columns(out / "rollouts", ["action"])
+    assert rollouts["episode_index"].unique().numel() == 1
+    assert rollouts["action"].shape[0] == 30  # the base policy's own 30-step episode
+    for stage in ("eval-base", "eval-reasoner", "eval-reasoner-learned"):
+        result = json.loads((out / stage / "results.json").read_text())
+        assert result["overall"]["episodes"] == 1
+        assert result["env_used"]["render"] is True  # the visuomotor base needs images
+        assert report[stage] == result["overall"]
+    args = json.loads(
+        json.loads((out / "eval-reasoner-learned" / "results.json").read_text())["config"][
+            "policy_args"
+        ]
+    )
+    assert args["world_model"] == str(out / "world-model") and args["base"] == "visuomotor"
+    table = (out / "comparison.txt").read_text()
+    assert "simulator+value" in table and "learned wm+value" in table
+    meta = json.loads((out / "value" / "config.json").read_text())
+    assert meta["metrics"]["rollouts"]["episodes"] == 1
+    capsys.readouterr()
+    again = run_pipeline(cfg, progress=False)
+    printed = capsys.readouterr().out
+    lines = printed.splitlines()
+    for stage in ("collect", "train-policy", "collect-rollouts", "fit-prior", "train-value"):
+        assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
+    assert again["eval-base"] == report["eval-base"]
