@@ -236,6 +236,11 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             f"[train-world-model] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
             f"{info['val_mse_5_copy_last']:.3g}) -> {world_model}"
         )
+        for root, e in info.get("val_by_data", {}).items():
+            print(
+                f"[train-world-model]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
+                f"(copy last {e['val_mse_5_copy_last']:.3g})"
+            )
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     runs = {}
