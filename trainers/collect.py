@@ -43,6 +43,7 @@ from vlar_torchrl.envs import MetaWorldConfig, instruction_for, make_batched_env
 from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
 from vlar_torchrl.policies import ScriptedExpert, load_policy_factory
+from vlar_torchrl.policies.registry import parse_json_object
 
 __all__ = ["CollectConfig", "collect", "dataset_features", "split_by_outcome"]
 
@@ -112,13 +113,7 @@ class CollectConfig:
         self.policy_kwargs()
 
     def policy_kwargs(self) -> dict:
-        try:
-            kwargs = json.loads(self.policy_args)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"policy_args is not valid JSON ({err}): {self.policy_args!r}")
-        if not isinstance(kwargs, dict):
-            raise ValueError(f"policy_args must be a JSON object, got {self.policy_args!r}")
-        return kwargs
+        return parse_json_object(self.policy_args, "policy_args")
 
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)

@@ -29,6 +29,7 @@ from vlar_torchrl.envs import MetaWorldConfig
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
+from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect, split_by_outcome
@@ -96,13 +97,7 @@ class PipelineConfig:
         )
 
     def json_args(self, name: str) -> dict:
-        try:
-            value = json.loads(getattr(self, name))
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{name} is not valid JSON ({err}): {getattr(self, name)!r}")
-        if not isinstance(value, dict):
-            raise ValueError(f"{name} must be a JSON object, got {getattr(self, name)!r}")
-        return value
+        return parse_json_object(getattr(self, name), name)
 
 
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 from vlar_torchrl.data import read_columns, read_images
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
@@ -136,7 +135,6 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
     net.state_std.copy_(state[train_rows].std(0).clamp_min(1e-3))
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
-    step = run.resume(net, optim, g)
 
     def batch_loss(rows: torch.Tensor, augment: bool) -> torch.Tensor:
         image = None
@@ -148,22 +146,20 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
         mask = valid[rows].float()
         return (err * mask).sum() / mask.sum()
 
-    bar = tqdm(total=cfg.steps, initial=step, desc="train policy", disable=not progress)
-    net.train()
-    while step < cfg.steps:
+    def loss_fn():
         rows = train_rows[torch.randint(0, train_rows.numel(), (cfg.batch_size,), generator=g)]
-        loss = batch_loss(rows, augment=True)
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        step += 1
-        bar.update(1)
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            run.save_checkpoint(net, optim, g, step)
-    bar.close()
-    net.eval()
+        return batch_loss(rows, augment=True)
+
+    run.fit(
+        net,
+        optim,
+        g,
+        loss_fn,
+        steps=cfg.steps,
+        checkpoint_every=cfg.checkpoint_every,
+        desc="train policy",
+        progress=progress,
+    )
     with torch.no_grad():
         preds = []
         for rows in val_rows.split(1024):

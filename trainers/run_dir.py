@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 __all__ = ["RunDir", "TrainingOptions", "held_out_episodes"]
 
@@ -103,6 +104,39 @@ class RunDir:
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         return state["step"]
+
+    def fit(
+        self,
+        model: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator,
+        loss_fn,
+        *,
+        steps: int,
+        checkpoint_every: int,
+        desc: str,
+        progress: bool = True,
+    ) -> None:
+        """Resume from the last checkpoint, then take optimiser steps on ``loss_fn()`` (a
+        scalar loss of a batch it draws with ``generator``) up to ``steps``, with a progress
+        bar and a checkpoint every ``checkpoint_every`` steps and at the end. The model is
+        in train mode meanwhile and left in eval mode."""
+        step = self.resume(model, optimizer, generator)
+        bar = tqdm(total=steps, initial=step, desc=desc, disable=not progress)
+        model.train()
+        while step < steps:
+            loss = loss_fn()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            step += 1
+            bar.update(1)
+            if step % 50 == 0:
+                bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+            if step % checkpoint_every == 0 or step == steps:
+                self.save_checkpoint(model, optimizer, generator, step)
+        bar.close()
+        model.eval()
 
     def save_checkpoint(self, model, optimizer, generator: torch.Generator, step: int) -> None:
         tmp = self.partial / (CHECKPOINT + ".tmp")

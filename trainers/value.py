@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 from vlar_torchrl.data import read_columns, read_images
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
@@ -153,24 +152,22 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
-    step = run.resume(model, optim, g)
-    bar = tqdm(total=cfg.steps, initial=step, desc="train value", disable=not progress)
-    model.train()
-    while step < cfg.steps:
+
+    def loss_fn():
         batch = torch.randint(0, x_train.shape[0], (cfg.batch_size,), generator=g)
         pred = torch.sigmoid(model.logits(x_train[batch])).squeeze(-1)
-        loss = torch.nn.functional.mse_loss(pred, y_train[batch])  # eq. 7
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        step += 1
-        bar.update(1)
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            run.save_checkpoint(model, optim, g, step)
-    bar.close()
-    model.eval()
+        return torch.nn.functional.mse_loss(pred, y_train[batch])  # eq. 7
+
+    run.fit(
+        model,
+        optim,
+        g,
+        loss_fn,
+        steps=cfg.steps,
+        checkpoint_every=cfg.checkpoint_every,
+        desc="train value",
+        progress=progress,
+    )
     with torch.no_grad():
         pred = torch.cat([torch.sigmoid(model.logits(c)) for c in x_val.split(1024)]).squeeze(-1)
     metrics = {

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 from vlar_torchrl.data import read_columns
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
@@ -116,24 +115,24 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     target = (delta - ens.delta_mean) / ens.delta_std
     optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
-    step = run.resume(ens, optim, g)
-    bar = tqdm(total=cfg.steps, initial=step, desc="train world model", disable=not progress)
-    while step < cfg.steps:
+
+    def loss_fn():
         # one bootstrap batch per member: [E, batch]
         idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
         delta_pred, logit = ens.member_outputs(inputs[idx])
         loss = torch.nn.functional.mse_loss(delta_pred, target[idx])
-        loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(logit, hit[idx])
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        step += 1
-        bar.update(1)
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            run.save_checkpoint(ens, optim, g, step)
-    bar.close()
+        return loss + torch.nn.functional.binary_cross_entropy_with_logits(logit, hit[idx])
+
+    run.fit(
+        ens,
+        optim,
+        g,
+        loss_fn,
+        steps=cfg.steps,
+        checkpoint_every=cfg.checkpoint_every,
+        desc="train world model",
+        progress=progress,
+    )
     val = torch.isin(episode, held)
 
     def errors(rows: torch.Tensor) -> dict:

@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks
 from vlar_torchrl.policies import load_policy_factory
+from vlar_torchrl.policies.registry import parse_json_object
 
 from .episodes import run_episodes
 from .mcap_log import EpisodeLogWriter, read_episodes
@@ -82,13 +83,7 @@ class EvalConfig:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
 
     def policy_kwargs(self) -> dict:
-        try:
-            kwargs = json.loads(self.policy_args)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"policy_args is not valid JSON ({err}): {self.policy_args!r}")
-        if not isinstance(kwargs, dict):
-            raise ValueError(f"policy_args must be a JSON object, got {self.policy_args!r}")
-        return kwargs
+        return parse_json_object(self.policy_args, "policy_args")
 
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)

@@ -17,9 +17,16 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import json
 from typing import Callable
 
-__all__ = ["POLICIES", "PolicyFactory", "load_policy_factory", "register_policy"]
+__all__ = [
+    "POLICIES",
+    "PolicyFactory",
+    "load_policy_factory",
+    "parse_json_object",
+    "register_policy",
+]
 
 PolicyFactory = Callable[..., object]
 
@@ -105,6 +112,17 @@ POLICIES: dict[str, PolicyFactory] = {
     "visuomotor": _visuomotor,
     "lerobot": _lerobot,
 }
+
+
+def parse_json_object(text: str, name: str = "policy_args") -> dict:
+    """The JSON object of an option such as ``--policy-args``, or a clear error naming it."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{name} is not valid JSON ({err}): {text!r}")
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a JSON object, got {text!r}")
+    return value
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:
