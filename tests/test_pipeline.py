@@ -46,6 +46,9 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert args["world_model"] == str(out / "world-model") and args["base"] == "visuomotor"
     table = (out / "comparison.txt").read_text()
     assert "simulator+value" in table and "learned wm+value" in table
+    markdown = (out / "report" / "report.md").read_text()
+    assert report["report"] == str(out / "report" / "report.md")
+    assert "simulator+value" in markdown and (out / "report" / "success_by_task.png").is_file()
     meta = json.loads((out / "value" / "config.json").read_text())
     assert meta["metrics"]["rollouts"]["episodes"] == 1
     capsys.readouterr()

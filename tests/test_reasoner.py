@@ -253,3 +253,39 @@ def test_reasoner_factory_with_a_learned_value(tmp_path):
     td = env.rollout(3, policy, break_when_any_done=False)
     values = td["reasoner", "search", "child_value"]
     assert values.shape == (2, 3, 4) and ((values > 0) & (values < 1)).all()
+
+
+def test_reasoner_eval_logs_its_searches_on_worker_processes(tmp_path):
+    """An evaluation of the reasoner on the process backend logs every search, with the
+    simulator's imagined frames, and `vlar inspect` reads them back."""
+    from PIL import Image
+
+    from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes
+    from vlar_torchrl.evaluation.inspect_run import export_strip, inspect_mcap
+    from vlar_torchrl.evaluation.mcap_log import iter_complete_messages
+
+    prior = tmp_path / "prior"
+    KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(prior)
+    args = {"prior": str(prior), "base": "expert", "search": TINY, "imagine_frames": True}
+    cfg = EvalConfig(
+        policy="reasoner",
+        policy_args=json.dumps({**args, "search_every": 2}),
+        suite="reach",
+        episodes=2,
+        num_envs=1,
+        backend="process",
+        workers=2,
+        out=tmp_path / "eval",
+        env=MetaWorldConfig(image_size=32, max_steps=12),
+    )
+    evaluate(cfg, progress=False)
+    counts = {}
+    for topic, message in iter_complete_messages(tmp_path / "eval" / "eval.mcap"):
+        counts[topic] = counts.get(topic, 0) + 1
+    steps = sum(e["length"] for e in read_episodes(tmp_path / "eval" / "eval.mcap"))
+    assert counts["/step"] == steps == 24
+    assert counts["/search"] == counts["/search/imagined"] == 12  # every 2nd step, searched
+    summary = inspect_mcap(tmp_path / "eval")
+    assert summary["search"]["searches"] == 12 and summary["episodes"] == 2
+    strip = export_strip(tmp_path / "eval", "reach-v3/1", tmp_path / "strip.png", every=2)
+    assert Image.open(strip).size[0] > 2 * 32

@@ -29,6 +29,7 @@ from vlar_torchrl.envs import MetaWorldConfig
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
+from vlar_torchrl.evaluation.report import ReportConfig, write_report
 from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.prior import KDEPriorConfig
 
@@ -63,6 +64,9 @@ class PipelineConfig:
         reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
             ``search_every``, ``search``...), a JSON object string.
         max_steps: episode step limit of the evaluations.
+        backend: where evaluation episodes run (``serial``, ``process``, ``ray``), see
+            :class:`~vlar_torchrl.evaluation.EvalConfig`.
+        workers: worker processes (or Ray tasks) of the evaluations.
         out: folder of the run; each stage writes a sub-folder.
     """
 
@@ -79,6 +83,8 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     reasoner_args: str = "{}"
     max_steps: int = 500
+    backend: str = "process"
+    workers: int = 2
     out: Path = Path("runs/main")
 
     @property
@@ -137,6 +143,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             episodes=cfg.eval_episodes,
             seed=cfg.seed + 10_000,  # layouts unseen in the demonstrations
             num_envs=cfg.num_envs,
+            backend=cfg.backend,
+            workers=cfg.workers,
             out=out / "eval-expert",
             env=MetaWorldConfig(max_steps=cfg.max_steps),
         ),
@@ -262,6 +270,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 episodes=cfg.eval_episodes,
                 seed=cfg.seed + 20_000,
                 num_envs=cfg.num_envs,
+                backend=cfg.backend,
+                workers=cfg.workers,
                 log_images=False,
                 out=out / stage,
                 env=MetaWorldConfig(render=False, max_steps=cfg.max_steps),
@@ -286,4 +296,15 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         report[f"paired {stage}"] = paired
     print("[base vs reasoner]\n" + table)
     (out / "comparison.txt").write_text(table + "\n")
+    written = write_report(
+        ReportConfig(
+            runs=[out / "eval-base", out / "eval-reasoner", out / "eval-reasoner-learned"],
+            names=["base", "simulator+value", "learned wm+value"],
+            out=out / "report",
+            title="Main job: the base policy alone and with the reasoner",
+            overwrite=True,  # a re-run refreshes the report of its (resumed) evaluations
+        )
+    )
+    print(f"[report] {written['report']}")
+    report["report"] = str(written["report"])
     return report

@@ -10,6 +10,7 @@ Examples::
     vlar fit-prior --dataset data/mw-dev --prior.per-task --out runs/prior
     vlar train value --data data/mw-dev --out runs/value
     vlar eval --policy reasoner --policy-args '{"prior": "runs/prior"}' --out runs/reasoner
+    vlar inspect runs/reasoner --episode reach-v3/0 --strip strip.png
     vlar run                      # the main job on its small default
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 
 import tyro
@@ -28,6 +30,8 @@ def _commands():
     from typing import Annotated, Union
 
     from vlar_torchrl.evaluation import EvalConfig
+    from vlar_torchrl.evaluation.inspect_run import InspectConfig
+    from vlar_torchrl.evaluation.report import ReportConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
     from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig
@@ -50,8 +54,14 @@ def _commands():
         "fit-prior": FitPriorConfig,
         "train": train,
         "eval": EvalConfig,
+        "inspect": InspectConfig,
+        "report": ReportConfig,
         "run": PipelineConfig,
     }
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(int(os.environ.get("VLAR_NUM_THREADS", "1")))
+    signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops a run as Ctrl-C does
     cfg = tyro.extras.subcommand_cli_from_dict(
         _commands(),
         args=argv,
@@ -66,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         description="VLA-Reasoner on TorchRL: collect, fit the prior, evaluate, run the pipeline.",
     )
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
+    from vlar_torchrl.evaluation.inspect_run import InspectConfig, format_inspect, run_inspect
+    from vlar_torchrl.evaluation.report import ReportConfig, write_report
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.image_world_model import (
         TrainImageWorldModelConfig,
@@ -158,11 +171,23 @@ def main(argv: list[str] | None = None) -> int:
             result = evaluate(cfg)
             print(format_table(result))
             print(f"results: {cfg.out}/results.json  episodes: {cfg.out}/eval.mcap")
+        elif isinstance(cfg, InspectConfig):
+            summary = run_inspect(cfg)
+            print(format_inspect(summary))
+            if summary["strip"] is not None:
+                print(f"strip: {summary['strip']}")
+        elif isinstance(cfg, ReportConfig):
+            info = write_report(cfg)
+            print(info["table"])
+            print(f"report: {info['report']} ({len(info['files'])} files in {info['out']})")
         elif isinstance(cfg, PipelineConfig):
             run_pipeline(cfg)
     except (ValueError, FileExistsError, FileNotFoundError, KeyError) as err:
         print(f"vlar: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C, or the SIGTERM below: what finished is kept
+        print("vlar: interrupted; run the same command again to continue", file=sys.stderr)
+        return 130
     return 0
 
 

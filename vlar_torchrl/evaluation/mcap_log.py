@@ -6,7 +6,26 @@ Topics:
 * ``/step`` - JSON (with a JSON schema): episode id, task, step, state, action, reward,
   success;
 * ``/episode`` - JSON, one summary per episode, written last (task, index, layout seed,
-  success, length, return, first success step, policy).
+  success, length, return, first success step, policy);
+* ``/search`` - JSON (schema ``vlar.Search``), one per step where the reasoner searched,
+  at that step's time: the VLA's proposal (``vla_action``), the search's choice
+  (``search_action``), the executed action (``executed_action``, eq. 1), ``chosen``,
+  ``chosen_q``, ``chosen_value``, ``fallback``, ``expansions``, the timings, and
+  ``children`` (index, action, Q, count, visits, value, log prior of every root child),
+  see :func:`~vlar_torchrl.evaluation.search_log.search_records`;
+* ``/search/imagined`` - ``foxglove.CompressedImage`` (PNG): the imagined frame of the
+  chosen child (enlarged by a whole factor), its Q and value written under it, where the
+  world model imagines frames (an image world model, a rendering simulator);
+* ``/search/children`` - ``foxglove.CompressedImage`` (PNG): every root child's imagined
+  frame side by side with its index, Q and value, the chosen one framed in orange and
+  marked ``*`` (with ``MCTSConfig(record_images="children")``).
+
+In Foxglove (the paper's Fig. 4 for any step of any episode): open the file, add an
+Image panel on ``/camera`` (what happened), one on ``/search/imagined`` (what the search
+expected) and one on ``/search/children`` (the alternatives), a Plot panel of
+``/search.children[:].q`` with the x axis set to the index (the Q of each child at the
+current step; ``/search.chosen_q`` against time for the whole run), and a Raw Messages
+panel on ``/search`` and ``/step``; scrub the timeline to a step.
 
 Episodes lie one after another on the timeline at Meta-World's control rate (80 Hz), with
 half a second between episodes. Every finished episode is flushed as whole chunks and
@@ -39,9 +58,14 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
+from .search_log import children_view, imagined_view
+
 __all__ = [
     "CAMERA_TOPIC",
     "EPISODE_TOPIC",
+    "SEARCH_CHILDREN_TOPIC",
+    "SEARCH_IMAGINED_TOPIC",
+    "SEARCH_TOPIC",
     "STEP_TOPIC",
     "EpisodeLogWriter",
     "iter_complete_messages",
@@ -51,6 +75,9 @@ __all__ = [
 CAMERA_TOPIC = "/camera"
 STEP_TOPIC = "/step"
 EPISODE_TOPIC = "/episode"
+SEARCH_TOPIC = "/search"
+SEARCH_IMAGINED_TOPIC = "/search/imagined"
+SEARCH_CHILDREN_TOPIC = "/search/children"
 STEP_NS = 12_500_000  # Meta-World's 80 Hz control step
 GAP_NS = 500_000_000
 
@@ -83,6 +110,66 @@ _EPISODE_SCHEMA = {
         "policy": {"type": "string"},
     },
 }
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+_MAYBE_NUMBER = {"type": ["number", "null"]}
+_SEARCH_SCHEMA = {
+    "type": "object",
+    "title": "vlar.Search",
+    "properties": {
+        "episode": {"type": "string"},
+        "task": {"type": "string"},
+        "episode_index": {"type": "integer"},
+        "step": {"type": "integer"},
+        "decision": {"type": ["integer", "null"]},
+        "vla_action": _NUMBERS,
+        "search_action": _NUMBERS,
+        "executed_action": _NUMBERS,
+        "chosen": {"type": "integer"},
+        "chosen_q": _MAYBE_NUMBER,
+        "chosen_value": _MAYBE_NUMBER,
+        "fallback": {"type": "boolean"},
+        "expansions": {"type": "integer"},
+        "time_s": {"type": "number"},
+        "model_time_s": {"type": "number"},
+        "value_time_s": {"type": "number"},
+        "image_shape": {"type": ["array", "null"], "items": {"type": "integer"}},
+        "children": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "index": {"type": "integer"},
+                    "action": _NUMBERS,
+                    "q": _MAYBE_NUMBER,
+                    "count": _MAYBE_NUMBER,
+                    "visits": _MAYBE_NUMBER,
+                    "value": _MAYBE_NUMBER,
+                    "log_prior": _MAYBE_NUMBER,
+                },
+            },
+        },
+    },
+}
+#: how each topic's channel is registered: ("json", schema) or ("image", None)
+_TOPICS = {
+    CAMERA_TOPIC: ("image", None),
+    STEP_TOPIC: ("json", _STEP_SCHEMA),
+    EPISODE_TOPIC: ("json", _EPISODE_SCHEMA),
+    SEARCH_TOPIC: ("json", _SEARCH_SCHEMA),
+    SEARCH_IMAGINED_TOPIC: ("image", None),
+    SEARCH_CHILDREN_TOPIC: ("image", None),
+}
+
+
+def _finite(value):
+    """``value`` with non-finite floats as ``None`` (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _records_until_damage(path: Path):
@@ -154,12 +241,10 @@ class EpisodeLogWriter:
         self._writer.start(profile="", library="vlar-torchrl")
         if metadata:
             self._writer.add_metadata("vlar", {k: str(v) for k, v in metadata.items()})
-        image_schema = register_protobuf_schema(self._writer, CompressedImage)
-        self._channels = {
-            CAMERA_TOPIC: self._writer.register_channel(CAMERA_TOPIC, "protobuf", image_schema),
-            STEP_TOPIC: self._json_channel(STEP_TOPIC, _STEP_SCHEMA),
-            EPISODE_TOPIC: self._json_channel(EPISODE_TOPIC, _EPISODE_SCHEMA),
-        }
+        self._image_schema = register_protobuf_schema(self._writer, CompressedImage)
+        self._channels = {}  # registered on first use, from _TOPICS
+        for topic in (CAMERA_TOPIC, STEP_TOPIC, EPISODE_TOPIC):
+            self._channel(topic)
         self._next_start_ns = 0
         for topic, message in kept:
             self._add(topic, message.log_time, message.data)
@@ -173,8 +258,35 @@ class EpisodeLogWriter:
         )
         return self._writer.register_channel(topic, "json", schema_id)
 
+    def _channel(self, topic: str) -> int:
+        if topic not in self._channels:
+            if topic not in _TOPICS:
+                raise ValueError(
+                    f"{self.path} holds messages on {topic!r}, which this version of vlar "
+                    f"does not write (it knows {sorted(_TOPICS)}); resume it with the "
+                    "version that wrote it, or start a new file"
+                )
+            kind, schema = _TOPICS[topic]
+            if kind == "json":
+                self._channels[topic] = self._json_channel(topic, schema)
+            else:
+                self._channels[topic] = self._writer.register_channel(
+                    topic, "protobuf", self._image_schema
+                )
+        return self._channels[topic]
+
     def _add(self, topic: str, log_time: int, data: bytes) -> None:
-        self._writer.add_message(self._channels[topic], log_time, data, log_time)
+        self._writer.add_message(self._channel(topic), log_time, data, log_time)
+
+    def _add_image(self, topic: str, log_time: int, frame_id: str, pixels: np.ndarray) -> None:
+        """``pixels`` ``[H, W, 3]`` uint8 as a PNG ``foxglove.CompressedImage``."""
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(pixels)).save(buf, format="PNG", compress_level=1)
+        msg = CompressedImage(frame_id=frame_id, data=buf.getvalue(), format="png")
+        msg.timestamp.FromNanoseconds(log_time)
+        self._add(topic, log_time, msg.SerializeToString())
 
     def _sync(self) -> None:
         self._writer.flush()
@@ -188,6 +300,7 @@ class EpisodeLogWriter:
         rewards: np.ndarray,
         successes: np.ndarray,
         images: np.ndarray | None = None,
+        search: list[dict] | None = None,
     ) -> None:
         """Log one finished episode of ``T`` steps, then its summary, and flush to disk.
 
@@ -197,10 +310,22 @@ class EpisodeLogWriter:
             actions: ``[T, A]`` action taken at each step.
             rewards, successes: ``[T]`` reward and success after each step.
             images: ``[T, 3, H, W]`` uint8 camera frame at each step, or ``None``.
+            search: the reasoner's searches of the episode
+                (:func:`~vlar_torchrl.evaluation.search_log.search_records`), written to
+                ``/search``, ``/search/imagined`` and ``/search/children`` at the time of
+                their step; ``None`` or ``[]`` for a policy that does not search.
         """
-        from PIL import Image
-
         start = self._next_start_ns
+        by_step = {}
+        for record in search or []:
+            step = int(record["step"])
+            if not 0 <= step < len(actions) or step in by_step:
+                problem = "twice" if step in by_step else f"in an episode of {len(actions)} steps"
+                raise ValueError(
+                    f"search record of step {step} {problem}; pass the records of this "
+                    "episode's own trajectory (search_records(trajectory))"
+                )
+            by_step[step] = record
         for t in range(len(actions)):
             stamp = start + t * STEP_NS
             step = {
@@ -215,15 +340,30 @@ class EpisodeLogWriter:
             }
             self._add(STEP_TOPIC, stamp, json.dumps(step).encode())
             if images is not None:
-                buf = io.BytesIO()
-                Image.fromarray(np.ascontiguousarray(images[t].transpose(1, 2, 0))).save(
-                    buf, format="PNG", compress_level=1
-                )
-                msg = CompressedImage(frame_id="camera", data=buf.getvalue(), format="png")
-                msg.timestamp.FromNanoseconds(stamp)
-                self._add(CAMERA_TOPIC, stamp, msg.SerializeToString())
+                self._add_image(CAMERA_TOPIC, stamp, "camera", images[t].transpose(1, 2, 0))
+            if t in by_step:
+                self._write_search(summary, by_step[t], stamp)
         end = start + max(len(actions) - 1, 0) * STEP_NS
         self.write_summary(summary, log_time=end)
+
+    def _write_search(self, summary: dict, record: dict, stamp: int) -> None:
+        chosen, children = int(record["chosen"]), record["children"]
+        picked = children[chosen] if 0 <= chosen < len(children) else None
+        imagined = record.get("imagined")
+        message = {
+            "episode": summary["episode"],
+            "task": summary["task"],
+            "episode_index": summary.get("episode_index", 0),
+            **{k: v for k, v in record.items() if k not in ("imagined", "children_images")},
+            "chosen_q": None if picked is None else picked["q"],
+            "chosen_value": None if picked is None else picked["value"],
+            "image_shape": None if imagined is None else [int(x) for x in imagined.shape],
+        }
+        self._add(SEARCH_TOPIC, stamp, json.dumps(_finite(message)).encode())
+        if imagined is not None:
+            self._add_image(SEARCH_IMAGINED_TOPIC, stamp, "imagined", imagined_view(record))
+        if record.get("children_images") is not None and children:
+            self._add_image(SEARCH_CHILDREN_TOPIC, stamp, "children", children_view(record))
 
     def write_summary(self, summary: dict, log_time: int | None = None) -> None:
         """Write one ``/episode`` message and flush everything to disk."""

@@ -25,18 +25,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
 from tqdm.auto import tqdm
 
-from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks
+from vlar_torchrl.envs import MetaWorldConfig, resolve_tasks
 from vlar_torchrl.policies import load_policy_factory
 from vlar_torchrl.policies.registry import parse_json_object
 
-from .episodes import run_episodes
+from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
 from .mcap_log import EpisodeLogWriter, read_episodes
 from .stats import wilson_interval
 
@@ -56,6 +54,13 @@ class EvalConfig:
         seed: episode ``e`` of a task runs the layout of episode seed ``seed + e``.
         num_envs: environments stepped together (one batch) per task.
         parallel: step them in worker processes (``ParallelEnv``) instead of in-process.
+        backend: where episodes run: ``serial`` (this process), ``process`` (``workers``
+            worker processes, each with its envs and policy) or ``ray`` (Ray tasks, on a
+            local Ray instance or the cluster at ``ray_address``). Results are the same
+            whatever the backend and worker count; a run may be resumed on another one.
+        workers: worker processes (``process``) or concurrent Ray tasks (``ray``).
+        ray_address: a Ray cluster to join (``auto``, ``ray://host:10001``); ``None``
+            starts a local Ray instance with ``workers`` CPUs.
         log_images: write camera frames to the MCAP file.
         out: output folder.
         env: environment options.
@@ -68,6 +73,9 @@ class EvalConfig:
     seed: int = 0
     num_envs: int = 4
     parallel: bool = False
+    backend: str = "serial"
+    workers: int = 2
+    ray_address: str | None = None
     log_images: bool = True
     out: Path = Path("runs/eval")
     env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
@@ -81,6 +89,12 @@ class EvalConfig:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if self.backend not in BACKENDS:
+            raise ValueError(
+                f"unknown backend {self.backend!r}: choose one of {', '.join(BACKENDS)}"
+            )
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
 
     def policy_kwargs(self) -> dict:
         return parse_json_object(self.policy_args, "policy_args")
@@ -91,6 +105,9 @@ class EvalConfig:
         return data
 
 
+_PLACEMENT = ("out", "backend", "workers", "ray_address", "parallel")
+
+
 def _check_out_dir(cfg: EvalConfig) -> bool:
     """Create the output folder, or accept it for resuming; True when resuming."""
     out = Path(cfg.out)
@@ -98,7 +115,8 @@ def _check_out_dir(cfg: EvalConfig) -> bool:
     if config_path.exists():
         saved = json.loads(config_path.read_text())
         mine = cfg.to_json()
-        saved.pop("out", None), mine.pop("out", None)
+        for where in _PLACEMENT:  # where episodes run does not change their results
+            saved.pop(where, None), mine.pop(where, None)
         if saved != mine:
             diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
             raise FileExistsError(
@@ -123,14 +141,16 @@ def summarise(episodes: list[dict], tasks: list[str]) -> dict:
         n = len(eps)
         wins = sum(e["success"] for e in eps)
         lo, hi = wilson_interval(wins, n)
-        steps = sum(e["length"] for e in eps)
-        seconds = sum(e["wall_time_s"] for e in eps)
+        ran = [e for e in eps if not e.get("error")]  # a failed job ran no steps
+        steps = sum(e["length"] for e in ran)
+        seconds = sum(e["wall_time_s"] for e in ran)
         return {
             "episodes": n,
             "successes": wins,
             "success_rate": wins / n if n else float("nan"),
             "ci95": [lo, hi],
-            "mean_length": steps / n if n else float("nan"),
+            "errors": sum(1 for e in eps if e.get("error")),
+            "mean_length": steps / len(ran) if ran else float("nan"),
             "steps_per_second": steps / seconds if seconds else float("nan"),
         }
 
@@ -139,7 +159,9 @@ def summarise(episodes: list[dict], tasks: list[str]) -> dict:
 
 
 def format_table(result: dict) -> str:
+    errors = bool(result["overall"].get("errors"))  # the column only when a job failed
     rows = [("task", "episodes", "success", "95% CI", "mean length", "steps/s")]
+    rows[0] += ("errors",) * errors
     items = list(result["tasks"].items()) + [("overall", result["overall"])]
     for name, r in items:
         lo, hi = r["ci95"]
@@ -152,6 +174,7 @@ def format_table(result: dict) -> str:
                 f"{r['mean_length']:.1f}",
                 f"{r['steps_per_second']:.0f}",
             )
+            + (str(r.get("errors", 0)),) * errors
         )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     lines = [
@@ -164,7 +187,12 @@ def format_table(result: dict) -> str:
 
 
 def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
-    """Run (or resume) the evaluation ``cfg`` and return its results (also in results.json)."""
+    """Run (or resume) the evaluation ``cfg`` and return its results (also in results.json).
+
+    Episodes run on ``cfg.backend`` (see :mod:`vlar_torchrl.evaluation.backends`) and are
+    logged as they finish; an interrupted run (Ctrl-C, a kill) continues where it stopped
+    when run again, whatever the backend.
+    """
     cfg.validate()
     tasks = resolve_tasks(cfg.suite)
     resuming = _check_out_dir(cfg)
@@ -172,36 +200,30 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     mcap_path = out / "eval.mcap"
     done = read_episodes(mcap_path) if resuming and mcap_path.exists() else []
     finished = {(e["task"], e["episode_index"]) for e in done}
+    jobs = []
+    for task in tasks:
+        todo = [e for e in range(cfg.episodes) if (task, e) not in finished]
+        jobs += [
+            EpisodeJob(task, tuple(todo[i : i + cfg.num_envs]))
+            for i in range(0, len(todo), cfg.num_envs)
+        ]
     factory = load_policy_factory(cfg.policy)
-    kwargs = cfg.policy_kwargs()
-    env_cfg = policy_env_config(cfg.env, factory, kwargs)
-    total = len(tasks) * cfg.episodes
-    bar = tqdm(total=total, initial=len(finished), desc="eval", unit="ep", disable=not progress)
+    env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
+    bar = tqdm(
+        total=len(tasks) * cfg.episodes,
+        initial=len(finished),
+        desc=f"eval ({cfg.backend})",
+        unit="ep",
+        disable=not progress,
+    )
     log = EpisodeLogWriter(
         mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}
     )
     try:
-        for task in tasks:
-            todo = [e for e in range(cfg.episodes) if (task, e) not in finished]
-            env = policy = None
-            for start in range(0, len(todo), cfg.num_envs):
-                wave = todo[start : start + cfg.num_envs]
-                if env is None or env.batch_size[0] != len(wave):
-                    if env is not None:
-                        env.close()
-                    env = make_batched_env(task, len(wave), env_cfg, parallel=cfg.parallel)
-                    policy = factory(task, env, **kwargs)
-                t0 = time.perf_counter()
-                trajectories = run_episodes(
-                    env, policy, [cfg.seed + e for e in wave], cfg.env.max_steps
-                )
-                seconds = (time.perf_counter() - t0) / len(wave)
-                for index, traj in zip(wave, trajectories):
-                    summary = _log_episode(log, cfg, task, index, traj, seconds)
-                    done.append(summary)
-                    bar.update(1)
-            if env is not None:
-                env.close()
+        with make_backend(cfg.backend, cfg, cfg.workers, cfg.ray_address) as backend:
+            for outcome in run_jobs(backend, jobs):
+                done.append(_log_outcome(log, cfg, outcome))
+                bar.update(1)
     finally:
         log.close()
         bar.close()
@@ -228,29 +250,36 @@ def policy_env_config(env: MetaWorldConfig, factory, kwargs: dict | None = None)
     return dataclasses.replace(env, **required)
 
 
-def _log_episode(log, cfg, task, index, traj, seconds) -> dict:
-    success = traj.get(("next", "success")).reshape(-1)
-    hits = success.nonzero()
+def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome) -> dict:
+    """Write one episode (or the failure of one) to the log; return its summary."""
     summary = {
-        "episode": f"{task}/{index}",
-        "task": task,
-        "episode_index": index,
-        "episode_seed": int(traj.get("episode_seed")[0]),
-        "success": bool(success.any()),
-        "length": int(traj.shape[0]),
-        "return": float(traj.get(("next", "reward")).sum()),
-        "first_success_step": int(hits[0]) + 1 if len(hits) else None,
+        "episode": f"{outcome.task}/{outcome.episode_index}",
+        "task": outcome.task,
+        "episode_index": outcome.episode_index,
+        "episode_seed": cfg.seed + outcome.episode_index,
         "policy": cfg.policy,
-        "wall_time_s": seconds,
+        "attempts": outcome.attempts,
     }
-    image_key = ("observation", "image")
-    images = traj.get(image_key) if cfg.log_images and image_key in traj.keys(True) else None
-    log.write_episode(
-        summary,
-        states=traj.get(("observation", "state")).numpy(),
-        actions=traj.get("action").numpy(),
-        rewards=traj.get(("next", "reward")).reshape(-1).numpy(),
-        successes=success.numpy(),
-        images=None if images is None else images.to(torch.uint8).numpy(),
-    )
+    if outcome.error is not None:
+        summary.update(
+            success=False,
+            length=0,
+            first_success_step=None,
+            wall_time_s=0.0,
+            error=outcome.error,
+        )
+        summary["return"] = 0.0
+        log.write_summary(summary)
+        return summary
+    payload = dict(outcome.payload)
+    arrays = {
+        k: payload.pop(k) for k in ("states", "actions", "rewards", "successes", "images", "search")
+    }
+    if payload["episode_seed"] != summary["episode_seed"]:
+        raise RuntimeError(
+            f"episode {summary['episode']} ran layout seed {payload['episode_seed']}, "
+            f"expected {summary['episode_seed']}"
+        )
+    summary.update(payload)
+    log.write_episode(summary, **arrays)
     return summary

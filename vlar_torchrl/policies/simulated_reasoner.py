@@ -63,6 +63,7 @@ def make_simulated_reasoner(
     per_task_prior: bool = True,
     value: str = "oracle",
     world_model: str = "simulator",
+    imagine_frames: bool = False,
 ):
     """Policy factory ``reasoner``: ``VLAReasoner(base, prior, simulator, oracle value)``.
 
@@ -83,6 +84,10 @@ def make_simulated_reasoner(
             (``vlar train world-model``) or
             :class:`~vlar_torchrl.world_models.ImageWorldModel` (``vlar train
             image-world-model``); the oracle value needs the simulator.
+        imagine_frames: the simulator world model renders each branch's camera frame
+            (at the evaluation env's image size), so the planner records the imagined
+            frames of the search and the logs show them (an image world model always
+            imagines frames). It costs one render per branch step.
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
         raise ValueError(
@@ -97,10 +102,16 @@ def make_simulated_reasoner(
     config = ReasonerConfig(alpha=alpha, search_every=search_every, search=search_config)
     base_policy = load_policy_factory(base)(task, env, **(base_args or {}))
 
+    frame = {}
+    image_key = ("observation", "image")
+    if imagine_frames and env is not None and image_key in env.observation_spec.keys(True):
+        frame["image_size"] = int(env.observation_spec[image_key].shape[-1])
+
     def world_env():
         return make_env(
             task,
-            render=False,
+            render=imagine_frames,
+            **frame,
             return_sim_state=True,
             terminate_on_success=True,
             steps_after_success=0,

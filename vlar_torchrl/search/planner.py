@@ -34,9 +34,10 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from . import counter_rng, phases
 from .tree import Tree
 
-__all__ = ["MCTSConfig", "MCTSPlanner", "SEARCH_MODES"]
+__all__ = ["MCTSConfig", "MCTSPlanner", "RECORD_IMAGES", "SEARCH_MODES"]
 
 SEARCH_MODES = ("descent", "standard")
+RECORD_IMAGES = ("none", "chosen", "children")
 
 
 @dataclass
@@ -71,6 +72,10 @@ class MCTSConfig:
         time_budget_s: wall-clock budget per decision; the search stops expanding when it
             is spent and returns the best action found so far (``None``: no budget).
         seed: seed of the search's random draws.
+        record_images: which imagined frames go into the statistics when the world model's
+            state holds an image (the planner's ``image_key``): ``"chosen"`` the frame of
+            the returned root child (``chosen_image``), ``"children"`` also those of all
+            root children (``child_image``), ``"none"`` no frames.
     """
 
     num_samples: int = 256
@@ -85,6 +90,7 @@ class MCTSConfig:
     root_selection: str = "q"
     time_budget_s: float | None = None
     seed: int = 0
+    record_images: str = "chosen"
 
     def validate(self) -> None:
         if self.mode not in SEARCH_MODES:
@@ -116,6 +122,10 @@ class MCTSConfig:
             )
         if self.time_budget_s is not None and not self.time_budget_s >= 0:
             raise ValueError(f"time_budget_s must be >= 0 or None, got {self.time_budget_s}")
+        if self.record_images not in RECORD_IMAGES:
+            raise ValueError(
+                f"record_images must be one of {RECORD_IMAGES}, got {self.record_images!r}"
+            )
 
     @property
     def num_expansions(self) -> int:
@@ -136,7 +146,14 @@ class MCTSPlanner(TensorDictModuleBase):
     * ``chosen`` ``[*B]`` (index of the returned child), ``expansions`` ``[*B]``,
       ``fallback`` ``[*B]`` (no usable search result: the proposal is returned);
     * ``time_s``, ``model_time_s``, ``value_time_s`` ``[*B]`` (the whole decision, and
-      the parts spent in the world model and in the value; the same for every root).
+      the parts spent in the world model and in the value; the same for every root);
+    * when the world model's state holds the frame ``image_key`` (an
+      :class:`~vlar_torchrl.world_models.ImageWorldModel`, a rendering
+      :class:`~vlar_torchrl.world_models.SimulatorWorldModel`) and
+      ``config.record_images`` is not ``"none"``: ``chosen_image`` uint8 ``[*B, C, H, W]``,
+      the imagined frame of the returned root child (zeros on fallback), and for
+      ``"children"`` ``child_image`` uint8 ``[*B, k, C, H, W]`` (zeros for a root that was
+      never expanded). They are gathered from the tree's node states, no extra model call.
 
     Each expansion is one batched call of the prior's Top-k (eq. 2), one world-model
     ``step`` over all ``[R, k]`` children of the R roots being expanded (eq. 3), one value
@@ -164,6 +181,7 @@ class MCTSPlanner(TensorDictModuleBase):
         config: a :class:`MCTSConfig`.
         proposal_key, action_key, stats_key, rng_key_key, value_key: keys (see above).
         instruction_key: read for a per-task prior.
+        image_key: the imagined camera frame in the world model's state.
     """
 
     def __init__(
@@ -179,6 +197,7 @@ class MCTSPlanner(TensorDictModuleBase):
         rng_key_key: NestedKey = ("reasoner", "rng_key"),
         value_key: NestedKey = "state_value",
         instruction_key: NestedKey = "language_instruction",
+        image_key: NestedKey = ("observation", "image"),
     ):
         super().__init__()
         config = config or MCTSConfig()
@@ -216,6 +235,13 @@ class MCTSPlanner(TensorDictModuleBase):
         self.rng_key_key = rng_key_key
         self.value_key = value_key
         self.instruction_key = instruction_key
+        self.image_key = image_key
+        # the frame's [C, H, W] when imagined frames are recorded, else None
+        self.image_shape = None
+        if config.record_images != "none" and _unravel(image_key) in [
+            _unravel(key) for key in self.state_keys
+        ]:
+            self.image_shape = tuple(spec[image_key].shape)
         self.in_keys = list(self.state_keys) + [proposal_key]
         self.out_keys = [action_key, stats_key]
 
@@ -406,14 +432,27 @@ class MCTSPlanner(TensorDictModuleBase):
             batch_size=[batch],
             device=device,
         )
+        if self.image_shape is not None:
+            frames = tree.states.get(self.image_key)  # [B, M, C, H, W]
+            chosen_image = frames[all_rows, kids[all_rows, chosen]].to(torch.uint8)
+            blank = fallback.reshape(batch, 1, 1, 1)
+            stats.set("chosen_image", chosen_image.masked_fill(blank, 0))
+            if cfg.record_images == "children":
+                child_image = frames[all_rows.unsqueeze(1), kids].to(torch.uint8)
+                blank = ~searched.reshape(batch, 1, 1, 1, 1)
+                stats.set("child_image", child_image.masked_fill(blank, 0))
         return action.reshape(batch, *self.action_shape), stats
 
     def empty_stats(self, batch: int) -> TensorDict:
-        """Statistics of ``batch`` roots that were not searched (``chosen`` -1, zeros)."""
+        """Statistics of ``batch`` roots that were not searched (``chosen`` -1, zeros).
+
+        The same keys and shapes as :meth:`search` writes (the frames included), so the
+        statistics of searched and unsearched steps stack in a rollout.
+        """
         k = self.config.num_children
         device = self.world_model.device
         zeros = torch.zeros(batch, k, device=device)
-        return TensorDict(
+        stats = TensorDict(
             {
                 "child_action": torch.zeros(batch, k, *self.action_shape, device=device),
                 "child_q": zeros,
@@ -431,6 +470,13 @@ class MCTSPlanner(TensorDictModuleBase):
             batch_size=[batch],
             device=device,
         )
+        if self.image_shape is not None:
+            frame = (batch, *self.image_shape)
+            stats.set("chosen_image", torch.zeros(frame, dtype=torch.uint8, device=device))
+            if self.config.record_images == "children":
+                frames = (batch, k, *self.image_shape)
+                stats.set("child_image", torch.zeros(frames, dtype=torch.uint8, device=device))
+        return stats
 
     def _task_index(self, roots: TensorDictBase) -> torch.Tensor | None:
         if getattr(self.prior, "tasks", None) is None:
@@ -441,6 +487,10 @@ class MCTSPlanner(TensorDictModuleBase):
                 "the tensordict"
             )
         return self.prior.task_index(_strings(roots.get(self.instruction_key), roots.shape[0]))
+
+
+def _unravel(key: NestedKey) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
 
 
 def _finite_rows(td: TensorDictBase, rows: int) -> torch.Tensor:

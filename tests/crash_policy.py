@@ -1,0 +1,41 @@
+"""A scripted expert whose worker dies on given episodes: for the backend tests.
+
+``make_policy(task, env, kill_seed=s, marker=path)`` kills its own process (SIGKILL, as
+the OOM killer or a segfault would) at the first step of the episode of layout seed ``s``,
+once: the marker file records that it happened, so the retry runs normally.
+``raise_seed=s`` raises an exception at every attempt of that episode, as a simulator
+that fails on one layout would.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from vlar_torchrl.policies import ScriptedExpert
+
+
+class CrashingExpert(TensorDictModuleBase):
+    def __init__(self, task: str, kill_seed: int, raise_seed: int, marker: str):
+        super().__init__()
+        self.expert = ScriptedExpert(task)
+        self.kill_seed, self.raise_seed, self.marker = kill_seed, raise_seed, Path(marker)
+        self.in_keys = list(self.expert.in_keys) + ["episode_seed"]
+        self.out_keys = list(self.expert.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        seeds = tensordict.get("episode_seed").reshape(-1).tolist()
+        if self.kill_seed in seeds and not self.marker.exists():
+            self.marker.write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
+        if self.raise_seed in seeds:
+            raise RuntimeError(f"simulated simulator failure on layout {self.raise_seed}")
+        return self.expert(tensordict)
+
+
+def make_policy(task, env, kill_seed: int = -1, raise_seed: int = -1, marker: str = ""):
+    return CrashingExpert(task, kill_seed, raise_seed, marker)
