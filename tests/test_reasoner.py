@@ -280,7 +280,7 @@ def test_reasoner_eval_logs_its_searches_on_worker_processes(tmp_path):
     )
     evaluate(cfg, progress=False)
     counts = {}
-    for topic, message in iter_complete_messages(tmp_path / "eval" / "eval.mcap"):
+    for topic, _ in iter_complete_messages(tmp_path / "eval" / "eval.mcap"):
         counts[topic] = counts.get(topic, 0) + 1
     steps = sum(e["length"] for e in read_episodes(tmp_path / "eval" / "eval.mcap"))
     assert counts["/step"] == steps == 24
