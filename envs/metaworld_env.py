@@ -256,6 +256,14 @@ class MetaWorldEnv(EnvBase):
             self._obs = self._reset_to_seed(seed)
             self._first_success_step = None
             success = False
+            if self._renderer is not None:
+                # Meta-World moves the goal marker (a site) at reset without recomputing
+                # positions, so the first frame showed the previous episode's goal: the
+                # frames of an episode depended on what the env ran before. Kinematics
+                # only refreshes positions (not the solver's warm start): physics unchanged.
+                import mujoco
+
+                mujoco.mj_kinematics(self.sim.model, self.sim.data)
         out = self._observation(success)
         out.update(self.full_done_spec.zero())
         return out

@@ -7,6 +7,7 @@ from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import (
     MW_DEV,
     SIM_STATE_DIM,
+    MetaWorldConfig,
     all_tasks,
     instruction_for,
     make_batched_env,
@@ -104,6 +105,23 @@ def test_same_seed_same_trajectory_bit_for_bit():
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
     other = _reset_seed(make_env("pick-place", render=False), 8)["observation", "state"]
     assert not torch.equal(other, runs[0][0][0])  # another seed, another layout
+
+
+def test_first_frame_does_not_depend_on_the_previous_episode():
+    # Meta-World moves the scene at reset without recomputing positions: the first frame
+    # once showed parts of the previous episode (so a visuomotor policy's episode depended
+    # on what its env ran before, and on the worker that ran it)
+    from vlar_torchrl.evaluation import run_episodes
+
+    cfg = MetaWorldConfig(image_size=32, max_steps=150)
+    fresh, used = make_batched_env("push", 1, cfg), make_batched_env("push", 1, cfg)
+    expert = ScriptedExpert("push")
+    assert run_episodes(used, expert, [1000], 150)[0]["next", "success"].any()
+    a = run_episodes(fresh, expert, [1001], 2)[0]
+    b = run_episodes(used, expert, [1001], 2)[0]
+    assert torch.equal(a["observation", "image"], b["observation", "image"])
+    assert torch.equal(a["observation", "state"], b["observation", "state"])
+    fresh.close(), used.close()
 
 
 def test_env_seed_draws_reproducible_episode_seeds():

@@ -88,8 +88,19 @@ def test_existing_folder_with_other_config_is_refused(tmp_out):
     evaluate(_small(tmp_out, log_images=False), progress=False)
     with pytest.raises(FileExistsError, match="different configuration.*episodes"):
         cfg = _small(tmp_out, log_images=False)
-        cfg.episodes = 4
+        cfg.episodes = 2  # fewer episodes than were run: refused, nothing is dropped
         evaluate(cfg, progress=False)
+    with pytest.raises(FileExistsError, match="different configuration.*seed"):
+        evaluate(_small(tmp_out, log_images=False, seed=5), progress=False)
+    before = read_episodes(tmp_out / "eval.mcap")
+    grown = _small(tmp_out, log_images=False)
+    grown.episodes = 4  # more episodes extend the run with the next layouts
+    result = evaluate(grown, progress=False)
+    after = read_episodes(tmp_out / "eval.mcap")
+    assert after[: len(before)] == before and len(after) == 8
+    assert sorted(e["episode_seed"] for e in after[len(before) :]) == [3, 3]
+    assert result["overall"]["episodes"] == 8
+    assert json.loads((tmp_out / "config.json").read_text())["episodes"] == 4
     foreign = tmp_out.parent / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

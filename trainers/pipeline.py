@@ -24,6 +24,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from vlar_torchrl.envs import MetaWorldConfig
 
@@ -83,7 +84,7 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     reasoner_args: str = "{}"
     max_steps: int = 500
-    backend: str = "process"
+    backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
     out: Path = Path("runs/main")
 

@@ -38,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -184,15 +185,35 @@ def _init_worker(threads: int, environ: dict) -> None:
     threading.Thread(target=orphaned, daemon=True).start()
 
 
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
 def _worker_environ() -> dict:
-    keys = (
-        "HF_HUB_OFFLINE",
-        "HF_DATASETS_OFFLINE",
-        "MUJOCO_GL",
-        "PYOPENGL_PLATFORM",
-        "VLAR_NUM_THREADS",
-    )
-    return {k: os.environ[k] for k in keys if k in os.environ}
+    """What a worker inherits: the offline and rendering settings, and this process's
+    thread count for every math library. OpenMP must know it before torch loads: a worker
+    left with OpenMP's default (all cores) runs convolutions on two threads, and the
+    waiting thread spins on the core the other worker needs (measured: 2 workers on 2
+    cores were slower than 1)."""
+    keys = ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "MUJOCO_GL", "PYOPENGL_PLATFORM")
+    environ = {k: os.environ[k] for k in keys if k in os.environ}
+    threads = str(torch.get_num_threads())
+    environ.update({k: threads for k in (*_THREAD_VARIABLES, "VLAR_NUM_THREADS")})
+    return environ
+
+
+@contextlib.contextmanager
+def _environ(values: dict):
+    """``os.environ`` updated while worker processes start (they copy it), then restored."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _process_job(cfg, job):  # in a worker process: the config is pickled once per job
@@ -254,7 +275,8 @@ class _ProcessBackend(_Backend):
 
     def submit(self, job: EpisodeJob) -> cf.Future:
         slot = next(s for s in range(self.capacity) if s not in self._busy.values())
-        future = self._pool(slot).submit(_process_job, self.cfg, job)
+        with _environ(_worker_environ()):  # a pool starts its process in its first submit
+            future = self._pool(slot).submit(_process_job, self.cfg, job)
         self._busy[future] = slot
         return future
 
@@ -296,7 +318,9 @@ class _RayBackend(_Backend):
         self.capacity = workers
         self._started = not ray.is_initialized()
         if self._started:
-            env_vars = {**_worker_environ(), "PYTHONPATH": os.pathsep.join(sys.path)}
+            env_vars = _worker_environ()
+            if address is None:  # local workers import what this process imports
+                env_vars["PYTHONPATH"] = os.pathsep.join(sys.path)
             ray.init(
                 address=address,
                 num_cpus=workers if address is None else None,

@@ -10,7 +10,8 @@ depend on how episodes are batched. A run writes into its output folder:
   length and steps per second.
 
 Running the same command again on the same folder continues where it stopped: finished
-episodes are read back from ``eval.mcap`` and never run or counted twice.
+episodes are read back from ``eval.mcap`` and never run or counted twice. The same command
+with more ``episodes`` extends a finished run with the next layouts.
 
 Examples:
     >>> import tempfile
@@ -27,6 +28,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from tqdm.auto import tqdm
 
@@ -73,7 +75,7 @@ class EvalConfig:
     seed: int = 0
     num_envs: int = 4
     parallel: bool = False
-    backend: str = "serial"
+    backend: Literal["serial", "process", "ray"] = "serial"
     workers: int = 2
     ray_address: str | None = None
     log_images: bool = True
@@ -117,12 +119,19 @@ def _check_out_dir(cfg: EvalConfig) -> bool:
         mine = cfg.to_json()
         for where in _PLACEMENT:  # where episodes run does not change their results
             saved.pop(where, None), mine.pop(where, None)
+        # more episodes per task extend a run: episode e always runs layout seed + e
+        grown = mine.get("episodes", 0) > saved.get("episodes", 0)
+        if grown:
+            saved["episodes"] = mine["episodes"]
         if saved != mine:
             diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
             raise FileExistsError(
                 f"{out} holds a run with a different configuration (differs in: "
-                f"{', '.join(diff)}); resume it with the same options or choose another --out"
+                f"{', '.join(diff)}); resume it with the same options (or more --episodes) "
+                "or choose another --out"
             )
+        if grown:
+            config_path.write_text(json.dumps({**saved, **cfg.to_json()}, indent=2))
         return True
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(
