@@ -5,6 +5,10 @@ same layouts) with ``vlar eval``'s runner on each backend, side by side in one r
 prints episodes per minute, the speed-up over serial, and whether every episode came out
 the same as on the serial backend. Wall time counts everything a user waits for: starting
 worker processes or the local Ray instance, building envs and policies, the episodes.
+Each measurement runs in a fresh Python process, as each ``vlar eval`` command would: a
+backend measured after another in the same process ran slower than alone (the earlier
+run's envs, renderers and threads stay in the parent), so side by side in one process
+was not a fair comparison.
 
 The base policy is the scripted ``drifting-expert`` unless ``--base`` names another (a
 trained one: ``--base visuomotor --base-args '{"path": "runs/main/policy"}'``). The
@@ -23,6 +27,8 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -58,6 +64,32 @@ def _run(policy, policy_args, backend, workers, args, out):
     return seconds, result, episodes
 
 
+def _measure(args) -> None:
+    """In a fresh process: one policy on one backend; prints one JSON line."""
+    name, backend, workers = args.measure.split(",")
+    policy, policy_args = _policies(args)[name]
+    out = Path(args.out) / f"{name}-{backend}"
+    seconds, result, episodes = _run(policy, policy_args, backend, int(workers), args, out)
+    rate = result["overall"]["success_rate"]
+    print(json.dumps({"seconds": seconds, "success_rate": rate, "episodes": episodes}))
+
+
+def _policies(args) -> dict:
+    base_args = json.loads(args.base_args)
+    return {
+        "base": (args.base, base_args),
+        "reasoner": (
+            "reasoner",
+            {
+                "prior": args.demos,
+                "base": args.base,
+                "base_args": base_args,
+                "search": json.loads(args.search),
+            },
+        ),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", default="reach,push,drawer-close,button-press")
@@ -75,9 +107,13 @@ def main() -> None:
     )
     parser.add_argument("--demos", default=None, help="LeRobot dataset for the KDE prior")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temp dir)")
+    parser.add_argument("--measure", default=None, help=argparse.SUPPRESS)  # internal
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("VLAR_NUM_THREADS", "1")))
     os.environ.setdefault("VLAR_NUM_THREADS", "1")
+
+    if args.measure:
+        return _measure(args)
 
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="vlar-throughput-"))
     if root.exists() and any(root.iterdir()):
@@ -96,19 +132,7 @@ def main() -> None:
                 env=MetaWorldConfig(render=False),
             )
         )
-    base_args = json.loads(args.base_args)
-    policies = {
-        "base": (args.base, base_args),
-        "reasoner": (
-            "reasoner",
-            {
-                "prior": demos,
-                "base": args.base,
-                "base_args": base_args,
-                "search": json.loads(args.search),
-            },
-        ),
-    }
+    args.demos = demos
     backends = [("serial", 1), ("process", args.workers), ("ray", args.workers)]
     n = args.episodes * len(args.tasks.split(","))
     print(
@@ -117,11 +141,15 @@ def main() -> None:
         "process, one env per worker"
     )
     rows = [("policy", "backend", "workers", "wall s", "episodes/min", "speed-up", "same")]
-    for name, (policy, policy_args) in policies.items():
+    for name in _policies(args):
         reference = serial_seconds = None
         for backend, workers in backends:
-            out = root / f"{name}-{backend}"
-            seconds, result, episodes = _run(policy, policy_args, backend, workers, args, out)
+            command = [sys.executable, __file__, *sys.argv[1:], "--out", str(root)]
+            command += ["--demos", demos, "--measure", f"{name},{backend},{workers}"]
+            done = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True)
+            measured = json.loads(done.stdout.strip().splitlines()[-1])
+            seconds = measured["seconds"]
+            episodes = [tuple(e) for e in measured["episodes"]]
             if reference is None:
                 reference, serial_seconds = episodes, seconds
             rows.append(
@@ -135,7 +163,7 @@ def main() -> None:
                     "yes" if episodes == reference else "NO",
                 )
             )
-            rate = 100 * result["overall"]["success_rate"]
+            rate = 100 * measured["success_rate"]
             print(f"  {name:8s} {backend:7s}: {seconds:6.1f} s, success {rate:.1f}%", flush=True)
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]

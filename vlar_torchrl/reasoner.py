@@ -107,6 +107,11 @@ class VLAReasoner(TensorDictModuleBase):
         value: a TensorDict module writing ``"state_value"`` from the world model's
             observations.
         config: a :class:`ReasonerConfig`.
+        planner: instead of ``prior`` and ``value``, another planner with the MCTS
+            planner's contract (``search(roots) -> (action, stats)``, ``empty_stats``,
+            ``state_keys``, ``action_shape``, ``world_model``), such as
+            :class:`~vlar_torchrl.search.mpc.MPCPlanner` (TorchRL's CEM and MPPI);
+            ``config.search`` is then unused.
         action_spec: bounds to clip the injected action to (default: the world model's).
         action_key, chunk_key, init_key, step_key, episode_key: keys (see above).
     """
@@ -114,11 +119,12 @@ class VLAReasoner(TensorDictModuleBase):
     def __init__(
         self,
         base_policy: TensorDictModuleBase,
-        prior,
-        world_model: ModelBasedEnvBase,
-        value: TensorDictModuleBase,
+        prior=None,
+        world_model: ModelBasedEnvBase | None = None,
+        value: TensorDictModuleBase | None = None,
         config: ReasonerConfig | None = None,
         *,
+        planner: TensorDictModuleBase | None = None,
         action_spec=None,
         action_key: NestedKey = "action",
         chunk_key: NestedKey = ("vla_action", "chunk"),
@@ -131,7 +137,15 @@ class VLAReasoner(TensorDictModuleBase):
         config.validate()
         self.config = config
         self.base_policy = base_policy
-        self.planner = MCTSPlanner(world_model, prior, value, config.search)
+        if planner is None:
+            if prior is None or world_model is None or value is None:
+                raise ValueError(
+                    "give the prior, world model and value of the MCTS planner, or planner="
+                )
+            planner = MCTSPlanner(world_model, prior, value, config.search)
+        elif world_model is None:
+            world_model = planner.world_model
+        self.planner = planner
         wm_shape = self.planner.action_shape
         self.chunk_size = config.chunk_size or 1
         if config.chunk_size is None:

@@ -1,7 +1,9 @@
 """The evaluation runner: any TensorDict policy, on batched Meta-World envs, logged to MCAP.
 
-Episode ``e`` of every task runs the layout of episode seed ``seed + e``, so results do not
-depend on how episodes are batched. A run writes into its output folder:
+Episode ``e`` of every task runs the layout of episode seed ``seed + e``, so layouts do not
+depend on how episodes are batched (a neural policy's batched forward pass may still differ
+in the last float bits between batch sizes; backends and worker counts run the same
+batches). A run writes into its output folder:
 
 * ``config.json`` - the resolved :class:`EvalConfig`;
 * ``eval.mcap`` - every episode (camera, state, action, reward, success per step, and a

@@ -21,12 +21,15 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from vlar_torchrl.envs import make_env
+from vlar_torchrl.gaussian_proposal import GaussianProposal
 from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
+from vlar_torchrl.search.mpc import MPC_METHODS, MPCConfig, MPCPlanner
 from vlar_torchrl.values import OracleRewardValue, ProgressValue
 from vlar_torchrl.world_models import SimulatorWorldModel, load_world_model
 
@@ -54,7 +57,7 @@ def make_simulated_reasoner(
     task: str,
     env=None,
     *,
-    prior: str,
+    prior: str | None = None,
     base: str = "drifting-expert",
     base_args: dict | None = None,
     alpha: float = 0.6,
@@ -64,6 +67,10 @@ def make_simulated_reasoner(
     value: str = "oracle",
     world_model: str = "simulator",
     imagine_frames: bool = False,
+    planner: str = "mcts",
+    proposal: str = "kde",
+    proposal_std: float = 0.1,
+    mpc: dict | None = None,
 ):
     """Policy factory ``reasoner``: ``VLAReasoner(base, prior, simulator, oracle value)``.
 
@@ -88,6 +95,15 @@ def make_simulated_reasoner(
             (at the evaluation env's image size), so the planner records the imagined
             frames of the search and the logs show them (an image world model always
             imagines frames). It costs one render per branch step.
+        planner: ``"mcts"`` (the reasoner's search, ``search`` options), or TorchRL's
+            ``"cem"`` or ``"mppi"`` on the same world model and value (``mpc`` options,
+            see :class:`~vlar_torchrl.search.mpc.MPCConfig`; ``prior`` is then unused).
+        proposal: the MCTS children: ``"kde"`` (eq. 2's Top-k of the prior) or
+            ``"gaussian"`` (the proposal plus ``proposal_std`` Gaussian noise, see
+            :class:`~vlar_torchrl.gaussian_proposal.GaussianProposal`). Best-of-N
+            re-ranking is ``{"max_depth": 1, "num_children": N}`` with either.
+        proposal_std: sigma of the Gaussian proposal.
+        mpc: fields of :class:`~vlar_torchrl.search.mpc.MPCConfig` for ``"cem"``/``"mppi"``.
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
         raise ValueError(
@@ -95,10 +111,18 @@ def make_simulated_reasoner(
             "the env does not write 'sim_state': build it with return_sim_state=True "
             "(vlar eval does this for the reasoner)"
         )
+    if planner not in ("mcts", *MPC_METHODS):
+        raise ValueError(f"planner must be 'mcts', 'cem' or 'mppi', got {planner!r}")
+    if proposal not in ("kde", "gaussian"):
+        raise ValueError(f"proposal must be 'kde' or 'gaussian', got {proposal!r}")
     try:
         search_config = MCTSConfig(**(search or {}))
+        method = planner if planner != "mcts" else "cem"
+        mpc_config = MPCConfig(**{"method": method, **(mpc or {})})
     except TypeError as err:
-        raise ValueError(f"bad search options {json.dumps(search)}: {err}")
+        raise ValueError(f"bad search options {json.dumps(search or mpc)}: {err}")
+    if planner != "mcts" and mpc_config.method != planner:
+        raise ValueError(f"planner={planner!r} but mpc.method={mpc_config.method!r}")
     config = ReasonerConfig(alpha=alpha, search_every=search_every, search=search_config)
     base_policy = load_policy_factory(base)(task, env, **(base_args or {}))
 
@@ -133,9 +157,21 @@ def make_simulated_reasoner(
         if value == "oracle"
         else ProgressValue.from_pretrained(value).eval()
     )
-    return VLAReasoner(
-        base_policy, load_prior(prior, per_task=per_task_prior), model, scorer, config
-    )
+    if planner != "mcts":
+        search_planner = MPCPlanner(model, scorer, mpc_config)
+        return VLAReasoner(base_policy, config=config, planner=search_planner)
+    if proposal == "gaussian":
+        dim = math.prod(model.action_spec.shape)
+        space = model.action_spec.space
+        children = GaussianProposal(dim, proposal_std, space.low.flatten(), space.high.flatten())
+    else:
+        if prior is None:
+            raise ValueError(
+                'the KDE proposal needs "prior": a saved prior or a LeRobot dataset folder '
+                '(or choose "proposal": "gaussian", or "planner": "cem"/"mppi")'
+            )
+        children = load_prior(prior, per_task=per_task_prior)
+    return VLAReasoner(base_policy, children, model, scorer, config)
 
 
 make_simulated_reasoner.env_requirements = reasoner_env_requirements
