@@ -94,6 +94,11 @@ class SceneRenderer:
     def render(self, data: mujoco.MjData) -> np.ndarray:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+            if not _LIVE:
+                # MuJoCo registers its EGL teardown at the first GL context; exit handlers
+                # run last-registered first, so ours must be registered after it
+                atexit.unregister(_close_all)
+                atexit.register(_close_all)
             _LIVE.add(self)
         self._renderer.update_scene(data, camera=self.camera)
         self._renderer.render(out=self._frame)

@@ -242,3 +242,20 @@ def test_every_task_has_an_env_and_an_expert():
         assert td["language_instruction"] == instruction_for(task)
         td = env.step(td)["next"]
         assert torch.isfinite(td["observation", "state"]).all(), task
+
+
+def test_an_env_left_open_exits_without_gl_tracebacks():
+    # MuJoCo tears its EGL display down at exit; renderers still open then used to print
+    # "Exception ignored ... EGL_NOT_INITIALIZED" tracebacks after every rendering run
+    import subprocess
+    import sys
+
+    script = (
+        "import vlar_torchrl\n"
+        "from vlar_torchrl.envs import make_env\n"
+        "env = make_env('reach', render=True, image_size=16)\n"
+        "env.reset()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "Exception ignored" not in done.stderr, done.stderr
