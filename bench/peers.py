@@ -36,7 +36,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 from vlar_torchrl.envs import MetaWorldConfig  # noqa: E402
 
-from vlar_torchrl.evaluation import EvalConfig, evaluate  # noqa: E402
+from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes  # noqa: E402
 from vlar_torchrl.evaluation.inspect_run import inspect_mcap  # noqa: E402
 
 PLANNERS = ("mcts", "best-of-n", "cem", "mppi")
@@ -114,36 +114,8 @@ def main() -> None:
         policy, options = (args.base, json.loads(args.base_args))
         if planner is not None:
             policy, options = "reasoner", {**common, **planner_options(planner, budget, args.noise)}
-        cfg = EvalConfig(
-            policy=policy,
-            policy_args=json.dumps(options),
-            suite=args.tasks,
-            episodes=args.episodes,
-            seed=args.seed,
-            num_envs=1,
-            backend=args.backend,
-            workers=args.workers,
-            log_images=False,
-            out=root / name,
-            env=MetaWorldConfig(render=args.render, max_steps=args.max_steps),
-        )
-        result = evaluate(cfg, progress=True)
-        overall = result["overall"]
-        search = (inspect_mcap(root / name).get("search") or {}) if planner else {}
-        times = search.get("time_s", {})
-        rows.append(
-            {
-                "planner": planner or "base",
-                "world_model_steps": budget,
-                "successes": overall["successes"],
-                "episodes": overall["episodes"],
-                "success_rate": overall["success_rate"],
-                "ci95": overall["ci95"],
-                "latency_mean_s": times.get("mean"),
-                "latency_p95_s": times.get("p95"),
-                "model_time_share": search.get("model_time_share"),
-            }
-        )
+        row = run_setting(root / name, policy, options, args)
+        rows.append({"planner": planner or "base", "world_model_steps": budget, **row})
         print(f"  {name}: {_cell(rows[-1])}", flush=True)
     (root / "peers.json").write_text(json.dumps(rows, indent=2))
     print(_table(rows, n_tasks * args.episodes))
@@ -151,10 +123,48 @@ def main() -> None:
     print(f"wrote {root / 'peers.json'} and {root / 'peers.png'}")
 
 
+def run_setting(out: Path, policy: str, options: dict, args) -> dict:
+    """Evaluate one setting into ``out`` (resuming what is there); its success and the
+    searches' latency. ``args`` holds tasks, episodes, seed, backend, workers, max_steps
+    and render."""
+    cfg = EvalConfig(
+        policy=policy,
+        policy_args=json.dumps(options),
+        suite=args.tasks,
+        episodes=args.episodes,
+        seed=args.seed,
+        num_envs=1,
+        backend=args.backend,
+        workers=args.workers,
+        log_images=False,
+        out=out,
+        env=MetaWorldConfig(render=args.render, max_steps=args.max_steps),
+    )
+    overall = evaluate(cfg, progress=True)["overall"]
+    summary = inspect_mcap(out)
+    search = summary.get("search") or {}
+    times = search.get("time_s", {})
+    steps = sum(e["length"] for e in read_episodes(out / "eval.mcap"))
+    return {
+        "successes": overall["successes"],
+        "episodes": overall["episodes"],
+        "success_rate": overall["success_rate"],
+        "ci95": overall["ci95"],
+        "errors": overall.get("errors", 0),
+        "searches": search.get("searches", 0),
+        "latency_mean_s": times.get("mean"),
+        "latency_p95_s": times.get("p95"),
+        "model_time_share": search.get("model_time_share"),
+        "steps": steps,
+    }
+
+
 def _cell(row: dict) -> str:
     lo, hi = row["ci95"]
     text = f"{100 * row['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
     text += f"({row['successes']}/{row['episodes']})"
+    if row["errors"]:
+        text += f", {row['errors']} episode(s) failed with an error (see vlar inspect)"
     if row["latency_mean_s"] is not None:
         text += f", {1000 * row['latency_mean_s']:.0f} ms/decision"
     return text
@@ -176,7 +186,8 @@ def _table(rows: list[dict], episodes: int) -> str:
         lines.append(
             f"| {r['planner']} | {r['world_model_steps'] or '-'} | "
             f"{100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
-            f"({r['successes']}/{r['episodes']}) | {latency} |"
+            f"({r['successes']}/{r['episodes']}{', errors: ' + str(r['errors']) if r['errors'] else ''})"
+            f" | {latency} |"
         )
     return "\n".join(lines)
 

@@ -86,7 +86,7 @@ def test_value_delta_env_steps_offsets_from_the_anchor_and_telescopes():
     assert torch.allclose(total, final)  # V(s_2) - V(s_0), with V(s_0) taken as 0
     assert torch.allclose(second["planner", "value"], final)
     with pytest.raises(KeyError, match="anchor="):
-        env.reset(roots)
+        env.reset(_roots(2).select("observation"))
 
 
 @pytest.mark.parametrize("method", ["cem", "mppi"])
@@ -175,3 +175,43 @@ def test_peers_run_in_vlar_eval_and_log_their_searches(tmp_path, options):
     summary = inspect_mcap(tmp_path / "eval")
     assert summary["search"]["searches"] == 6
     assert summary["search"]["fallback_rate"] == 0
+
+
+def test_a_plan_that_ends_earns_nothing_more_and_keeps_its_value():
+    env = ValueDeltaEnv(PointMassWorld(done_within=0.3), distance_value(), action_scale=1.0)
+    start = env.reset(_roots(1).select("observation"), anchor=torch.zeros(1, 2))
+    steps = env.rollout(
+        3,
+        lambda td: td.set("action", torch.full((1, 2), 0.4)),  # 0.4, 0.8, 1.2
+        auto_reset=False,
+        tensordict=start,
+        break_when_any_done=False,
+    )
+    ended = steps["next", "planner", "ended"][0, :, 0]
+    assert ended.tolist() == [True, True, True]  # 0.14 from the goal after one step
+    assert not bool(steps["next", "done"].any())  # so TorchRL's rollouts reset nothing
+    reward = steps["next", "reward"][0, :, 0]
+    assert torch.isclose(reward[0], torch.exp(torch.tensor(-0.1 * 2**0.5)))
+    assert bool((reward[1:] == 0).all())
+    assert bool((steps["next", "planner", "value"][0, :, 0] == reward[0]).all())
+
+
+@pytest.mark.parametrize("method", ["cem", "mppi"])
+def test_mpc_plans_that_end_early_are_scored_where_they_ended(method):
+    # TorchRL's planners reset the plans that reach done halfway through their horizon
+    # (step_and_maybe_reset, which resets from nothing but a mask); the planning env is
+    # never done, so they plan on
+    config = MPCConfig(
+        method=method,
+        planning_horizon=3,
+        optim_steps=2,
+        num_candidates=16,
+        top_k=4,
+        temperature=20.0,
+        action_scale=0.3,
+    )
+    planner = MPCPlanner(PointMassWorld(done_within=0.3), distance_value(), config)
+    roots = _roots(proposal=-0.1)
+    roots["observation", "state"] = torch.full((3, 2), 0.3)  # many plans end at step 1
+    action = planner(roots)["reasoner", "action"]
+    assert action.shape == (3, 2) and bool(torch.isfinite(action).all())

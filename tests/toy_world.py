@@ -21,10 +21,13 @@ class PointMassDynamics(TensorDictModuleBase):
     in_keys = [("observation", "state"), "action"]
     out_keys = [("observation", "state"), "reward", "done", "terminated", "truncated"]
 
-    def __init__(self, delay_s: float = 0.0, nan_rows: tuple[int, ...] = ()):
+    def __init__(
+        self, delay_s: float = 0.0, nan_rows: tuple[int, ...] = (), done_within: float | None = None
+    ):
         super().__init__()
         self.delay_s = delay_s
         self.nan_rows = nan_rows
+        self.done_within = done_within  # done where the mass ends this close to (0.5, 0.5)
         self.calls = 0
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -44,6 +47,9 @@ class PointMassDynamics(TensorDictModuleBase):
         td.set(("observation", "state"), nxt)
         td.set("reward", torch.zeros(*nxt.shape[:-1], 1))
         flags = torch.zeros(*nxt.shape[:-1], 1, dtype=torch.bool)
+        if self.done_within is not None:
+            goal = torch.tensor([0.5, 0.5])
+            flags = (nxt - goal).norm(dim=-1, keepdim=True) < self.done_within
         td.set("done", flags)
         td.set("terminated", flags.clone())
         td.set("truncated", flags.clone())

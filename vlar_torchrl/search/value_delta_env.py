@@ -44,14 +44,18 @@ __all__ = ["ValueDeltaEnv"]
 
 ANCHOR = ("planner", "anchor")
 VALUE = ("planner", "value")
+ENDED = ("planner", "ended")
 
 
 class ValueDeltaEnv(ModelBasedEnvBase):
     """``world_model`` stepping ``clip(anchor + action_scale * u)``, rewarded ``V(s') - V(s)``.
 
     Its state is the world model's state plus ``("planner", "anchor")`` (the action the
-    offsets are taken from, carried unchanged) and ``("planner", "value")`` (the value of
-    the current state, carried so each step costs one value call). ``reset(td, anchor=)``
+    offsets are taken from, carried unchanged), ``("planner", "value")`` (the value of
+    the current state, carried so each step costs one value call) and ``("planner",
+    "ended")`` (the world model said done: the plan earns no more reward and keeps its
+    value, as the planners would mask it; the env itself is never done, since TorchRL's
+    rollouts would reset such a plan). ``reset(td, anchor=)``
     sets both; the root's value is taken as 0: it is the same for every plan from a root,
     so neither CEM's ranking nor MPPI's normalised weights change, and the roots need no
     value call (an oracle value could not score them: it reads a predicted reward). The
@@ -103,7 +107,9 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         self.state_spec = world_model.state_spec.clone()
         self.action_spec = Bounded(-offset_limit, offset_limit, shape, device=self.device)
         self.reward_spec = Unbounded((1,), device=self.device)
-        self.done_spec = world_model.full_done_spec.clone()
+        self.observation_spec[ENDED] = Unbounded((1,), dtype=torch.bool, device=self.device)
+        # never done: a plan that ends (the world model's done) is held where it ended by
+        # ``("planner", "ended")``; a done would make TorchRL's rollouts reset it
         self.model_time_s = 0.0
         self.value_time_s = 0.0
 
@@ -128,6 +134,7 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         out = tensordict.clone(False)
         out.set(ANCHOR, anchor.to(self.device).reshape(*out.batch_size, *self.action_spec.shape))
         out.set(VALUE, torch.zeros(*out.batch_size, 1, device=self.device))
+        out.set(ENDED, torch.zeros(*out.batch_size, 1, dtype=torch.bool, device=self.device))
         out.update(self.full_done_spec.zero(out.batch_size))
         return out
 
@@ -139,10 +146,18 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         nxt = self.inner.step(inner).get("next")
         self.model_time_s += time.perf_counter() - t0
         value = self._score(nxt)
+        before, ended = tensordict.get(VALUE), tensordict.get(ENDED)
         finite = torch.isfinite(value)
-        # a non-finite prediction is no progress (the plan through it is not chosen)
-        reward = torch.where(finite, value - tensordict.get(VALUE), -torch.ones_like(value))
-        nxt.set(ANCHOR, anchor)
-        nxt.set(VALUE, torch.where(finite, value, tensordict.get(VALUE)))
-        nxt.set("reward", reward)
-        return nxt
+        # a non-finite prediction is no progress (the plan through it is not chosen); a
+        # plan that ended earns nothing more and keeps its value
+        reward = torch.where(finite, value - before, -torch.ones_like(value))
+        reward = torch.where(ended, torch.zeros_like(reward), reward)
+        value = torch.where(finite & ~ended, value, before)
+        done = nxt.get("done", None)
+        out = nxt.exclude(*self.inner.full_done_spec.keys(True, True))
+        out.set(ANCHOR, anchor)
+        out.set(VALUE, value)
+        out.set(ENDED, ended | (done.reshape(ended.shape) if done is not None else ended))
+        out.set("reward", reward)
+        out.update(self.full_done_spec.zero(out.batch_size))
+        return out

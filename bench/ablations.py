@@ -1,0 +1,121 @@
+"""The paper's ablations (its Figs. 5 and 6) on our benchmark: one setting varied at a time.
+
+Each ablation evaluates the reasoner around one base policy on the same layouts, once per
+value of its setting, every other option held at the defaults of ALGORITHM.md, and
+writes a ``vlar report`` of its runs (success per task with 95% intervals, paired
+outcomes against the first run, and, since the runs differ in one setting, a line plot
+and a task x setting heat-map: the paper's Fig. 5 for alpha):
+
+* ``alpha``: injection strength in {1.0, 0.8, 0.6, 0.4, 0.2};
+* ``sampling``: the KDE's Top-k (eq. 2) against Gaussian noise around the node's action,
+  the same k = 8 children and depth 3;
+* ``search-form``: Algorithm 1's descent against standard MCTS (simulations from the
+  root), the same number of world-model steps;
+* ``depth``: depth in {1, 2, 3, 5} at k = 8; ``children``: k in {2, 4, 8, 16} at depth 3;
+* ``sparse``: search at every m-th step, m in {1, 2, 4, 8}; the table adds the time the
+  search costs per executed step (search time over all steps / steps).
+
+Runs go to ``--out/ABLATION/SETTING``; the same command resumes them, or extends them
+with more ``--episodes``.
+
+    python bench/ablations.py --prior runs/main/prior --ablation alpha
+        [--tasks reach,push,pick-place,peg-insert-side] [--episodes 20]
+        [--base drifting-expert --base-args '{}'] [--world-model simulator --value oracle]
+        [--backend process --workers 2] [--out bench_runs/ablations]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from peers import run_setting  # noqa: E402  (bench/ is the script's folder)
+
+from vlar_torchrl.evaluation.report import ReportConfig, write_report
+
+ABLATIONS = {
+    "alpha": [(f"alpha-{a}", {"alpha": a}) for a in (1.0, 0.8, 0.6, 0.4, 0.2)],
+    "sampling": [
+        ("kde-top-k", {"proposal": "kde"}),
+        ("gaussian", {"proposal": "gaussian"}),
+    ],
+    "search-form": [
+        ("descent", {"search": {"mode": "descent"}}),
+        ("standard", {"search": {"mode": "standard"}}),
+    ],
+    "depth": [(f"depth-{d}", {"search": {"max_depth": d}}) for d in (1, 2, 3, 5)],
+    "children": [(f"k-{k}", {"search": {"num_children": k}}) for k in (2, 4, 8, 16)],
+    "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4, 8)],
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--ablation", required=True, choices=sorted(ABLATIONS))
+    parser.add_argument("--prior", required=True, help="KDE prior folder or LeRobot dataset")
+    parser.add_argument("--tasks", default="reach,push,pick-place,peg-insert-side")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    parser.add_argument("--base", default="drifting-expert")
+    parser.add_argument("--base-args", default="{}")
+    parser.add_argument("--world-model", default="simulator")
+    parser.add_argument("--value", default="oracle")
+    parser.add_argument("--alpha", type=float, default=0.6)
+    parser.add_argument("--noise", type=float, default=0.2, help="sigma of Gaussian sampling")
+    parser.add_argument("--max-steps", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--backend", default="process")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--render", action="store_true", help="a base policy that sees images")
+    parser.add_argument("--out", default="bench_runs/ablations")
+    args = parser.parse_args()
+    root = Path(args.out) / args.ablation
+    common = {
+        "prior": args.prior,
+        "base": args.base,
+        "base_args": json.loads(args.base_args),
+        "world_model": args.world_model,
+        "value": args.value,
+        "alpha": args.alpha,
+        "proposal_std": args.noise,
+    }
+    print(
+        f"ablation {args.ablation}: {args.episodes} episodes per task of {args.tasks} "
+        f"(layout seeds {args.seed}...), base {args.base}, world model {args.world_model}, "
+        f"value {args.value}, {args.backend} backend x {args.workers}",
+        flush=True,
+    )
+    rows = []
+    for name, options in ABLATIONS[args.ablation]:
+        row = run_setting(root / name, "reasoner", {**common, **options}, args)
+        rows.append({"setting": name, **row})
+    lines = [
+        "| setting | success (95% CI, successes/episodes) | search ms (mean / p95) | "
+        "search ms per step |",
+        "|---|---|---:|---:|",
+    ]
+    for r in rows:
+        lo, hi = r["ci95"]
+        per_step = 1000 * r["latency_mean_s"] * r["searches"] / r["steps"]
+        lines.append(
+            f"| {r['setting']} | {100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
+            f"({r['successes']}/{r['episodes']}) | {1000 * r['latency_mean_s']:.0f} / "
+            f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
+        )
+    print("\n".join(lines))
+    (root / "ablation.json").write_text(json.dumps(rows, indent=2))
+    names = [name for name, _ in ABLATIONS[args.ablation]]
+    report = write_report(
+        ReportConfig(
+            runs=[root / n for n in names],
+            out=root / "report",
+            names=names,
+            title=f"Ablation: {args.ablation}",
+            overwrite=True,
+        )
+    )
+    print(f"report: {report['report']}")
+
+
+if __name__ == "__main__":
+    main()
