@@ -183,11 +183,11 @@ def _table(rows: list[dict], episodes: int) -> str:
             if r["latency_mean_s"] is None
             else f"{1000 * r['latency_mean_s']:.0f} / {1000 * r['latency_p95_s']:.0f}"
         )
+        errors = f", errors: {r['errors']}" if r["errors"] else ""
         lines.append(
             f"| {r['planner']} | {r['world_model_steps'] or '-'} | "
             f"{100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
-            f"({r['successes']}/{r['episodes']}{', errors: ' + str(r['errors']) if r['errors'] else ''})"
-            f" | {latency} |"
+            f"({r['successes']}/{r['episodes']}{errors}) | {latency} |"
         )
     return "\n".join(lines)
 
