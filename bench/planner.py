@@ -8,20 +8,30 @@ descent, N = 256 candidates per expansion), prints one table per world model:
   its cost matters here), so the search's bookkeeping is not hidden by physics.
 
 ``bookkeeping`` is the share of the decision spent outside world-model and value calls
-(prior sampling, Top-k, tree updates, selection), measured in the same run.
+(prior sampling, Top-k, tree updates, selection), measured in the same run; the
+world-model and value columns are the floor those calls alone set. ``tree MB`` is the
+memory of the search's preallocated tree (its node states included), the search's own
+memory beyond what the models allocate per call.
+
+``--mlp-hidden 256,1024,4096`` repeats the MLP table for world models of those widths
+(the world model's size); ``--profile`` prints where the time of one decision goes
+(cProfile, by function, cumulative) for B = 8, k = 8, depth 3 on each world model.
 
 The prior holds ``--prior-points`` actions (30000: all of a 50-demo mw-dev dataset; a
 per-task prior of the same data holds about 3800); its exact density over every stored
 point is most of the bookkeeping.
 
     python bench/planner.py [--repeats 3] [--world-model both|simulator|mlp] [--quick]
-                            [--prior-points 30000]
+                            [--prior-points 30000] [--mlp-hidden 256] [--profile]
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
 import itertools
+import pstats
 import statistics
 import time
 
@@ -36,7 +46,7 @@ from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
 import vlar_torchrl  # noqa: F401  (headless rendering)
 from vlar_torchrl.policies import ScriptedExpert
 from vlar_torchrl.prior import KDEPrior
-from vlar_torchrl.search import MCTSConfig, MCTSPlanner
+from vlar_torchrl.search import MCTSConfig, MCTSPlanner, Tree
 from vlar_torchrl.values import OracleRewardValue
 from vlar_torchrl.world_models import SimulatorWorldModel
 
@@ -63,9 +73,11 @@ class StateMLPDynamics(nn.Module):
 
 
 class StateMLPWorld(ModelBasedEnvBase):
-    def __init__(self):
+    def __init__(self, hidden=256):
         module = TensorDictModule(
-            StateMLPDynamics(), in_keys=[STATE, "action"], out_keys=[STATE, "reward", "done"]
+            StateMLPDynamics(hidden=hidden),
+            in_keys=[STATE, "action"],
+            out_keys=[STATE, "reward", "done"],
         )
         super().__init__(module, batch_size=torch.Size([]))
         self.observation_spec = Composite(observation=Composite(state=Unbounded(shape=(39,))))
@@ -95,6 +107,33 @@ def roots_for(kind: str, batch: int, task: str):
     return td
 
 
+def tree_megabytes(planner: MCTSPlanner, roots: TensorDict) -> float:
+    """Bytes of the tree the planner preallocates for ``roots``, in MB."""
+    cfg = planner.config
+    proposal = roots.get(("reasoner", "proposal")).reshape(roots.shape[0], -1).float()
+    tree = Tree.allocate(
+        roots.select(*planner.state_keys), proposal, cfg.num_children, cfg.num_expansions
+    )
+    tensors = [v for v in vars(tree).values() if isinstance(v, torch.Tensor)]
+    tensors += list(tree.states.values(True, True))
+    return sum(t.numel() * t.element_size() for t in tensors) / 2**20
+
+
+def profile_decision(planner: MCTSPlanner, roots: TensorDict, title: str) -> None:
+    """Where one decision's time goes: cProfile's functions by cumulative time."""
+    planner.search(roots)  # warm-up
+    profiler = cProfile.Profile()
+    profiler.enable()
+    planner.search(roots)
+    profiler.disable()
+    out = io.StringIO()
+    stats = pstats.Stats(profiler, stream=out).sort_stats("cumulative")
+    stats.print_stats(r"vlar_torchrl|torchrl/envs|prior|phases|simulator|mujoco", 18)
+    print(f"\nprofile of one decision: {title}")
+    text = out.getvalue()
+    print(text[text.index("ncalls") :] if "ncalls" in text else text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -104,25 +143,35 @@ def main() -> None:
     parser.add_argument(
         "--quick", action="store_true", help="B in {1, 8}, k in {4, 8}, depth in {1, 3}"
     )
+    parser.add_argument("--mlp-hidden", default="256", help="MLP widths, comma-separated")
+    parser.add_argument("--profile", action="store_true", help="profile one decision")
     args = parser.parse_args()
     torch.set_num_threads(1)
     Bs, ks, depths = ([1, 8], [4, 8], [1, 3]) if args.quick else ([1, 8, 32], [4, 8, 16], [1, 3, 5])
+    widths = [int(w) for w in args.mlp_hidden.split(",")]
     kinds = ["simulator", "mlp"] if args.world_model == "both" else [args.world_model]
+    kinds = [(k, w) for k in kinds for w in (widths if k == "mlp" else [None])]
     g = torch.Generator().manual_seed(0)
     prior = KDEPrior(torch.rand(args.prior_points, 4, generator=g) * 2 - 1)
     torch.manual_seed(0)
-    for kind in kinds:
+    for kind, width in kinds:
         if kind == "simulator":
             world = SimulatorWorldModel(make_env(args.task, render=False, return_sim_state=True))
             value = OracleRewardValue()
         else:
-            world, value = StateMLPWorld(), mlp_value()
+            world, value = StateMLPWorld(width), mlp_value()
+        name = kind if width is None else f"{kind} (hidden {width})"
+        if args.profile:
+            roots = roots_for(kind, 8, args.task)
+            planner = MCTSPlanner(world, prior, value, MCTSConfig(num_children=8, max_depth=3))
+            profile_decision(planner, roots, f"{name}, B=8, k=8, depth 3")
+            continue
         header = (
             f"{'B':>3} {'k':>3} {'depth':>5} {'decision ms':>12} {'model ms':>9} "
-            f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13}"
+            f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13} {'tree MB':>8}"
         )
         print(
-            f"\nworld model: {kind} (task {args.task}, N=256, descent, prior of "
+            f"\nworld model: {name} (task {args.task}, N=256, descent, prior of "
             f"{args.prior_points} actions, median of {args.repeats})"
         )
         print(header)
@@ -145,9 +194,10 @@ def main() -> None:
                 wall, model, val = (statistics.median(x) for x in zip(*runs))
                 share = (wall - model - val) / wall
                 steps = batch * k * depth / wall
+                memory = tree_megabytes(planner, roots)
                 print(
                     f"{batch:>3} {k:>3} {depth:>5} {1e3 * wall:>12.2f} {1e3 * model:>9.2f} "
-                    f"{1e3 * val:>9.2f} {100 * share:>10.1f}% {steps:>13.0f}"
+                    f"{1e3 * val:>9.2f} {100 * share:>10.1f}% {steps:>13.0f} {memory:>8.2f}"
                 )
 
 
