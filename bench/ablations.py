@@ -15,8 +15,11 @@ and a task x setting heat-map: the paper's Fig. 5 for alpha):
 * ``sparse``: search at every m-th step, m in {1, 2, 4, 8}; the table adds the time the
   search costs per executed step (search time over all steps / steps).
 
-Runs go to ``--out/ABLATION/SETTING``; the same command resumes them, or extends them
-with more ``--episodes``.
+Runs go to ``--out/runs/SETTING``, named by what differs from the defaults
+(``default``, ``alpha-0.8``, ``k-16``...), so a setting two ablations share (alpha 0.6,
+KDE sampling, k = 8 and depth 3 are all ``default``) runs once; reports go to
+``--out/ABLATION/report``. The same command resumes the runs, or extends them with more
+``--episodes``.
 
     python bench/ablations.py --prior runs/main/prior --ablation alpha
         [--tasks reach,push,pick-place,peg-insert-side] [--episodes 20]
@@ -33,6 +36,7 @@ from pathlib import Path
 from peers import run_setting  # noqa: E402  (bench/ is the script's folder)
 
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
+from vlar_torchrl.search import MCTSConfig
 
 ABLATIONS = {
     "alpha": [(f"alpha-{a}", {"alpha": a}) for a in (1.0, 0.8, 0.6, 0.4, 0.2)],
@@ -48,6 +52,27 @@ ABLATIONS = {
     "children": [(f"k-{k}", {"search": {"num_children": k}}) for k in (2, 4, 8, 16)],
     "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4, 8)],
 }
+
+
+def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
+    """The run folder's name (what differs from the defaults) and the policy options, in
+    one order whatever the ablation, so equal settings give equal options."""
+    defaults = MCTSConfig()
+    search = {k: v for k, v in (options.get("search") or {}).items() if getattr(defaults, k) != v}
+    a = options.get("alpha", alpha)
+    proposal = options.get("proposal", "kde")
+    every = options.get("search_every", 1)
+    full = {**common, "alpha": a, "proposal": proposal}
+    if every != 1:
+        full["search_every"] = every
+    if search:
+        full["search"] = search
+    short = {"num_children": "k", "max_depth": "depth", "mode": "mode"}
+    parts = [f"alpha-{a}"] if a != alpha else []
+    parts += [f"proposal-{proposal}"] if proposal != "kde" else []
+    parts += [f"every-{every}"] if every != 1 else []
+    parts += [f"{short.get(k, k)}-{v}" for k, v in sorted(search.items())]
+    return "_".join(parts) or "default", full
 
 
 def main() -> None:
@@ -70,6 +95,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench_runs/ablations")
     args = parser.parse_args()
     root = Path(args.out) / args.ablation
+    runs = Path(args.out) / "runs"
     common = {
         "prior": args.prior,
         "base": args.base,
@@ -85,29 +111,33 @@ def main() -> None:
         f"value {args.value}, {args.backend} backend x {args.workers}",
         flush=True,
     )
-    rows = []
+    rows, folders = [], []
     for name, options in ABLATIONS[args.ablation]:
-        row = run_setting(root / name, "reasoner", {**common, **options}, args)
-        rows.append({"setting": name, **row})
+        folder, full = _canonical(options, common, args.alpha)
+        row = run_setting(runs / folder, "reasoner", full, args)
+        rows.append({"setting": name, "run": folder, **row})
+        folders.append(runs / folder)
     lines = [
-        "| setting | success (95% CI, successes/episodes) | search ms (mean / p95) | "
+        "| setting | run | success (95% CI, successes/episodes) | search ms (mean / p95) | "
         "search ms per step |",
-        "|---|---|---:|---:|",
+        "|---|---|---|---:|---:|",
     ]
     for r in rows:
         lo, hi = r["ci95"]
         per_step = 1000 * r["latency_mean_s"] * r["searches"] / r["steps"]
         lines.append(
-            f"| {r['setting']} | {100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
+            f"| {r['setting']} | {r['run']} | "
+            f"{100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
             f"({r['successes']}/{r['episodes']}) | {1000 * r['latency_mean_s']:.0f} / "
             f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
         )
     print("\n".join(lines))
     (root / "ablation.json").write_text(json.dumps(rows, indent=2))
+    root.mkdir(parents=True, exist_ok=True)
     names = [name for name, _ in ABLATIONS[args.ablation]]
     report = write_report(
         ReportConfig(
-            runs=[root / n for n in names],
+            runs=folders,
             out=root / "report",
             names=names,
             title=f"Ablation: {args.ablation}",
