@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from vlar_torchrl.envs import MetaWorldConfig
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes
@@ -164,3 +165,20 @@ def test_bad_backend_options():
         EvalConfig(backend="dask").validate()
     with pytest.raises(ValueError, match="workers must be >= 1"):
         EvalConfig(backend="process", workers=0).validate()
+
+
+def test_workers_share_the_cores_between_their_threads():
+    from vlar_torchrl.evaluation.backends import worker_threads
+
+    cores = len(os.sched_getaffinity(0))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2 * cores)
+        assert worker_threads(1) == cores  # never more threads than cores
+        assert worker_threads(cores) == 1
+        assert worker_threads(4 * cores) == 1
+        torch.set_num_threads(1)
+        assert worker_threads(1) == 1  # nor more than this process uses
+        assert worker_threads(1, per_cpu_task=True) == 1
+    finally:
+        torch.set_num_threads(before)

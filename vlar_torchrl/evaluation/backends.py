@@ -59,6 +59,7 @@ __all__ = [
     "make_backend",
     "run_job",
     "run_jobs",
+    "worker_threads",
 ]
 
 BACKENDS = ("serial", "process", "ray")
@@ -188,16 +189,30 @@ def _init_worker(threads: int, environ: dict) -> None:
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _worker_environ() -> dict:
-    """What a worker inherits: the offline and rendering settings, and this process's
-    thread count for every math library. OpenMP must know it before torch loads: a worker
-    left with OpenMP's default (all cores) runs convolutions on two threads, and the
-    waiting thread spins on the core the other worker needs (measured: 2 workers on 2
-    cores were slower than 1)."""
+def worker_threads(workers: int, per_cpu_task: bool = False) -> int:
+    """Math threads per worker: this process's torch thread count, at most the cores
+    available here divided among ``workers`` (one for a Ray task, which holds one CPU).
+    More threads than cores spin against each other: measured on 2 cores, 2 workers
+    with 2 threads each spent 2.5 times as long per search outside the world model as
+    with 1."""
+    if per_cpu_task:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(torch.get_num_threads(), cores // max(1, workers)))
+
+
+def _worker_environ(threads: int) -> dict:
+    """What a worker inherits: the offline and rendering settings, and its thread count
+    for every math library. OpenMP must know it before torch loads: a worker left with
+    OpenMP's default (all cores) runs convolutions on two threads, and the waiting thread
+    spins on the core the other worker needs (measured: 2 workers on 2 cores were slower
+    than 1)."""
     keys = ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "MUJOCO_GL", "PYOPENGL_PLATFORM")
     environ = {k: os.environ[k] for k in keys if k in os.environ}
-    threads = str(torch.get_num_threads())
-    environ.update({k: threads for k in (*_THREAD_VARIABLES, "VLAR_NUM_THREADS")})
+    environ.update({k: str(threads) for k in (*_THREAD_VARIABLES, "VLAR_NUM_THREADS")})
     return environ
 
 
@@ -261,6 +276,7 @@ class _ProcessBackend(_Backend):
         self.capacity = workers
         self._context = mp.get_context("spawn")
         self._pools: list[cf.ProcessPoolExecutor | None] = [None] * workers
+        self._threads = worker_threads(workers)
         self._busy: dict[cf.Future, int] = {}
 
     def _pool(self, slot: int) -> cf.ProcessPoolExecutor:
@@ -269,13 +285,14 @@ class _ProcessBackend(_Backend):
                 1,
                 mp_context=self._context,
                 initializer=_init_worker,
-                initargs=(torch.get_num_threads(), _worker_environ()),
+                initargs=(self._threads, _worker_environ(self._threads)),
             )
         return self._pools[slot]
 
     def submit(self, job: EpisodeJob) -> cf.Future:
         slot = next(s for s in range(self.capacity) if s not in self._busy.values())
-        with _environ(_worker_environ()):  # a pool starts its process in its first submit
+        # a pool starts its process in its first submit
+        with _environ(_worker_environ(self._threads)):
             future = self._pool(slot).submit(_process_job, self.cfg, job)
         self._busy[future] = slot
         return future
@@ -318,7 +335,7 @@ class _RayBackend(_Backend):
         self.capacity = workers
         self._started = not ray.is_initialized()
         if self._started:
-            env_vars = _worker_environ()
+            env_vars = _worker_environ(worker_threads(workers, per_cpu_task=True))
             if address is None:  # local workers import what this process imports
                 env_vars["PYTHONPATH"] = os.pathsep.join(sys.path)
             ray.init(
