@@ -132,8 +132,8 @@ def main() -> None:
             f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
         )
     print("\n".join(lines))
-    (root / "ablation.json").write_text(json.dumps(rows, indent=2))
     root.mkdir(parents=True, exist_ok=True)
+    (root / "ablation.json").write_text(json.dumps(rows, indent=2))
     names = [name for name, _ in ABLATIONS[args.ablation]]
     report = write_report(
         ReportConfig(
