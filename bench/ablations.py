@@ -33,7 +33,7 @@ import argparse
 import json
 from pathlib import Path
 
-from peers import run_setting  # noqa: E402  (bench/ is the script's folder)
+from peers import add_setting_arguments, reasoner_options, run_setting  # noqa: E402  (bench/ is the script's folder)
 
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
 from vlar_torchrl.search import MCTSConfig
@@ -78,33 +78,12 @@ def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--ablation", required=True, choices=sorted(ABLATIONS))
-    parser.add_argument("--prior", required=True, help="KDE prior folder or LeRobot dataset")
-    parser.add_argument("--tasks", default="reach,push,pick-place,peg-insert-side")
-    parser.add_argument("--episodes", type=int, default=20, help="episodes per task")
-    parser.add_argument("--base", default="drifting-expert")
-    parser.add_argument("--base-args", default="{}")
-    parser.add_argument("--world-model", default="simulator")
-    parser.add_argument("--value", default="oracle")
-    parser.add_argument("--alpha", type=float, default=0.6)
-    parser.add_argument("--noise", type=float, default=0.2, help="sigma of Gaussian sampling")
-    parser.add_argument("--max-steps", type=int, default=300)
-    parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--backend", default="process")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--render", action="store_true", help="a base policy that sees images")
+    add_setting_arguments(parser, episodes=20)
     parser.add_argument("--out", default="bench_runs/ablations")
     args = parser.parse_args()
     root = Path(args.out) / args.ablation
     runs = Path(args.out) / "runs"
-    common = {
-        "prior": args.prior,
-        "base": args.base,
-        "base_args": json.loads(args.base_args),
-        "world_model": args.world_model,
-        "value": args.value,
-        "alpha": args.alpha,
-        "proposal_std": args.noise,
-    }
+    common = {**reasoner_options(args), "proposal_std": args.noise}
     print(
         f"ablation {args.ablation}: {args.episodes} episodes per task of {args.tasks} "
         f"(layout seeds {args.seed}...), base {args.base}, world model {args.world_model}, "

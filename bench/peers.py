@@ -18,7 +18,7 @@ the decision latency (mean and p95 of the logged search time), writes ``peers.js
 ``vlar eval`` folder under ``--out``: run the same command again to resume, or with more
 ``--episodes`` to extend.
 
-    python bench/peers.py --prior runs/main/prior [--tasks push,pick-place,...]
+    python bench/peers.py --prior runs/main/prior [--tasks reach,push,pick-place,peg-insert-side]
         [--episodes 10] [--budgets 8,24,64] [--base drifting-expert --base-args '{}']
         [--world-model simulator --value oracle] [--backend process --workers 2]
         [--out bench_runs/peers]
@@ -65,13 +65,11 @@ def planner_options(planner: str, budget: int, noise: float) -> dict:
     return {"planner": planner, "mpc": mpc}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_setting_arguments(parser: argparse.ArgumentParser, episodes: int) -> None:
+    """The options every comparison here shares: layouts, base policy, models, backend."""
     parser.add_argument("--prior", required=True, help="KDE prior folder or LeRobot dataset")
-    parser.add_argument("--tasks", default="push,pick-place,door-open,peg-insert-side")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per task")
-    parser.add_argument("--budgets", default="8,24,64")
-    parser.add_argument("--planners", default=",".join(PLANNERS))
+    parser.add_argument("--tasks", default="reach,push,pick-place,peg-insert-side")
+    parser.add_argument("--episodes", type=int, default=episodes, help="episodes per task")
     parser.add_argument("--base", default="drifting-expert")
     parser.add_argument("--base-args", default="{}")
     parser.add_argument("--world-model", default="simulator")
@@ -83,6 +81,25 @@ def main() -> None:
     parser.add_argument("--backend", default="process")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--render", action="store_true", help="a base policy that sees images")
+
+
+def reasoner_options(args) -> dict:
+    """The ``reasoner`` policy options those arguments set."""
+    return {
+        "prior": args.prior,
+        "base": args.base,
+        "base_args": json.loads(args.base_args),
+        "world_model": args.world_model,
+        "value": args.value,
+        "alpha": args.alpha,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_setting_arguments(parser, episodes=10)
+    parser.add_argument("--budgets", default="8,24,64")
+    parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--out", default="bench_runs/peers")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("VLAR_NUM_THREADS", "1")))
@@ -92,15 +109,7 @@ def main() -> None:
     unknown = sorted(set(planners) - set(PLANNERS))
     if unknown:
         raise SystemExit(f"unknown planners {unknown}: choose from {', '.join(PLANNERS)}")
-    common = {
-        "prior": args.prior,
-        "base": args.base,
-        "base_args": json.loads(args.base_args),
-        "world_model": args.world_model,
-        "value": args.value,
-        "alpha": args.alpha,
-    }
-    n_tasks = len(args.tasks.split(","))
+    common = reasoner_options(args)
     print(
         f"{args.episodes} episodes per task of {args.tasks} (layout seeds {args.seed}...), "
         f"base {args.base}, world model {args.world_model}, value {args.value}, "
@@ -118,7 +127,7 @@ def main() -> None:
         rows.append({"planner": planner or "base", "world_model_steps": budget, **row})
         print(f"  {name}: {_cell(rows[-1])}", flush=True)
     (root / "peers.json").write_text(json.dumps(rows, indent=2))
-    print(_table(rows, n_tasks * args.episodes))
+    print(_table(rows))
     _plot(rows, root / "peers.png")
     print(f"wrote {root / 'peers.json'} and {root / 'peers.png'}")
 
@@ -170,7 +179,7 @@ def _cell(row: dict) -> str:
     return text
 
 
-def _table(rows: list[dict], episodes: int) -> str:
+def _table(rows: list[dict]) -> str:
     lines = [
         "| planner | WM steps / decision | success (95% CI, successes/episodes) | "
         "decision ms (mean / p95) |",

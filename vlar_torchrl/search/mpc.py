@@ -36,17 +36,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
-from torchrl.data import NonTensor
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
 from . import counter_rng
+from .planner import RootPlannerBase, empty_search_stats, world_model_keys
 from .value_delta_env import VALUE, ValueDeltaEnv
 
 __all__ = ["MPC_METHODS", "MPCConfig", "MPCPlanner"]
@@ -108,7 +108,7 @@ class _Return(TensorDictModule):
         super().__init__(lambda v: torch.zeros_like(v), in_keys=[VALUE], out_keys=["state_value"])
 
 
-class MPCPlanner(TensorDictModuleBase):
+class MPCPlanner(RootPlannerBase):
     """CEM or MPPI from B roots, warm-started at the proposal; the MCTS planner's contract.
 
     Reads the world model's state and ``proposal_key``; writes ``action_key`` (the first
@@ -166,27 +166,13 @@ class MPCPlanner(TensorDictModuleBase):
             )
         self.action_shape = tuple(world_model.action_spec.shape)
         self.action_dim = math.prod(self.action_shape)
-        spec = world_model.full_observation_spec
-        self.state_keys = [
-            key for key in spec.keys(True, True) if not isinstance(spec[key], NonTensor)
-        ] + [key for key in world_model.state_spec.keys(True, True) if key != "action"]
+        self.state_keys = world_model_keys(world_model)[0]
         self.proposal_key = proposal_key
         self.action_key = action_key
         self.stats_key = stats_key
         self.rng_key_key = rng_key_key
         self.in_keys = list(self.state_keys) + [proposal_key]
         self.out_keys = [action_key, stats_key]
-
-    def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
-        action, stats = self.search(flat)
-        tensordict.set(self.action_key, action.reshape(*batch, *self.action_shape))
-        tensordict.set(self.stats_key, stats.reshape(batch))
-        return tensordict
 
     @torch.no_grad()
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
@@ -235,23 +221,4 @@ class MPCPlanner(TensorDictModuleBase):
 
     def empty_stats(self, batch: int) -> TensorDict:
         """Statistics of ``batch`` roots that were not searched (``chosen`` -1, zeros)."""
-        device = self.world_model.device
-        zeros = torch.zeros(batch, 1, device=device)
-        return TensorDict(
-            {
-                "child_action": torch.zeros(batch, 1, *self.action_shape, device=device),
-                "child_q": zeros,
-                "child_count": zeros.clone(),
-                "child_visits": zeros.clone(),
-                "child_value": zeros.clone(),
-                "child_log_prior": zeros.clone(),
-                "chosen": torch.full((batch,), -1, dtype=torch.long, device=device),
-                "expansions": torch.zeros(batch, dtype=torch.long, device=device),
-                "fallback": torch.zeros(batch, dtype=torch.bool, device=device),
-                "time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-                "model_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-                "value_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-            },
-            batch_size=[batch],
-            device=device,
-        )
+        return empty_search_stats(batch, 1, self.action_shape, self.world_model.device)

@@ -134,7 +134,60 @@ class MCTSConfig:
         return self.num_simulations if self.num_simulations is not None else self.max_depth
 
 
-class MCTSPlanner(TensorDictModuleBase):
+def world_model_keys(world_model: ModelBasedEnvBase) -> tuple[list, list]:
+    """``(state_keys, non_tensor_keys)`` of a world model: its tensor observations and
+    state entries (what a search stores per node), and its non-tensor observations (the
+    instruction, passed through unchanged)."""
+    spec = world_model.full_observation_spec
+    is_text = {key: isinstance(spec[key], NonTensor) for key in spec.keys(True, True)}
+    state_keys = [key for key, text in is_text.items() if not text] + [
+        key for key in world_model.state_spec.keys(True, True) if key != "action"
+    ]
+    return state_keys, [key for key, text in is_text.items() if text]
+
+
+def empty_search_stats(batch: int, num_children: int, action_shape, device) -> TensorDict:
+    """The statistics of ``batch`` roots that were not searched (``chosen`` -1, zeros),
+    with ``num_children`` root children: the keys every planner writes, so searched and
+    unsearched steps stack in a rollout."""
+    zeros = torch.zeros(batch, num_children, device=device)
+    return TensorDict(
+        {
+            "child_action": torch.zeros(batch, num_children, *action_shape, device=device),
+            "child_q": zeros,
+            "child_count": zeros.clone(),
+            "child_visits": zeros.clone(),
+            "child_value": zeros.clone(),
+            "child_log_prior": zeros.clone(),
+            "chosen": torch.full((batch,), -1, dtype=torch.long, device=device),
+            "expansions": torch.zeros(batch, dtype=torch.long, device=device),
+            "fallback": torch.zeros(batch, dtype=torch.bool, device=device),
+            "time_s": torch.zeros(batch, dtype=torch.float64, device=device),
+            "model_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
+            "value_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
+        },
+        batch_size=[batch],
+        device=device,
+    )
+
+
+class RootPlannerBase(TensorDictModuleBase):
+    """What the reasoner's planners share: ``forward`` flattens the roots, calls
+    ``search(roots) -> (action, stats)`` and writes ``action_key`` and ``stats_key``."""
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
+        action, stats = self.search(flat)
+        tensordict.set(self.action_key, action.reshape(*batch, *self.action_shape))
+        tensordict.set(self.stats_key, stats.reshape(batch))
+        return tensordict
+
+
+class MCTSPlanner(RootPlannerBase):
     """MCTS (Algorithm 1, eqs. 2 to 5) from B roots at once.
 
     Reads the roots' world-model state (the world model's observation keys) and the base
@@ -224,11 +277,7 @@ class MCTSPlanner(TensorDictModuleBase):
                 "chunk_size matching the world model's chunk"
             )
         spec = world_model.full_observation_spec
-        is_text = {key: isinstance(spec[key], NonTensor) for key in spec.keys(True, True)}
-        self.state_keys = [key for key, text in is_text.items() if not text] + [
-            key for key in world_model.state_spec.keys(True, True) if key != "action"
-        ]
-        self.non_tensor_keys = [key for key, text in is_text.items() if text]
+        self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
         self.proposal_key = proposal_key
         self.action_key = action_key
         self.stats_key = stats_key
@@ -245,18 +294,7 @@ class MCTSPlanner(TensorDictModuleBase):
         self.in_keys = list(self.state_keys) + [proposal_key]
         self.out_keys = [action_key, stats_key]
 
-    def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())
-
-    # ------------------------------------------------------------------ forward
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
-        action, stats = self.search(flat)
-        tensordict.set(self.action_key, action.reshape(*batch, *self.action_shape))
-        tensordict.set(self.stats_key, stats.reshape(batch))
-        return tensordict
-
+    # ------------------------------------------------------------------- search
     @torch.no_grad()
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
         """Search from the ``[B]`` roots of ``roots``; returns the action and the statistics.
@@ -451,25 +489,7 @@ class MCTSPlanner(TensorDictModuleBase):
         """
         k = self.config.num_children
         device = self.world_model.device
-        zeros = torch.zeros(batch, k, device=device)
-        stats = TensorDict(
-            {
-                "child_action": torch.zeros(batch, k, *self.action_shape, device=device),
-                "child_q": zeros,
-                "child_count": zeros.clone(),
-                "child_visits": zeros.clone(),
-                "child_value": zeros.clone(),
-                "child_log_prior": zeros.clone(),
-                "chosen": torch.full((batch,), -1, dtype=torch.long, device=device),
-                "expansions": torch.zeros(batch, dtype=torch.long, device=device),
-                "fallback": torch.zeros(batch, dtype=torch.bool, device=device),
-                "time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-                "model_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-                "value_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-            },
-            batch_size=[batch],
-            device=device,
-        )
+        stats = empty_search_stats(batch, k, self.action_shape, device)
         if self.image_shape is not None:
             frame = (batch, *self.image_shape)
             stats.set("chosen_image", torch.zeros(frame, dtype=torch.uint8, device=device))
