@@ -21,7 +21,7 @@ from vlar_torchrl.cli import main
 from vlar_torchrl.policies.simulated_reasoner import make_simulated_reasoner
 from vlar_torchrl.prior import KDEPrior
 from vlar_torchrl.search import MCTSConfig, MCTSPlanner
-from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+from vlar_torchrl.values import LatentProgressValue, ProgressValue, ProgressValueConfig
 from vlar_torchrl.world_models import (
     ImageWorldModel,
     ImageWorldModelConfig,
@@ -291,3 +291,61 @@ def test_reasoner_runs_on_an_image_world_model_in_the_env(tmp_path):
     assert td["reasoner", "search", "expansions"].ge(1).all()
     assert not td["reasoner", "search", "fallback"].any()
     assert torch.isfinite(td["action"]).all()
+
+
+def test_progress_head_learns_progress_and_is_the_reasoners_latent_value(demos, tmp_path):
+    head = _tiny(progress_head=True)
+    untrained = train_image_world_model(
+        _cfg(demos, tmp_path / "w0", model=head, steps=1), progress=False
+    )
+    info = train_image_world_model(
+        _cfg(demos, tmp_path / "w", model=head, steps=150), progress=False
+    )
+    # held-out successful episodes: the head orders their keyframes by progress, from the
+    # encoded frame and from the latent imagined 5 steps ahead, better than untrained
+    assert info["val_progress_keyframes"] > 3
+    assert info["val_progress_spearman"] > max(0.5, untrained["val_progress_spearman"])
+    assert info["val_progress_spearman_5"] > 0.5
+    model = ImageWorldModel.from_pretrained(tmp_path / "w")
+    assert model.config.progress_head
+    value = LatentProgressValue(model)
+    roots = TensorDict({IMAGE: _frames(3), ("observation", "state"): torch.zeros(3, 39)}, [3])
+    state = model.reset(roots)
+    v = value(state.clone())["state_value"]
+    expected = torch.sigmoid(model.networks.progress_head(state["observation", "latent"]))
+    assert v.shape == (3, 1) and torch.allclose(v, expected)
+    children = state.unsqueeze(1).expand(3, 4).clone()
+    children["action"] = torch.zeros(3, 4, 4)
+    assert value(model.step(children)["next"])["state_value"].shape == (3, 4, 1)
+
+    KDEPrior(torch.rand(200, 4) * 2 - 1).save_pretrained(tmp_path / "prior")
+    kwargs = {"prior": str(tmp_path / "prior"), "world_model": str(tmp_path / "w")}
+    env_needs = make_simulated_reasoner.env_requirements
+    assert env_needs({**kwargs, "value": "latent"})["render"] is True  # the model reads frames
+    assert "render" not in env_needs({"prior": kwargs["prior"]})
+    env = make_batched_env(
+        "reach", 2, MetaWorldConfig(image_size=SIZE, max_steps=6, return_sim_state=True)
+    )
+    search = {"num_samples": 16, "num_children": 4, "max_depth": 2}
+    policy = make_simulated_reasoner("reach", env, value="latent", search=search, **kwargs)
+    assert isinstance(policy.planner.value, LatentProgressValue)
+    assert policy.planner.value.nets is policy.planner.world_model.networks  # one network
+    td = env.rollout(3, policy, break_when_any_done=False)
+    child_value = td["reasoner", "search", "child_value"]
+    assert torch.isfinite(child_value).all() and child_value.std() > 0
+
+    # the refusals name the fix
+    with pytest.raises(ValueError, match="image world model"):
+        make_simulated_reasoner("reach", env, value="latent", prior=kwargs["prior"])
+    ImageWorldModel(_tiny()).save_pretrained(tmp_path / "no-head")
+    with pytest.raises(ValueError, match="--model.progress-head"):
+        make_simulated_reasoner(
+            "reach",
+            env,
+            value="latent",
+            prior=kwargs["prior"],
+            world_model=str(tmp_path / "no-head"),
+        )
+    state_model = StateEnsembleWorldModel()
+    with pytest.raises(TypeError, match="latent"):
+        LatentProgressValue(state_model)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
+
+import pytest
 
 from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
 
@@ -58,3 +61,16 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     for stage in ("collect", "train-policy", "collect-rollouts", "fit-prior", "train-value"):
         assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
     assert again["eval-base"] == report["eval-base"]
+
+    # a second run on the first one's demonstrations (one dataset for several base
+    # policies), without the expert's reference row
+    second = tmp_path / "second"
+    shared = replace(
+        cfg, demos=out / "demos", eval_expert=False, base_policy="drifting-expert", out=second
+    )
+    result = run_pipeline(shared, progress=False)
+    assert not (second / "demos").exists() and not (second / "eval-expert").exists()
+    assert "eval-expert" not in result and result["eval-base"]["episodes"] == 1
+    assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
+    with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
+        run_pipeline(replace(cfg, demos=tmp_path / "nothing", out=tmp_path / "x"), progress=False)

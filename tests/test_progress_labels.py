@@ -7,7 +7,12 @@ import torch
 from vlar_torchrl.envs import make_env
 
 from vlar_torchrl.policies import ScriptedExpert
-from vlar_torchrl.values.progress_labels import frame_change, keyframes, progress_labels
+from vlar_torchrl.values.progress_labels import (
+    dense_progress_labels,
+    frame_change,
+    keyframes,
+    progress_labels,
+)
 
 
 def test_the_papers_example_ten_frames():
@@ -51,3 +56,15 @@ def test_bad_input():
         progress_labels(torch.zeros(3, 1), torch.tensor([0, 0]), 0.1)
     with pytest.raises(ValueError, match="min_change"):
         keyframes(torch.zeros(2, 1), -1.0)
+
+
+def test_dense_labels_interpolate_between_keyframes_per_episode():
+    states = torch.tensor([[0.0], [0.001], [0.1], [0.1005], [0.3], [0.3002], [0.5], [0.5], [0.9]])
+    episode = torch.tensor([0, 0, 0, 0, 0, 0, 1, 1, 2])
+    index, label = progress_labels(states, episode, 0.05)
+    dense = dense_progress_labels(states, episode, 0.05)
+    assert torch.equal(dense[index], label)  # the keyframes keep their labels
+    first = dense[:6]
+    assert first[0] == 0 and first[-1] == 1 and bool((first.diff() > 0).all())
+    assert torch.allclose(first[1], torch.tensor(0.25))  # halfway between keyframes 0 and 2
+    assert dense[6:8].tolist() == [0.0, 1.0] and dense[8] == 1.0  # a one-frame episode: 1

@@ -13,7 +13,13 @@ window's actions (open loop), and every latent is decoded over ``o_t``; the loss
   the H frames the step runs through),
 * ``state_weight`` times the squared error of the open-loop state (rolled from the true
   first state, each error divided by the std of one step's change), when the model
-  predicts it.
+  predicts it,
+* ``progress_weight`` times the squared error of the progress head (eq. 7's target, in
+  [0, 1]) on every latent of the window, encoded and predicted, when the model has one
+  (``model.progress_head``): the paper's reward head on the world model's latent. The
+  labels are the value's keyframe labels (:func:`~vlar_torchrl.values.progress_labels`
+  on the frames, ``progress_min_change``) interpolated between keyframes; only episodes
+  that succeed carry them (a failed rollout's last frame is no progress 1).
 
 Episodes are split into train and held-out sets (seeded); the held-out 1-step and
 open-loop 5-step image MSE are reported next to copying the last frame, and
@@ -39,9 +45,11 @@ from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 from vlar_torchrl.data import read_images
+from vlar_torchrl.values import dense_progress_labels, progress_labels
 from vlar_torchrl.world_models import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
+from .value import spearman
 
 __all__ = [
     "TrainImageWorldModelConfig",
@@ -71,6 +79,9 @@ class TrainImageWorldModelConfig(TrainingOptions):
         consistency_weight: weight of the predicted-latent to encoded-latent distance.
         success_weight: weight of the success BCE.
         state_weight: weight of the state error (with ``model.predict_state``).
+        progress_weight: weight of the progress error (with ``model.progress_head``).
+        progress_min_change: visible change between the progress labels' keyframes
+            (mean absolute pixel change in [0, 1], as the image value's).
         grad_clip: gradient norm clipping.
         eval_starts: held-out windows scored (evenly spaced over all of them).
         strip_steps: open-loop steps shown in ``strip.png``.
@@ -87,6 +98,8 @@ class TrainImageWorldModelConfig(TrainingOptions):
     consistency_weight: float = 1.0
     success_weight: float = 1.0
     state_weight: float = 1.0
+    progress_weight: float = 1.0
+    progress_min_change: float = 0.01
     grad_clip: float = 100.0
     eval_starts: int = 1024
     strip_steps: int = 8
@@ -100,7 +113,14 @@ class TrainImageWorldModelConfig(TrainingOptions):
         for name in ("horizon", "eval_starts", "strip_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("consistency_weight", "success_weight", "state_weight", "grad_clip"):
+        for name in (
+            "consistency_weight",
+            "success_weight",
+            "state_weight",
+            "progress_weight",
+            "progress_min_change",
+            "grad_clip",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -269,6 +289,44 @@ def _strip(nets, images, state, action, episode, held, steps: int, path: Path) -
     return {"strip_episode": int(e), "strip_start_frame": start - int(rows[0]), "strip_size": size}
 
 
+@torch.no_grad()
+def _progress_metrics(nets, images, action, episode, rows, cfg) -> dict:
+    """Spearman correlation of the progress head with the progress labels on held-out
+    successful episodes: at the keyframes, from their encoded frames
+    (``val_progress_spearman``), and 5 model steps after them from the open-loop latent
+    (``val_progress_spearman_5``, what the search scores)."""
+    h = nets.config.chunk_size or 1
+    device = next(nets.parameters()).device
+    rows = rows.nonzero().reshape(-1)
+    if rows.numel() == 0:
+        return {}
+    index, label = progress_labels(images[rows], episode[rows], cfg.progress_min_change)
+    index = rows[index]
+    pred = torch.cat(
+        [
+            torch.sigmoid(nets.progress_logit(nets.encode(images[i].to(device))))
+            for i in index.split(512)
+        ]
+    ).cpu()
+    out = {"val_progress_spearman": spearman(pred, label), "val_progress_keyframes": index.numel()}
+    dense = dense_progress_labels(images[rows], episode[rows], cfg.progress_min_change)
+    target = torch.full((images.shape[0],), float("nan"))
+    target[rows] = dense
+    later = index + 5 * h
+    later_ok = later < images.shape[0]
+    start = index[later_ok]
+    start = start[episode[start] == episode[start + 5 * h]]
+    if start.numel() > 1:
+        scores = []
+        for part in start.split(256):
+            z = nets.encode(images[part].to(device))
+            for i in range(5):
+                z = nets.transition(z, _step_actions(action, part, i, h).to(device))
+            scores.append(torch.sigmoid(nets.progress_logit(z)).cpu())
+        out["val_progress_spearman_5"] = spearman(torch.cat(scores), target[start + 5 * h])
+    return out
+
+
 def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool = True) -> dict:
     """Train (or resume) the image world model; returns held-out errors, times and the
     folder."""
@@ -308,6 +366,17 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     frame_steps = h * torch.arange(k + 1)  # frame offsets of the window's model steps
     # success of model step i: any success among the H frames it runs through
     hit_rows = torch.arange(k * h).reshape(k, h)
+    progress_label = labelled = None
+    if mc.progress_head:
+        progress_label = dense_progress_labels(images, episode, cfg.progress_min_change)
+        won = torch.zeros(int(episode.max()) + 1, dtype=torch.bool)
+        won[episode[success]] = True
+        labelled = won[episode]  # rows of episodes that succeed
+        if not bool(labelled[train_rows].any()):
+            raise ValueError(
+                "the progress head learns from successful episodes, and no training "
+                "episode succeeds; add demonstrations (or train without --model.progress-head)"
+            )
 
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -350,6 +419,12 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
         if mc.predict_state:
             error = (states[:, 1:] - true_state[:, 1:]) / nets.delta_std
             loss = loss + cfg.state_weight * (error**2).mean()
+        if mc.progress_head:
+            rows = t.unsqueeze(1) + frame_steps  # [B, K + 1]
+            mask = labelled[rows].to(device).float()
+            pred_progress = torch.sigmoid(nets.progress_logit(zs.flatten(0, 1))).reshape(rows.shape)
+            error = (pred_progress - progress_label[rows].to(device)) ** 2  # eq. 7, on the latent
+            loss = loss + cfg.progress_weight * (error * mask).sum() / mask.sum().clamp_min(1.0)
         optim.zero_grad()
         loss.backward()
         if cfg.grad_clip > 0:
@@ -395,6 +470,8 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
         }
 
     metrics = held_out(val)
+    if mc.progress_head:
+        metrics.update(_progress_metrics(nets, images, action, episode, val & labelled, cfg))
     if len(cfg.data) > 1:  # each dataset's held-out episodes alone (demos vs failures)
         source = cols["dataset_index"]
         metrics["val_by_data"] = {

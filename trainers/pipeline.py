@@ -69,6 +69,11 @@ class PipelineConfig:
             :class:`~vlar_torchrl.evaluation.EvalConfig`.
         workers: worker processes (or Ray tasks) of the evaluations.
         out: folder of the run; each stage writes a sub-folder.
+        demos: an existing demonstration dataset (LeRobot folder, ``vlar collect``) to
+            use instead of collecting ``demos_per_task`` into ``out/demos``: several
+            runs (one per base policy) then share the same demonstrations.
+        eval_expert: evaluate the scripted expert (the reference row); off when another
+            run on the same layouts has it.
     """
 
     suite: str = "mw-dev"
@@ -87,6 +92,8 @@ class PipelineConfig:
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
     out: Path = Path("runs/main")
+    demos: Path | None = None
+    eval_expert: bool = True
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -107,16 +114,40 @@ class PipelineConfig:
         return parse_json_object(getattr(self, name), name)
 
 
+def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
+    result = evaluate(
+        EvalConfig(
+            policy="expert",
+            suite=cfg.suite,
+            episodes=cfg.eval_episodes,
+            seed=cfg.seed + 10_000,  # layouts unseen in the demonstrations
+            num_envs=cfg.num_envs,
+            backend=cfg.backend,
+            workers=cfg.workers,
+            out=out / "eval-expert",
+            env=MetaWorldConfig(max_steps=cfg.max_steps),
+        ),
+        progress=progress,
+    )
+    print("[eval-expert]\n" + format_table(result))
+    return result["overall"]
+
+
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     base_args, reasoner_args = cfg.json_args("base_args"), cfg.json_args("reasoner_args")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "pipeline.json").write_text(
-        json.dumps({**dataclasses.asdict(cfg), "out": str(cfg.out)}, indent=2)
+        json.dumps({**dataclasses.asdict(cfg), "out": str(cfg.out)}, indent=2, default=str)
     )
     report: dict = {}
 
-    demos = out / "demos"
+    demos = out / "demos" if cfg.demos is None else Path(cfg.demos)
+    if cfg.demos is not None and not (demos / "meta" / "info.json").exists():
+        raise FileNotFoundError(
+            f"demos={demos} is not a LeRobot dataset (no meta/info.json); collect one with "
+            "`vlar collect`, or leave demos unset to collect into the run's folder"
+        )
     if (demos / "meta" / "info.json").exists():
         print(f"[collect] {demos} exists, skipping")
         report["collect"] = {"out": str(demos), "skipped": True}
@@ -137,22 +168,10 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         )
         report["collect"] = info
 
-    result = evaluate(
-        EvalConfig(
-            policy="expert",
-            suite=cfg.suite,
-            episodes=cfg.eval_episodes,
-            seed=cfg.seed + 10_000,  # layouts unseen in the demonstrations
-            num_envs=cfg.num_envs,
-            backend=cfg.backend,
-            workers=cfg.workers,
-            out=out / "eval-expert",
-            env=MetaWorldConfig(max_steps=cfg.max_steps),
-        ),
-        progress=progress,
-    )
-    print("[eval-expert]\n" + format_table(result))
-    report["eval-expert"] = result["overall"]
+    if cfg.eval_expert:
+        report["eval-expert"] = _eval_expert(cfg, out, progress)
+    else:
+        print("[eval-expert] off (eval_expert=False)")
 
     if cfg.base_policy == "visuomotor":
         policy = out / "policy"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import json
+from pathlib import Path
 from typing import Callable
 
 __all__ = [
@@ -94,13 +95,29 @@ _lerobot.env_requirements = {"render": True}  # LeRobot's visuomotor policies se
 REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
 
 
+def _reads_frames(folder) -> bool:
+    """Whether the saved world model or value in ``folder`` starts from camera frames
+    (an image world model, an image value); ``False`` for names and unreadable folders
+    (the factory then reports them)."""
+    try:
+        meta = json.loads((Path(folder) / "config.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+    if not isinstance(meta, dict):
+        return False
+    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    return meta.get("format") == "vlar_torchrl.ImageWorldModel" or config.get("input") == "image"
+
+
 def reasoner_env_requirements(kwargs: dict) -> dict:
-    """What the reasoner needs (exact states) and what its base policy needs."""
+    """What the reasoner needs (exact states, and camera frames when its world model or
+    value reads them) and what its base policy needs."""
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
     required = getattr(base, "env_requirements", None) or {}
     if callable(required):
         required = required(kwargs.get("base_args") or {})
-    return {**required, **REASONER_ENV_REQUIREMENTS}
+    frames = any(_reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
+    return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
 
 
 _reasoner.env_requirements = reasoner_env_requirements

@@ -30,8 +30,8 @@ from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
 from vlar_torchrl.search.mpc import MPC_METHODS, MPCConfig, MPCPlanner
-from vlar_torchrl.values import OracleRewardValue, ProgressValue
-from vlar_torchrl.world_models import SimulatorWorldModel, load_world_model
+from vlar_torchrl.values import LatentProgressValue, OracleRewardValue, ProgressValue
+from vlar_torchrl.world_models import ImageWorldModel, SimulatorWorldModel, load_world_model
 
 from .registry import load_policy_factory, reasoner_env_requirements
 
@@ -84,8 +84,12 @@ def make_simulated_reasoner(
         search_every: run the search at every m-th step.
         search: fields of :class:`~vlar_torchrl.search.MCTSConfig` (``num_children``...).
         per_task_prior: when fitting from a dataset, one KDE per instruction.
-        value: ``"oracle"`` (the simulator's shaped reward) or the folder of a trained
-            :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``).
+        value: ``"oracle"`` (the simulator's shaped reward), the folder of a trained
+            :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``, state or
+            image), or ``"latent"``: the image world model's own progress head on its
+            latent (:class:`~vlar_torchrl.values.LatentProgressValue`, the paper's
+            reward head; needs an image world model trained with
+            ``--model.progress-head``).
         world_model: ``"simulator"`` (exact Meta-World branches) or the folder of a
             trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
             (``vlar train world-model``) or
@@ -141,6 +145,11 @@ def make_simulated_reasoner(
             steps_after_success=0,
         )
 
+    if value == "latent" and world_model == "simulator":
+        raise ValueError(
+            'value "latent" is the image world model\'s progress head: pass "world_model": '
+            "the folder of an image world model trained with --model.progress-head"
+        )
     if world_model == "simulator":
         # a pool of one env per episode being searched (each stays on its episode's scene)
         batch = 1 if env is None else max(1, env.batch_size.numel())
@@ -152,11 +161,18 @@ def make_simulated_reasoner(
                 'does not predict; pass a trained value ("value": FOLDER)'
             )
         model = load_world_model(world_model)  # a state or an image world model
-    scorer = (
-        OracleRewardValue(reward_scale=10.0)
-        if value == "oracle"
-        else ProgressValue.from_pretrained(value).eval()
-    )
+    if value == "oracle":
+        scorer = OracleRewardValue(reward_scale=10.0)
+    elif value == "latent":
+        if not isinstance(model, ImageWorldModel):
+            raise ValueError(
+                f'value "latent" reads an image world model\'s latent, but {world_model} holds '
+                f"a {type(model).__name__}; train one with `vlar train image-world-model "
+                "--model.progress-head`"
+            )
+        scorer = LatentProgressValue(model).eval()
+    else:
+        scorer = ProgressValue.from_pretrained(value).eval()
     if planner != "mcts":
         search_planner = MPCPlanner(model, scorer, mpc_config)
         return VLAReasoner(base_policy, config=config, planner=search_planner)

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from .latent_progress import LatentProgressValue
 from .oracle import OracleRewardValue
-from .progress_labels import keyframes, progress_labels
+from .progress_labels import dense_progress_labels, keyframes, progress_labels
 from .progress_value import ProgressValue, ProgressValueConfig
 
 __all__ = [
+    "LatentProgressValue",
     "OracleRewardValue",
     "ProgressValue",
     "ProgressValueConfig",
+    "dense_progress_labels",
     "keyframes",
     "progress_labels",
 ]

@@ -15,13 +15,15 @@ Examples:
     >>> index, label = progress_labels(states, torch.zeros(6, dtype=torch.long), 0.05)
     >>> index.tolist(), label.tolist()
     ([0, 2, 5], [0.0, 0.5, 1.0])
+    >>> [round(x, 3) for x in dense_progress_labels(states, torch.zeros(6), 0.05).tolist()]
+    [0.0, 0.25, 0.5, 0.667, 0.833, 1.0]
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["frame_change", "keyframes", "progress_labels"]
+__all__ = ["dense_progress_labels", "frame_change", "keyframes", "progress_labels"]
 
 
 def frame_change(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -96,3 +98,28 @@ def progress_labels(
         indices.append(kept + start)
         start += count
     return torch.cat(indices), torch.cat(labels).float()
+
+
+def dense_progress_labels(
+    frames: torch.Tensor, episode_index: torch.Tensor, min_change: float
+) -> torch.Tensor:
+    """A progress label ``[n]`` for every row: :func:`progress_labels` at the keyframes,
+    linearly interpolated in time between them (for heads trained on every frame, such
+    as the image world model's progress head)."""
+    index, label = progress_labels(frames, episode_index, min_change)
+    episode_index = torch.as_tensor(episode_index).reshape(-1)
+    rows = torch.arange(frames.shape[0])
+    dense = torch.empty(frames.shape[0])
+    kept_episode = episode_index[index]
+    for e in torch.unique_consecutive(episode_index).tolist():
+        at = (kept_episode == e).nonzero().reshape(-1)
+        kept, value = index[at].float(), label[at]
+        mine = rows[episode_index == e]
+        if kept.numel() == 1:
+            dense[mine] = value
+            continue
+        # segment of each row between kept frames j and j + 1, then the line between them
+        j = (torch.searchsorted(kept, mine.float(), right=True) - 1).clamp(0, kept.numel() - 2)
+        w = (mine.float() - kept[j]) / (kept[j + 1] - kept[j])
+        dense[mine] = value[j] + w.clamp(0, 1) * (value[j + 1] - value[j])
+    return dense

@@ -18,9 +18,13 @@ latent model on 64 px frames:
   "Unsupervised learning for physical interaction through video prediction").
   ``"composite"`` blends the painted pixels over the unwarped first frame, ``"full"``
   paints the whole frame;
-* heads: a success logit of the latent and, optionally, the next 39-d state as a
+* heads: a success logit of the latent; optionally the next 39-d state as a
   residual of the current state, from the next latent, the state and the action (the
-  root's state is the env's own, so imagined states start exact).
+  root's state is the env's own, so imagined states start exact); and optionally
+  (``progress_head``) a task-progress logit of the latent, the paper's reward head on
+  the world model's tokens, read by
+  :class:`~vlar_torchrl.values.LatentProgressValue` in place of a separate value
+  network.
 
 The state of the env is ``("observation", "latent")`` plus the frame the search started
 from, ``("observation", "context")`` (and, with ``predict_state``, its state
@@ -107,6 +111,8 @@ class ImageWorldModelConfig:
             the roots' states).
         state_dim: width of the state.
         success_threshold: predicted success probability at which a branch ends.
+        progress_head: add a head predicting task progress in [0, 1] from the latent
+            (trained on the demonstrations' progress labels with the model).
     """
 
     image_size: int = 64
@@ -121,6 +127,7 @@ class ImageWorldModelConfig:
     predict_state: bool = True
     state_dim: int = 39
     success_threshold: float = 0.5
+    progress_head: bool = False
 
     def validate(self) -> None:
         for name in ("latent_dim", "channels", "hidden", "layers", "action_dim", "state_dim"):
@@ -157,7 +164,8 @@ def _mlp(fan_in: int, hidden: int, fan_out: int, layers: int = 1) -> nn.Sequenti
 
 
 class ImageLatentModel(nn.Module):
-    """The networks: encoder, residual latent dynamics, decoder, success and state heads.
+    """The networks: encoder, residual latent dynamics, decoder; success, state and
+    progress heads.
 
     Images go in and out as ``[N, 3, S, S]``: uint8 (or float in [0, 1]) in, float in
     [0, 1] out (unclamped while training, see :meth:`decode`). The state head's
@@ -189,6 +197,7 @@ class ImageLatentModel(nn.Module):
         nn.init.zeros_(self.dynamics[-1].weight)  # starts as the identity (z' = z)
         nn.init.zeros_(self.dynamics[-1].bias)
         self.success_head = _mlp(z, config.hidden, 1)
+        self.progress_head = _mlp(z, config.hidden, 1) if config.progress_head else None
         self.state_head = None
         if config.predict_state:
             fan_in = z + config.state_dim + config.action_width
@@ -253,6 +262,15 @@ class ImageLatentModel(nn.Module):
     def success_logit(self, latent: torch.Tensor) -> torch.Tensor:
         """Success logits ``[N]``."""
         return self.success_head(latent).squeeze(-1)
+
+    def progress_logit(self, latent: torch.Tensor) -> torch.Tensor:
+        """Task-progress logits ``[N]`` of latents ``[N, Z]`` (needs ``progress_head``)."""
+        if self.progress_head is None:
+            raise ValueError(
+                "this model has no progress head (progress_head=False); train one with "
+                "`vlar train image-world-model --model.progress-head`"
+            )
+        return self.progress_head(latent).squeeze(-1)
 
     def next_state(
         self, next_latent: torch.Tensor, state: torch.Tensor, action: torch.Tensor

@@ -1,0 +1,181 @@
+"""The main table (the paper's Table I on our benchmark): two base policies, alone and
+with the reasoner on the learned and on the simulator world model.
+
+Stages, each skipped (or resumed) when run again, all under ``--out``:
+
+1. ``demos``: ``--demos-per-task`` scripted demonstrations of every task of ``--suite``
+   (a LeRobot dataset, ``vlar collect``), shared by everything below;
+2. ``act``: LeRobot's ACT trained on them by LeRobot's own trainer (``vlar train
+   lerobot --policy act``, ``--act-steps``);
+3. ``bc`` and ``act-eval``: the main job's pipeline (:mod:`vlar_torchrl.trainers.pipeline`)
+   once per base policy, on the shared demonstrations: the behaviour-cloned visuomotor
+   policy (trained there), then ACT; each fits the prior, trains the progress value and
+   the state world model (on the demonstrations and its base policy's failures), and
+   evaluates the base policy, the reasoner on the simulator world model with the learned
+   value, and the reasoner on the learned world model and value, on the same
+   ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
+   demonstrations; the scripted expert is evaluated once, as the reference row;
+4. ``report``: one ``vlar report`` of the seven runs (per task success with 95% Wilson
+   intervals, paired outcomes against each base), and ``main_table.md`` /
+   ``main_table.json``: success per task and overall for every setting.
+
+Run the same command with more ``--episodes`` to extend every evaluation with the next
+layouts (the trained parts are kept).
+
+    python bench/main_table.py --episodes 50 [--out bench_runs/main-table]
+        [--max-steps 300] [--backend process --workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from vlar_torchrl.trainers.collect import CollectConfig, collect  # noqa: E402
+from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot  # noqa: E402
+from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline  # noqa: E402
+
+from vlar_torchrl.evaluation.report import ReportConfig, write_report  # noqa: E402
+from vlar_torchrl.evaluation.stats import wilson_interval  # noqa: E402
+
+#: (folder under --out, row label) of the table's columns, in order
+SETTINGS = (
+    ("bc/eval-expert", "scripted expert"),
+    ("bc/eval-base", "BC"),
+    ("bc/eval-reasoner-learned", "BC + reasoner (learned WM)"),
+    ("bc/eval-reasoner", "BC + reasoner (simulator)"),
+    ("act-eval/eval-base", "ACT"),
+    ("act-eval/eval-reasoner-learned", "ACT + reasoner (learned WM)"),
+    ("act-eval/eval-reasoner", "ACT + reasoner (simulator)"),
+)
+
+
+def _cell(successes: int, episodes: int) -> str:
+    low, high = wilson_interval(successes, episodes)
+    rate = successes / episodes if episodes else float("nan")
+    return f"{100 * rate:.0f} [{100 * low:.0f}, {100 * high:.0f}]"
+
+
+def main_table(out: Path) -> tuple[str, dict]:
+    """Markdown table (task rows, setting columns: success % [95% CI]) and its data."""
+    results = {}
+    for folder, label in SETTINGS:
+        path = out / folder / "results.json"
+        if path.exists():
+            results[label] = json.loads(path.read_text())
+    labels = list(results)
+    tasks = sorted({t for r in results.values() for t in r["tasks"]})
+    lines = [
+        "| task | " + " | ".join(labels) + " |",
+        "|---|" + "---:|" * len(labels),
+    ]
+    for task in tasks + ["overall"]:
+        cells = []
+        for label in labels:
+            r = results[label]["overall"] if task == "overall" else results[label]["tasks"][task]
+            cells.append(_cell(r["successes"], r["episodes"]))
+        name = "**overall**" if task == "overall" else task.removesuffix("-v3")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    episodes = {label: results[label]["overall"]["episodes"] for label in labels}
+    lines.append("")
+    lines.append("episodes per setting: " + ", ".join(f"{k} {v}" for k, v in episodes.items()))
+    data = {
+        label: {
+            "overall": results[label]["overall"],
+            "tasks": {t: results[label]["tasks"][t] for t in tasks},
+        }
+        for label in labels
+    }
+    return "\n".join(lines) + "\n", data
+
+
+def run(args: argparse.Namespace) -> None:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    demos, act = out / "demos", out / "act"
+    (out / "main_table_config.json").write_text(json.dumps(vars(args), indent=2, default=str))
+    if (demos / "meta" / "info.json").exists():
+        print(f"[demos] {demos} exists, skipping")
+    else:
+        info = collect(
+            CollectConfig(
+                suite=args.suite, episodes_per_task=args.demos_per_task, out=demos, seed=0
+            )
+        )
+        print(f"[demos] {info['episodes']} episodes, {info['frames']} frames -> {demos}")
+    if (act / "pretrained_model").exists():
+        print(f"[act] {act} exists, skipping")
+    else:
+        info = train_lerobot(
+            TrainLeRobotConfig(policy="act", data=demos, out=act, steps=args.act_steps)
+        )
+        print(f"[act] {info.get('seconds', float('nan')):.0f} s -> {act}")
+    common = dict(
+        suite=args.suite,
+        eval_episodes=args.episodes,
+        max_steps=args.max_steps,
+        backend=args.backend,
+        workers=args.workers,
+        demos=demos,
+        policy_steps=args.policy_steps,
+        world_model_steps=args.world_model_steps,
+        rollouts_per_task=args.rollouts_per_task,
+    )
+    for name, policy, base_args, expert in (
+        ("bc", "visuomotor", {}, True),
+        ("act-eval", "lerobot", {"path": str(act)}, False),
+    ):
+        print(f"[{name}] the pipeline around {policy}")
+        run_pipeline(
+            PipelineConfig(
+                **common,
+                base_policy=policy,
+                base_args=json.dumps(base_args),
+                eval_expert=expert,
+                out=out / name,
+            )
+        )
+    folders = [out / f for f, _ in SETTINGS]
+    write_report(
+        ReportConfig(
+            runs=folders,
+            names=[label for _, label in SETTINGS],
+            baseline=1,
+            out=out / "report",
+            title="Main table: two base policies, alone and with the reasoner",
+            overwrite=True,
+        )
+    )
+    table, data = main_table(out)
+    (out / "main_table.md").write_text(table)
+    (out / "main_table.json").write_text(json.dumps(data, indent=2))
+    print(table)
+    print(f"[report] {out / 'report' / 'report.md'}")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    defaults = PipelineConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="bench_runs/main-table")
+    p.add_argument("--suite", default="mw-dev")
+    p.add_argument("--episodes", type=int, default=50, help="evaluation layouts per task")
+    p.add_argument("--demos-per-task", type=int, default=50)
+    p.add_argument("--act-steps", type=int, default=3000)
+    p.add_argument("--policy-steps", type=int, default=5000, help="BC steps")
+    p.add_argument("--world-model-steps", type=int, default=10_000)
+    p.add_argument("--rollouts-per-task", type=int, default=5)
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))
+    p.add_argument("--workers", type=int, default=defaults.workers)
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.demos_per_task < 1:
+        p.error("--episodes and --demos-per-task must be >= 1")
+    return args
+
+
+if __name__ == "__main__":
+    run(parse_args())
