@@ -115,10 +115,13 @@ def main() -> None:
     root = Path(args.out) / args.ablation
     runs = Path(args.out) / "runs"
     common = {**reasoner_options(args), "proposal_std": args.noise}
+    models = f"world model {args.world_model}, value {args.value}"
+    if args.ablation == "value":
+        models = f"world model {args.image_world_model}, value per setting"
     print(
         f"ablation {args.ablation}: {args.episodes} episodes per task of {args.tasks} "
-        f"(layout seeds {args.seed}...), base {args.base}, world model {args.world_model}, "
-        f"value {args.value}, {args.backend} backend x {args.workers}",
+        f"(layout seeds {args.seed}...), base {args.base}, {models}, "
+        f"{args.backend} backend x {args.workers}",
         flush=True,
     )
     rows, folders = [], []

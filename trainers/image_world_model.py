@@ -312,10 +312,8 @@ def _progress_metrics(nets, images, action, episode, rows, cfg) -> dict:
     dense = dense_progress_labels(images[rows], episode[rows], cfg.progress_min_change)
     target = torch.full((images.shape[0],), float("nan"))
     target[rows] = dense
-    later = index + 5 * h
-    later_ok = later < images.shape[0]
-    start = index[later_ok]
-    start = start[episode[start] == episode[start + 5 * h]]
+    start = index[index + 5 * h < images.shape[0]]
+    start = start[episode[start] == episode[start + 5 * h]]  # 5 steps left in the episode
     if start.numel() > 1:
         scores = []
         for part in start.split(256):

@@ -161,6 +161,12 @@ def main(argv: list[str] | None = None) -> int:
                 f" over {info['val_windows']} windows of {info['val_episodes']} episodes; "
                 f"frames: {info['out']}/strip.png -> {info['out']}"
             )
+            if "val_progress_spearman" in info:
+                print(
+                    f"  progress head: held-out Spearman {info['val_progress_spearman']:.3f} "
+                    f"from encoded frames, {info.get('val_progress_spearman_5', float('nan')):.3f}"
+                    " from latents imagined 5 steps ahead"
+                )
             for root, e in info.get("val_by_data", {}).items():
                 print(
                     f"  held-out episodes of {root}: 1 step {e['val_mse_1']:.3g} (copy last "
