@@ -99,7 +99,8 @@ def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
     parts += [f"proposal-{proposal}"] if proposal != "kde" else []
     parts += [f"every-{every}"] if every != 1 else []
     parts += [f"{short.get(k, k)}-{v}" for k, v in sorted(search.items())]
-    parts = [f"image-wm_value-{options['value']}"] * ("value" in options) + parts
+    if "value" in options:
+        parts = [f"image-wm_value-{options['value']}", *parts]
     return "_".join(parts) or "default", full
 
 
