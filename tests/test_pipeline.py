@@ -6,7 +6,6 @@ import json
 from dataclasses import replace
 
 import pytest
-
 from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
 
 from vlar_torchrl.data import read_columns
