@@ -57,7 +57,7 @@ ABLATIONS = {
     "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4, 8)],
     "value": [(f"{v} value", {"value": v}) for v in ("image", "latent", "state")],
 }
-#: the value ablation's folders: (option naming the folder, what it must hold)
+#: the value ablation's trained values: kind -> the argument naming its folder
 VALUE_FOLDERS = {"image": "image_value", "state": "state_value"}
 
 

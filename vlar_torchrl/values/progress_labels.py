@@ -107,19 +107,12 @@ def dense_progress_labels(
     linearly interpolated in time between them (for heads trained on every frame, such
     as the image world model's progress head)."""
     index, label = progress_labels(frames, episode_index, min_change)
-    episode_index = torch.as_tensor(episode_index).reshape(-1)
-    rows = torch.arange(frames.shape[0])
-    dense = torch.empty(frames.shape[0])
-    kept_episode = episode_index[index]
-    for e in torch.unique_consecutive(episode_index).tolist():
-        at = (kept_episode == e).nonzero().reshape(-1)
-        kept, value = index[at].float(), label[at]
-        mine = rows[episode_index == e]
-        if kept.numel() == 1:
-            dense[mine] = value
-            continue
-        # segment of each row between kept frames j and j + 1, then the line between them
-        j = (torch.searchsorted(kept, mine.float(), right=True) - 1).clamp(0, kept.numel() - 2)
-        w = (mine.float() - kept[j]) / (kept[j + 1] - kept[j])
-        dense[mine] = value[j] + w.clamp(0, 1) * (value[j + 1] - value[j])
-    return dense
+    rows = torch.arange(frames.shape[0], dtype=torch.float32)
+    kept = index.float()
+    if kept.numel() == 1:
+        return label.expand(frames.shape[0]).clone()
+    # the last keyframe at or before each row is in the row's episode (every episode's
+    # first and last frames are keyframes): the line from it to the next keyframe
+    j = (torch.searchsorted(kept, rows, right=True) - 1).clamp(0, kept.numel() - 2)
+    w = ((rows - kept[j]) / (kept[j + 1] - kept[j])).clamp(0, 1)
+    return label[j] + w * (label[j + 1] - label[j])
