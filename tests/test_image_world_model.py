@@ -349,3 +349,31 @@ def test_progress_head_learns_progress_and_is_the_reasoners_latent_value(demos, 
     state_model = StateEnsembleWorldModel()
     with pytest.raises(TypeError, match="latent"):
         LatentProgressValue(state_model)
+
+
+def test_scene_decoder_makes_the_latent_describe_the_frame(demos, tmp_path):
+    scene = _tiny(scene_decoder=True)
+    untrained = train_image_world_model(
+        _cfg(demos, tmp_path / "w0", model=scene, steps=1), progress=False
+    )
+    info = train_image_world_model(
+        _cfg(demos, tmp_path / "w", model=scene, steps=400), progress=False
+    )
+    # held-out frames painted from their own latent alone are closer than painted from
+    # another frame's latent: the latent describes its frame; and training helped
+    assert info["val_scene_mse"] < 0.9 * info["val_scene_mse_shuffled"]
+    assert info["val_scene_mse"] < 0.5 * untrained["val_scene_mse"]
+    model = ImageWorldModel.from_pretrained(tmp_path / "w")
+    nets = model.networks
+    painted = nets.decode_scene(nets.encode(_frames(2)))
+    assert painted.shape == (2, 3, SIZE, SIZE)
+    # a training loss only: the search's step gives the same keys as without it
+    roots = TensorDict({IMAGE: _frames(2), ("observation", "state"): torch.zeros(2, 39)}, [2])
+    children = model.reset(roots).unsqueeze(1).expand(2, 3).clone()
+    children["action"] = torch.zeros(2, 3, 4)
+    plain = ImageWorldModel(_tiny()).reset(roots).unsqueeze(1).expand(2, 3).clone()
+    plain["action"] = torch.zeros(2, 3, 4)
+    keys = set(model.step(children)["next"].keys(True, True))
+    assert keys == set(ImageWorldModel(_tiny()).step(plain)["next"].keys(True, True))
+    with pytest.raises(ValueError, match="--model.scene-decoder"):
+        ImageWorldModel(_tiny()).networks.decode_scene(torch.zeros(1, 32))

@@ -19,7 +19,10 @@ window's actions (open loop), and every latent is decoded over ``o_t``; the loss
   (``model.progress_head``): the paper's reward head on the world model's latent. The
   labels are the value's keyframe labels (:func:`~vlar_torchrl.values.progress_labels`
   on the frames, ``progress_min_change``) interpolated between keyframes; only episodes
-  that succeed carry them (a failed rollout's last frame is no progress 1).
+  that succeed carry them (a failed rollout's last frame is no progress 1),
+* ``scene_weight`` times the image error of the scene decoder (the frame painted from
+  the latent alone) on every latent of the window, when the model has one
+  (``model.scene_decoder``), so that the latent describes the scene.
 
 Episodes are split into train and held-out sets (seeded); the held-out 1-step and
 open-loop 5-step image MSE are reported next to copying the last frame, and
@@ -82,6 +85,8 @@ class TrainImageWorldModelConfig(TrainingOptions):
         progress_weight: weight of the progress error (with ``model.progress_head``).
         progress_min_change: visible change between the progress labels' keyframes
             (mean absolute pixel change in [0, 1], as the image value's).
+        scene_weight: weight of the scene decoder's image error (with
+            ``model.scene_decoder``).
         grad_clip: gradient norm clipping.
         eval_starts: held-out windows scored (evenly spaced over all of them).
         strip_steps: open-loop steps shown in ``strip.png``.
@@ -100,6 +105,7 @@ class TrainImageWorldModelConfig(TrainingOptions):
     state_weight: float = 1.0
     progress_weight: float = 1.0
     progress_min_change: float = 0.01
+    scene_weight: float = 1.0
     grad_clip: float = 100.0
     eval_starts: int = 1024
     strip_steps: int = 8
@@ -119,6 +125,7 @@ class TrainImageWorldModelConfig(TrainingOptions):
             "state_weight",
             "progress_weight",
             "progress_min_change",
+            "scene_weight",
             "grad_clip",
         ):
             if not getattr(self, name) >= 0:
@@ -290,6 +297,29 @@ def _strip(nets, images, state, action, episode, held, steps: int, path: Path) -
 
 
 @torch.no_grad()
+def _scene_metrics(nets, images: torch.Tensor, count: int) -> dict:
+    """Mean squared pixel error (in [0, 1]) of the scene decoder on held-out frames
+    (``count`` evenly spaced) painted from their own latent (``val_scene_mse``), from
+    another of these frames' latent (``val_scene_mse_shuffled``: the gap is what the latent
+    says about its own frame), and of their mean frame (``val_scene_mse_mean_frame``)."""
+    device = next(nets.parameters()).device
+    rows = torch.linspace(0, images.shape[0] - 1, min(count, images.shape[0])).long()
+    real = images[rows].float() / 255.0
+    latent = torch.cat([nets.encode(images[i].to(device)) for i in rows.split(256)])
+    shuffled = latent[torch.randperm(latent.shape[0], generator=torch.Generator().manual_seed(0))]
+
+    def error(z: torch.Tensor) -> float:
+        painted = torch.cat([nets.decode_scene(part).clamp(0, 1).cpu() for part in z.split(256)])
+        return float(((painted - real) ** 2).mean())
+
+    return {
+        "val_scene_mse": error(latent),
+        "val_scene_mse_shuffled": error(shuffled),
+        "val_scene_mse_mean_frame": float(((real.mean(0) - real) ** 2).mean()),
+    }
+
+
+@torch.no_grad()
 def _progress_metrics(nets, images, action, episode, rows, cfg) -> dict:
     """Spearman correlation of the progress head with the progress labels on held-out
     successful episodes: at the keyframes, from their encoded frames
@@ -404,6 +434,10 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
         zs, states = _rollout(nets, context, first_state, action, t, k)  # [B, K + 1, ...]
         pred = _decode(nets, zs, context, states)
         image_loss = ((pred - target.reshape(pred.shape)) ** 2).sum((1, 2, 3)).mean()
+        if mc.scene_decoder:
+            scene = nets.decode_scene(zs.flatten(0, 1))
+            scene_loss = ((scene - target.reshape(scene.shape)) ** 2).sum((1, 2, 3)).mean()
+            image_loss = image_loss + cfg.scene_weight * scene_loss
         with torch.no_grad():
             encoded = nets.encode(frames[:, 1:].reshape(-1, *frames.shape[2:]))
         consistency = ((zs[:, 1:].reshape(encoded.shape) - encoded) ** 2).sum(-1).mean()
@@ -470,6 +504,8 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     metrics = held_out(val)
     if mc.progress_head:
         metrics.update(_progress_metrics(nets, images, action, episode, val & labelled, cfg))
+    if mc.scene_decoder:
+        metrics.update(_scene_metrics(nets, images[val], cfg.eval_starts))
     if len(cfg.data) > 1:  # each dataset's held-out episodes alone (demos vs failures)
         source = cols["dataset_index"]
         metrics["val_by_data"] = {

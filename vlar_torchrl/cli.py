@@ -167,6 +167,12 @@ def main(argv: list[str] | None = None) -> int:
                     f"from encoded frames, {info.get('val_progress_spearman_5', float('nan')):.3f}"
                     " from latents imagined 5 steps ahead"
                 )
+            if "val_scene_mse" in info:
+                print(
+                    f"  scene decoder: held-out pixel MSE {info['val_scene_mse']:.3g} from the "
+                    f"frame's latent alone, {info['val_scene_mse_shuffled']:.3g} from another "
+                    f"frame's (the mean frame: {info['val_scene_mse_mean_frame']:.3g})"
+                )
             for root, e in info.get("val_by_data", {}).items():
                 print(
                     f"  held-out episodes of {root}: 1 step {e['val_mse_1']:.3g} (copy last "

@@ -24,7 +24,12 @@ latent model on 64 px frames:
   (``progress_head``) a task-progress logit of the latent, the paper's reward head on
   the world model's tokens, read by
   :class:`~vlar_torchrl.values.LatentProgressValue` in place of a separate value
-  network.
+  network;
+* optionally (``scene_decoder``) a second ``ObsDecoder`` painting the whole frame from
+  the latent alone, a training loss only (the search never calls it). The warp decoder
+  copies the static scene from the first frame and moves it with a flow read from the
+  latent and the state change, so nothing makes the latent describe the scene; a head
+  reading the latent (the progress head) needs it to, and this loss makes it.
 
 The state of the env is ``("observation", "latent")`` plus the frame the search started
 from, ``("observation", "context")`` (and, with ``predict_state``, its state
@@ -113,6 +118,8 @@ class ImageWorldModelConfig:
         success_threshold: predicted success probability at which a branch ends.
         progress_head: add a head predicting task progress in [0, 1] from the latent
             (trained on the demonstrations' progress labels with the model).
+        scene_decoder: add a decoder of the whole frame from the latent alone, trained
+            with the model (``scene_weight``) so that the latent describes the scene.
     """
 
     image_size: int = 64
@@ -128,6 +135,7 @@ class ImageWorldModelConfig:
     state_dim: int = 39
     success_threshold: float = 0.5
     progress_head: bool = False
+    scene_decoder: bool = False
 
     def validate(self) -> None:
         for name in ("latent_dim", "channels", "hidden", "layers", "action_dim", "state_dim"):
@@ -198,6 +206,9 @@ class ImageLatentModel(nn.Module):
         nn.init.zeros_(self.dynamics[-1].bias)
         self.success_head = _mlp(z, config.hidden, 1)
         self.progress_head = _mlp(z, config.hidden, 1) if config.progress_head else None
+        self.scene_decoder = None
+        if config.scene_decoder:
+            self.scene_decoder = ObsDecoder(channels=c, num_layers=4, latent_dim=z, out_channels=3)
         self.state_head = None
         if config.predict_state:
             fan_in = z + config.state_dim + config.action_width
@@ -258,6 +269,19 @@ class ImageLatentModel(nn.Module):
             grid = grid.to(flow) + flow.permute(0, 2, 3, 1)
             first = F.grid_sample(first, grid, padding_mode="border", align_corners=True)
         return mask * rgb + (1.0 - mask) * first
+
+    def decode_scene(self, latent: torch.Tensor) -> torch.Tensor:
+        """Frames ``[N, 3, S, S]`` (float, about [0, 1], not clamped) painted from latents
+        ``[N, Z]`` alone (needs ``scene_decoder``)."""
+        if self.scene_decoder is None:
+            raise ValueError(
+                "this model has no scene decoder (scene_decoder=False); train one with "
+                "`vlar train image-world-model --model.scene-decoder`"
+            )
+        out = self.scene_decoder(latent, latent[..., :0]) + 0.5
+        if self.config.image_size != NET_SIZE:
+            out = F.interpolate(out, size=self.config.image_size, mode="bilinear")
+        return out
 
     def success_logit(self, latent: torch.Tensor) -> torch.Tensor:
         """Success logits ``[N]``."""
