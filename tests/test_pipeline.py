@@ -46,6 +46,10 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         ]
     )
     assert args["world_model"] == str(out / "world-model") and args["base"] == "visuomotor"
+    # every evaluation, the expert's reference row included, ran the same layouts
+    stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
+    seeds = {json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in stages}
+    assert len(seeds) == 1
     table = (out / "comparison.txt").read_text()
     assert "simulator+value" in table and "learned wm+value" in table
     markdown = (out / "report" / "report.md").read_text()

@@ -114,13 +114,19 @@ class PipelineConfig:
         return parse_json_object(getattr(self, name), name)
 
 
+#: evaluation layouts are seeds ``seed + EVAL_SEED_OFFSET`` on: unseen in the
+#: demonstrations (seeds ``seed`` on) and the rollouts (``seed + 30000`` on), and the same
+#: for every evaluation, so that they pair by layout
+EVAL_SEED_OFFSET = 20_000
+
+
 def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     result = evaluate(
         EvalConfig(
             policy="expert",
             suite=cfg.suite,
             episodes=cfg.eval_episodes,
-            seed=cfg.seed + 10_000,  # layouts unseen in the demonstrations
+            seed=cfg.seed + EVAL_SEED_OFFSET,  # the layouts of the other evaluations
             num_envs=cfg.num_envs,
             backend=cfg.backend,
             workers=cfg.workers,
@@ -288,7 +294,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 policy_args=json.dumps(args, sort_keys=True),
                 suite=cfg.suite,
                 episodes=cfg.eval_episodes,
-                seed=cfg.seed + 20_000,
+                seed=cfg.seed + EVAL_SEED_OFFSET,
                 num_envs=cfg.num_envs,
                 backend=cfg.backend,
                 workers=cfg.workers,
