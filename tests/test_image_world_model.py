@@ -54,6 +54,17 @@ def _cfg(demos, out, **kw):
     return TrainImageWorldModelConfig(**{**base, **kw})
 
 
+def _untrained_and_trained(demos, tmp_path, model: ImageWorldModelConfig, steps: int):
+    """Metrics of ``model`` after 1 training step and after ``steps``."""
+    untrained = train_image_world_model(
+        _cfg(demos, tmp_path / "w0", model=model, steps=1), progress=False
+    )
+    trained = train_image_world_model(
+        _cfg(demos, tmp_path / "w", model=model, steps=steps), progress=False
+    )
+    return untrained, trained
+
+
 def _frames(n: int, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, 256, (n, 3, SIZE, SIZE), dtype=torch.uint8, generator=g)
@@ -162,8 +173,7 @@ def test_save_load_round_trip_and_refusals(tmp_path):
 
 
 def test_trainer_learns_writes_a_strip_and_loads_back(demos, tmp_path):
-    untrained = train_image_world_model(_cfg(demos, tmp_path / "w0", steps=1), progress=False)
-    info = train_image_world_model(_cfg(demos, tmp_path / "w", steps=150), progress=False)
+    untrained, info = _untrained_and_trained(demos, tmp_path, _tiny(), 150)
     assert info["final_loss"] < 0.9 * info["first_loss"]
     # held-out episodes: better than copying the last frame, and than before training
     assert info["val_mse_1"] < info["val_mse_1_copy_last"]
@@ -294,13 +304,7 @@ def test_reasoner_runs_on_an_image_world_model_in_the_env(tmp_path):
 
 
 def test_progress_head_learns_progress_and_is_the_reasoners_latent_value(demos, tmp_path):
-    head = _tiny(progress_head=True)
-    untrained = train_image_world_model(
-        _cfg(demos, tmp_path / "w0", model=head, steps=1), progress=False
-    )
-    info = train_image_world_model(
-        _cfg(demos, tmp_path / "w", model=head, steps=150), progress=False
-    )
+    untrained, info = _untrained_and_trained(demos, tmp_path, _tiny(progress_head=True), 150)
     # held-out successful episodes: the head orders their keyframes by progress, from the
     # encoded frame and from the latent imagined 5 steps ahead, better than untrained
     assert info["val_progress_keyframes"] > 3
@@ -352,13 +356,7 @@ def test_progress_head_learns_progress_and_is_the_reasoners_latent_value(demos, 
 
 
 def test_scene_decoder_makes_the_latent_describe_the_frame(demos, tmp_path):
-    scene = _tiny(scene_decoder=True)
-    untrained = train_image_world_model(
-        _cfg(demos, tmp_path / "w0", model=scene, steps=1), progress=False
-    )
-    info = train_image_world_model(
-        _cfg(demos, tmp_path / "w", model=scene, steps=400), progress=False
-    )
+    untrained, info = _untrained_and_trained(demos, tmp_path, _tiny(scene_decoder=True), 400)
     # held-out frames painted from their own latent alone are closer than painted from
     # another frame's latent: the latent describes its frame; and training helped
     assert info["val_scene_mse"] < 0.9 * info["val_scene_mse_shuffled"]
@@ -369,11 +367,13 @@ def test_scene_decoder_makes_the_latent_describe_the_frame(demos, tmp_path):
     assert painted.shape == (2, 3, SIZE, SIZE)
     # a training loss only: the search's step gives the same keys as without it
     roots = TensorDict({IMAGE: _frames(2), ("observation", "state"): torch.zeros(2, 39)}, [2])
-    children = model.reset(roots).unsqueeze(1).expand(2, 3).clone()
-    children["action"] = torch.zeros(2, 3, 4)
-    plain = ImageWorldModel(_tiny()).reset(roots).unsqueeze(1).expand(2, 3).clone()
-    plain["action"] = torch.zeros(2, 3, 4)
-    keys = set(model.step(children)["next"].keys(True, True))
-    assert keys == set(ImageWorldModel(_tiny()).step(plain)["next"].keys(True, True))
+    plain = ImageWorldModel(_tiny())
+
+    def next_keys(world_model: ImageWorldModel) -> set:
+        children = world_model.reset(roots).unsqueeze(1).expand(2, 3).clone()
+        children["action"] = torch.zeros(2, 3, 4)
+        return set(world_model.step(children)["next"].keys(True, True))
+
+    assert next_keys(model) == next_keys(plain)
     with pytest.raises(ValueError, match="--model.scene-decoder"):
-        ImageWorldModel(_tiny()).networks.decode_scene(torch.zeros(1, 32))
+        plain.networks.decode_scene(torch.zeros(1, 32))
