@@ -19,6 +19,11 @@ and a task x setting heat-map: the paper's Fig. 5 for alpha):
   reward head on its latent (``"latent"``) and against the state value
   (``--state-value``) scoring its predicted states.
 
+The base policy alone runs on the same layouts too (``--out/runs/base``), and a second
+report (``--out/ABLATION/report-vs-base``) pairs every setting against it: the episodes
+each setting fixed or broke, with a sign test; the printed table and ``ablation.json``
+carry those counts.
+
 Runs go to ``--out/runs/SETTING``, named by what differs from the defaults
 (``default``, ``alpha-0.8``, ``k-16``...), so a setting two ablations share (alpha 0.6,
 KDE sampling, k = 8 and depth 3 are all ``default``) runs once; reports go to
@@ -125,6 +130,8 @@ def main() -> None:
         f"{args.backend} backend x {args.workers}",
         flush=True,
     )
+    # the base alone on the same layouts: what each setting fixed or broke
+    base_row = run_setting(runs / "base", args.base, json.loads(args.base_args), args)
     rows, folders = [], []
     for name, options in ABLATIONS[args.ablation]:
         if "value" in options:
@@ -133,23 +140,6 @@ def main() -> None:
         row = run_setting(runs / folder, "reasoner", full, args)
         rows.append({"setting": name, "run": folder, **row})
         folders.append(runs / folder)
-    lines = [
-        "| setting | run | success (95% CI, successes/episodes) | search ms (mean / p95) | "
-        "search ms per step |",
-        "|---|---|---|---:|---:|",
-    ]
-    for r in rows:
-        lo, hi = r["ci95"]
-        per_step = 1000 * r["latency_mean_s"] * r["searches"] / r["steps"]
-        lines.append(
-            f"| {r['setting']} | {r['run']} | "
-            f"{100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
-            f"({r['successes']}/{r['episodes']}) | {1000 * r['latency_mean_s']:.0f} / "
-            f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
-        )
-    print("\n".join(lines))
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "ablation.json").write_text(json.dumps(rows, indent=2))
     names = [name for name, _ in ABLATIONS[args.ablation]]
     report = write_report(
         ReportConfig(
@@ -160,7 +150,44 @@ def main() -> None:
             overwrite=True,
         )
     )
-    print(f"report: {report['report']}")
+    # a second report with the base alone as the baseline: its paired outcomes are what
+    # each setting fixed or broke (the first keeps one varying setting, for its sweep)
+    against_base = write_report(
+        ReportConfig(
+            runs=[runs / "base", *folders],
+            out=root / "report-vs-base",
+            names=["base alone", *names],
+            title=f"Ablation: {args.ablation}, against the base alone",
+            overwrite=True,
+        )
+    )
+    paired = against_base["data"]["paired"]
+    for r in rows:
+        # no "overall" when the runs cannot be paired (the reason is in "note")
+        r["against_base"] = paired[r["setting"]].get("overall", paired[r["setting"]])
+    lo, hi = base_row["ci95"]
+    lines = [
+        f"base alone ({args.base}): {100 * base_row['success_rate']:.1f}% "
+        f"[{100 * lo:.0f}, {100 * hi:.0f}] ({base_row['successes']}/{base_row['episodes']})",
+        "| setting | run | success (95% CI, successes/episodes) | fixed / broken vs base (p) "
+        "| search ms (mean / p95) | search ms per step |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        lo, hi = r["ci95"]
+        per_step = 1000 * r["latency_mean_s"] * r["searches"] / r["steps"]
+        pair = r["against_base"]
+        vs_base = f"{pair['fixed']} / {pair['broken']} ({pair['p']:.3g})" if "p" in pair else "-"
+        lines.append(
+            f"| {r['setting']} | {r['run']} | "
+            f"{100 * r['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}] "
+            f"({r['successes']}/{r['episodes']}) | {vs_base} | {1000 * r['latency_mean_s']:.0f} / "
+            f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
+        )
+    print("\n".join(lines))
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "ablation.json").write_text(json.dumps({"base": base_row, "settings": rows}, indent=2))
+    print(f"reports: {report['report']}, {against_base['report']}")
 
 
 if __name__ == "__main__":
