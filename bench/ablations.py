@@ -185,7 +185,6 @@ def main() -> None:
             f"{1000 * r['latency_p95_s']:.0f} | {per_step:.0f} |"
         )
     print("\n".join(lines))
-    root.mkdir(parents=True, exist_ok=True)
     (root / "ablation.json").write_text(json.dumps({"base": base_row, "settings": rows}, indent=2))
     print(f"reports: {report['report']}, {against_base['report']}")
 
