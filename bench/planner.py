@@ -11,7 +11,12 @@ descent, N = 256 candidates per expansion), prints one table per world model:
 (prior sampling, Top-k, tree updates, selection), measured in the same run; the
 world-model and value columns are the floor those calls alone set. ``tree MB`` is the
 memory of the search's preallocated tree (its node states included), the search's own
-memory beyond what the models allocate per call.
+memory beyond what the models allocate per call. ``peak MB`` is what one whole decision
+adds to the process at its peak, the models' calls included: on CUDA the peak of
+``torch.cuda.max_memory_allocated`` over what was allocated before; on the CPU (Linux) the
+peak resident set (``VmHWM``, reset through ``/proc/self/clear_refs``) over the resident
+set before, after ``malloc_trim`` hands freed memory back, so memory the allocator keeps
+from an earlier decision is counted again; ``-`` where neither is available.
 
 ``--mlp-hidden 256,1024,4096`` repeats the MLP table for world models of those widths
 (the world model's size); ``--profile`` prints where the time of one decision goes
@@ -29,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import ctypes
 import io
 import itertools
+import os
 import pstats
 import statistics
 import time
@@ -119,6 +126,40 @@ def tree_megabytes(planner: MCTSPlanner, roots: TensorDict) -> float:
     return sum(t.numel() * t.element_size() for t in tensors) / 2**20
 
 
+def _status_kb(field: str) -> int:
+    """A ``/proc/self/status`` field in kB (``VmRSS``, ``VmHWM``)."""
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def decision_peak_megabytes(planner: MCTSPlanner, roots: TensorDict) -> float | None:
+    """Memory one decision adds at its peak, in MB (see the module's docstring)."""
+    device = roots.device
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+        before = torch.cuda.memory_allocated(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        planner.search(roots)
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+    if not os.path.exists("/proc/self/clear_refs"):
+        return None
+    # no torch API reports the CPU allocator's peak: the kernel's high-water mark of the
+    # resident set does, reset by writing 5 to clear_refs (Linux 4.0+)
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+        with open("/proc/self/clear_refs", "w") as refs:
+            refs.write("5")
+    except OSError:
+        return None
+    before = _status_kb("VmRSS")
+    planner.search(roots)
+    return max(_status_kb("VmHWM") - before, 0) / 1024
+
+
 def profile_decision(planner: MCTSPlanner, roots: TensorDict, title: str) -> None:
     """Where one decision's time goes: cProfile's functions by cumulative time."""
     planner.search(roots)  # warm-up
@@ -168,7 +209,8 @@ def main() -> None:
             continue
         header = (
             f"{'B':>3} {'k':>3} {'depth':>5} {'decision ms':>12} {'model ms':>9} "
-            f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13} {'tree MB':>8}"
+            f"{'value ms':>9} {'bookkeeping':>11} {'model steps/s':>13} {'tree MB':>8} "
+            f"{'peak MB':>8}"
         )
         print(
             f"\nworld model: {name} (task {args.task}, N=256, descent, prior of "
@@ -195,9 +237,12 @@ def main() -> None:
                 share = (wall - model - val) / wall
                 steps = batch * k * depth / wall
                 memory = tree_megabytes(planner, roots)
+                peak = decision_peak_megabytes(planner, roots)
+                peak = "-" if peak is None else f"{peak:.2f}"
                 print(
                     f"{batch:>3} {k:>3} {depth:>5} {1e3 * wall:>12.2f} {1e3 * model:>9.2f} "
-                    f"{1e3 * val:>9.2f} {100 * share:>10.1f}% {steps:>13.0f} {memory:>8.2f}"
+                    f"{1e3 * val:>9.2f} {100 * share:>10.1f}% {steps:>13.0f} {memory:>8.2f} "
+                    f"{peak:>8}"
                 )
 
 
