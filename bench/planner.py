@@ -12,11 +12,10 @@ descent, N = 256 candidates per expansion), prints one table per world model:
 world-model and value columns are the floor those calls alone set. ``tree MB`` is the
 memory of the search's preallocated tree (its node states included), the search's own
 memory beyond what the models allocate per call. ``peak MB`` is what one whole decision
-adds to the process at its peak, the models' calls included: on CUDA the peak of
-``torch.cuda.max_memory_allocated`` over what was allocated before; on the CPU (Linux) the
-peak resident set (``VmHWM``, reset through ``/proc/self/clear_refs``) over the resident
-set before, after ``malloc_trim`` hands freed memory back, so memory the allocator keeps
-from an earlier decision is counted again; ``-`` where neither is available.
+adds to the process at its peak, the models' calls included (the script runs on the
+CPU): the peak resident set (``VmHWM``, reset through ``/proc/self/clear_refs``) over the
+resident set before, after ``malloc_trim`` hands freed memory back, so memory the
+allocator keeps from an earlier decision is counted again; ``-`` off Linux.
 
 ``--mlp-hidden 256,1024,4096`` repeats the MLP table for world models of those widths
 (the world model's size); ``--profile`` prints where the time of one decision goes
@@ -92,7 +91,10 @@ class StateMLPWorld(ModelBasedEnvBase):
         self.reward_spec = Unbounded(shape=(1,))
 
     def _reset(self, td=None, **kwargs):
-        raise NotImplementedError
+        raise NotImplementedError(
+            "StateMLPWorld is a cost stand-in: the planner steps it from given root states; "
+            "it has no initial state to reset to"
+        )
 
 
 def mlp_value():
@@ -137,14 +139,6 @@ def _status_kb(field: str) -> int:
 
 def decision_peak_megabytes(planner: MCTSPlanner, roots: TensorDict) -> float | None:
     """Memory one decision adds at its peak, in MB (see the module's docstring)."""
-    device = roots.device
-    if device is not None and device.type == "cuda":
-        torch.cuda.synchronize(device)
-        before = torch.cuda.memory_allocated(device)
-        torch.cuda.reset_peak_memory_stats(device)
-        planner.search(roots)
-        torch.cuda.synchronize(device)
-        return (torch.cuda.max_memory_allocated(device) - before) / 2**20
     if not os.path.exists("/proc/self/clear_refs"):
         return None
     # no torch API reports the CPU allocator's peak: the kernel's high-water mark of the
