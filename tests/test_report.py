@@ -192,6 +192,10 @@ def test_crashed_episodes_are_shown_and_not_paired(runs, tmp_path):
     assert _table(md, "task")["reach-v3"][1].endswith(", 1 error")
     paired = json.loads((out / "report.json").read_text())["paired"]["crash"]
     assert paired["overall"]["pairs"] == 2 and paired["errors_left_out"] == 2
+    # comparison.txt's pairing leaves the crashed layouts out too: the same counts
+    assert paired_outcomes(runs["expert"], crash) == paired["overall"]
+    row = _table(md, "run", "pairs")["crash"]
+    assert row[:3] == [str(paired["overall"][k]) for k in ("pairs", "fixed", "broken")]
 
 
 def test_bad_inputs_are_refused(runs, tmp_path):

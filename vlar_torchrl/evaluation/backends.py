@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .policy_env import policy_env_config
+
 __all__ = [
     "BACKENDS",
     "EpisodeJob",
@@ -101,8 +103,6 @@ _CACHE: dict = {}  # per process: (config, task, n) -> (env, policy), reused bet
 def _env_and_policy(cfg, task: str, n: int):
     from vlar_torchrl.envs import make_batched_env
     from vlar_torchrl.policies import load_policy_factory
-
-    from .runner import policy_env_config
 
     config = json.dumps(cfg.to_json(), sort_keys=True)  # a job's config arrives pickled anew
     key = (config, task, n)

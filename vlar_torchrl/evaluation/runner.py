@@ -40,7 +40,9 @@ from vlar_torchrl.policies.registry import parse_json_object
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
 from .mcap_log import EpisodeLogWriter, read_episodes
+from .policy_env import policy_env_config
 from .stats import wilson_interval
+from .tables import text_table
 
 __all__ = ["EvalConfig", "evaluate", "format_table", "policy_env_config", "summarise"]
 
@@ -187,14 +189,7 @@ def format_table(result: dict) -> str:
             )
             + (str(r.get("errors", 0)),) * errors
         )
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = [
-        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-        for row in rows
-    ]
-    lines.insert(1, "-" * len(lines[0]))
-    lines.insert(len(lines) - 1, "-" * len(lines[0]))
-    return "\n".join(lines)
+    return text_table(rows[0], rows[1:], total=True)
 
 
 def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
@@ -243,22 +238,6 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     result["env_used"] = dataclasses.asdict(env_cfg)  # with the policy's requirements
     (out / "results.json").write_text(json.dumps(result, indent=2))
     return result
-
-
-def policy_env_config(env: MetaWorldConfig, factory, kwargs: dict | None = None) -> MetaWorldConfig:
-    """``env`` with what the policy factory declares it needs switched on (exact states
-    for a simulator world model, images for a visuomotor policy).
-
-    ``factory.env_requirements`` is a dict of :class:`MetaWorldConfig` fields, or a
-    function of the factory's ``kwargs`` returning one (a wrapper whose needs depend on
-    the policy it wraps)."""
-    required = getattr(factory, "env_requirements", None) or {}
-    if callable(required):
-        required = required(kwargs or {})
-    unknown = set(required) - {f.name for f in dataclasses.fields(MetaWorldConfig)}
-    if unknown:
-        raise ValueError(f"policy factory requires unknown env options {sorted(unknown)}")
-    return dataclasses.replace(env, **required)
 
 
 def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome) -> dict:

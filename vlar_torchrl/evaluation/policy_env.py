@@ -1,0 +1,36 @@
+"""The env a policy runs on: an env config with what the policy factory declares it needs.
+
+Both the runner (``results.json``'s ``env_used``) and the backends' workers (the envs they
+build) use :func:`policy_env_config`, so it lives in neither.
+
+Examples:
+    >>> from vlar_torchrl.envs import MetaWorldConfig
+    >>> def factory(task, env, **kwargs): ...
+    >>> factory.env_requirements = {"render": False}
+    >>> policy_env_config(MetaWorldConfig(render=True), factory).render
+    False
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from vlar_torchrl.envs import MetaWorldConfig
+
+__all__ = ["policy_env_config"]
+
+
+def policy_env_config(env: MetaWorldConfig, factory, kwargs: dict | None = None) -> MetaWorldConfig:
+    """``env`` with what the policy factory declares it needs switched on (exact states
+    for a simulator world model, images for a visuomotor policy).
+
+    ``factory.env_requirements`` is a dict of :class:`MetaWorldConfig` fields, or a
+    function of the factory's ``kwargs`` returning one (a wrapper whose needs depend on
+    the policy it wraps)."""
+    required = getattr(factory, "env_requirements", None) or {}
+    if callable(required):
+        required = required(kwargs or {})
+    unknown = set(required) - {f.name for f in dataclasses.fields(MetaWorldConfig)}
+    if unknown:
+        raise ValueError(f"policy factory requires unknown env options {sorted(unknown)}")
+    return dataclasses.replace(env, **required)
