@@ -1,10 +1,11 @@
 """The paper's ablations (its Figs. 5 and 6) on our benchmark: one setting varied at a time.
 
 Each ablation evaluates the reasoner around one base policy on the same layouts, once per
-value of its setting, every other option held at the defaults of ALGORITHM.md, and
-writes a ``vlar report`` of its runs (success per task with 95% intervals, paired
-outcomes against the first run, and, since the runs differ in one setting, a line plot
-and a task x setting heat-map: the paper's Fig. 5 for alpha):
+value of its setting, every other option held at the defaults of Algorithm 1's search
+(docs/algorithm.md, "Open choices and their defaults"), and writes a ``vlar report`` of
+its runs (success per task with 95% intervals, paired outcomes against the first run,
+and, since the runs differ in one setting, a line plot and a task x setting heat-map:
+the paper's Fig. 5 for alpha):
 
 * ``alpha``: injection strength in {1.0, 0.8, 0.6, 0.4, 0.2};
 * ``sampling``: the KDE's Top-k (eq. 2) against Gaussian noise around the node's action,

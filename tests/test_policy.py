@@ -16,6 +16,7 @@ from vlar_torchrl.trainers import run_dir
 from vlar_torchrl.trainers.collect import CollectConfig, collect, split_by_outcome
 from vlar_torchrl.trainers.policy import (
     TrainPolicyConfig,
+    chunk_bc_loss,
     chunk_targets,
     random_shift,
     train_policy,
@@ -95,6 +96,42 @@ def test_chunk_targets_pad_with_the_last_action_of_each_episode():
     assert valid[1].tolist() == [True, True, False]
     assert target[3].tolist() == [[6, 7], [8, 9], [8, 9]]
     assert valid[4].tolist() == [True, False, False]
+
+
+def test_bc_loss_is_the_masked_chunk_mse_bit_for_bit():
+    # two episodes of 4 and 3 frames, chunks of 3: the last frames' chunks are padded
+    g = torch.Generator().manual_seed(0)
+    action = torch.rand(7, 4, generator=g) * 2 - 1
+    episode = torch.tensor([0, 0, 0, 0, 1, 1, 1])
+    target, valid = chunk_targets(action, episode, 3)
+    assert valid.sum(1).tolist() == [3, 3, 2, 1, 3, 2, 1]
+    torch.manual_seed(0)
+    config = VisuomotorConfig(instructions=[REACH, "Push"], chunk_size=3, image_size=16, hidden=16)
+    net = VisuomotorPolicy(config).net
+    image = torch.randint(0, 255, (7, 3, 16, 16), dtype=torch.uint8, generator=g)
+    state, task = torch.randn(7, 39, generator=g), torch.tensor([0, 0, 0, 0, 1, 1, 1])
+    batch = TensorDict(
+        {"image": image, "state": state, "task": task, "action": target, "action_is_pad": ~valid},
+        batch_size=[7],
+    )
+    loss = chunk_bc_loss(net, image=True)(batch)["loss_bc"]
+    grads = torch.autograd.grad(loss, list(net.parameters()))
+    # the formula the trainer used before BCLoss: each step's MSE over the action's values,
+    # averaged over the steps that are not padding
+    pred = net(image, state, task)
+    formula = (((pred - target) ** 2).mean(-1) * valid.float()).sum() / valid.float().sum()
+    expected = torch.autograd.grad(formula, list(net.parameters()))
+    assert torch.equal(loss, formula)
+    assert all(torch.equal(a, b) for a, b in zip(grads, expected))
+    # the padding is left out: moving the padded targets changes nothing
+    moved = batch.clone().set("action", torch.where(valid.unsqueeze(-1), target, 5.0))
+    assert torch.equal(chunk_bc_loss(net, image=True)(moved)["loss_bc"], loss)
+    # a state-only policy's loss reads no image
+    config = VisuomotorConfig(instructions=[REACH, "Push"], chunk_size=3, use_image=False)
+    state_net = VisuomotorPolicy(config).net
+    state_loss = chunk_bc_loss(state_net, image=False)(batch.exclude("image"))["loss_bc"]
+    pred = state_net(None, state, task)
+    assert torch.equal(state_loss, (((pred - target) ** 2).mean(-1) * valid).sum() / valid.sum())
 
 
 def test_random_shift_is_seeded_and_only_moves_pixels():

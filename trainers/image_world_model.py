@@ -27,9 +27,10 @@ window's actions (open loop), and every latent is decoded over ``o_t``; the loss
 Episodes are split into train and held-out sets (seeded); the held-out 1-step and
 open-loop 5-step image MSE are reported next to copying the last frame, and
 ``strip.png`` shows real frames over the model's open-loop predictions of a held-out
-episode. Several dataset folders (the demonstrations and the base policy's failed
-rollouts) are read as one. Runs write into ``<out>.partial``, checkpoint, and resume
-(see :mod:`vlar_torchrl.trainers.run_dir`).
+episode (the rollouts and these metrics: :mod:`vlar_torchrl.trainers.image_world_model_eval`).
+Several dataset folders (the demonstrations and the base policy's failed rollouts) are
+read as one. Runs write into ``<out>.partial``, checkpoint, and resume (see
+:mod:`vlar_torchrl.trainers.run_dir`).
 
 Examples:
     >>> from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
@@ -48,11 +49,22 @@ from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 from vlar_torchrl.data import read_images
-from vlar_torchrl.values import dense_progress_labels, progress_labels
-from vlar_torchrl.world_models import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
+from vlar_torchrl.values import dense_progress_labels
+from vlar_torchrl.world_models import ImageWorldModel, ImageWorldModelConfig
 
+from .image_world_model_eval import (
+    decode,
+    held_out_errors,
+    image_rollout_errors,
+    open_loop,
+    progress_metrics,
+    rollout,
+    save_strip,
+    scene_metrics,
+    strip,
+    windows,
+)
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
-from .value import spearman
 
 __all__ = [
     "TrainImageWorldModelConfig",
@@ -137,224 +149,6 @@ class TrainImageWorldModelConfig(TrainingOptions):
         return data
 
 
-def _windows(episode: torch.Tensor, span: int) -> torch.Tensor:
-    """Start rows t with row t + span in the same episode."""
-    n = episode.shape[0]
-    t = torch.arange(max(0, n - span))
-    return t[episode[t] == episode[t + span]]
-
-
-def _step_actions(action: torch.Tensor, t: torch.Tensor, step: int, h: int) -> torch.Tensor:
-    """Flat actions ``[len(t), H * A]`` of model step ``step`` of windows starting at t."""
-    rows = t.unsqueeze(1) + step * h + torch.arange(h)
-    return action[rows].reshape(t.shape[0], -1)
-
-
-def _rollout(nets: ImageLatentModel, context, state, action, t, steps: int):
-    """Latents ``[B, steps + 1, Z]`` and states ``[B, steps + 1, S]`` (or ``None``) of
-    the open-loop rollout from frames ``context`` and states ``state`` at rows ``t``."""
-    device = context.device
-    h = nets.config.chunk_size or 1
-    z = nets.encode(context)
-    latents, states = [z], None
-    if state is not None and nets.config.predict_state:
-        states = [state]
-    for i in range(steps):
-        a = _step_actions(action, t, i, h).to(device)
-        z = nets.transition(z, a)
-        latents.append(z)
-        if states is not None:
-            states.append(nets.next_state(z, states[-1], a))
-    return torch.stack(latents, 1), None if states is None else torch.stack(states, 1)
-
-
-def _decode(nets: ImageLatentModel, zs, context, states) -> torch.Tensor:
-    """Frames ``[B * (K + 1), 3, S, S]`` of latents ``[B, K + 1, Z]`` over the first
-    frames ``[B, 3, S, S]``, from the rolled states' change (not back-propagated into the
-    state head)."""
-    change = None
-    if nets.config.predict_state:
-        change = (states - states[:, :1]).detach().flatten(0, 1)
-    repeat = zs.shape[1]
-    return nets.decode(zs.flatten(0, 1), context.repeat_interleave(repeat, 0), change)
-
-
-@torch.no_grad()
-def open_loop(
-    nets: ImageLatentModel,
-    images: torch.Tensor,
-    action: torch.Tensor,
-    t: torch.Tensor,
-    steps: int,
-    state: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The model's frames ``[len(t), steps + 1, 3, S, S]`` uint8 (and, when it predicts
-    the state, states ``[len(t), steps + 1, S]``, else ``None``), starting from the true
-    frames (and states ``state``, needed then) at rows ``t`` (index 0: the frame's
-    reconstruction) and rolled ``steps`` model steps forward open loop with the actions
-    ``action`` of the following rows."""
-    device = next(nets.parameters()).device
-    if nets.config.predict_state and state is None:
-        raise ValueError("this model rolls the state forward: pass the states of the rows")
-    context = images[t].to(device)
-    first = state[t].to(device) if nets.config.predict_state else None
-    zs, states = _rollout(nets, context, first, action, t, steps)
-    frames = _decode(nets, zs, context, states)
-    frames = ImageLatentModel.to_uint8(frames).reshape(t.numel(), steps + 1, *frames.shape[1:])
-    return frames.cpu(), None if states is None else states.cpu()
-
-
-def image_rollout_errors(
-    nets: ImageLatentModel,
-    images: torch.Tensor,
-    action: torch.Tensor,
-    episode: torch.Tensor,
-    steps: int,
-    max_starts: int,
-    state: torch.Tensor | None = None,
-    chunk: int = 256,
-) -> dict:
-    """Errors of the model's open-loop predictions after 1 .. ``steps`` model steps and
-    of copying the first frame, over at most ``max_starts`` evenly spaced windows with
-    ``steps`` steps left in their episode.
-
-    Returns ``image`` and ``image_copy_last`` (per-step image MSE, pixels in [0, 1]);
-    when the model predicts the state (``state`` is then needed), ``state`` and
-    ``state_copy_last`` (per-step state MSE); ``action_effect``, the image MSE between
-    the last predicted frames under the recorded actions and under their negatives (0
-    for a model that ignores its actions), and ``windows`` (the number scored)."""
-    h = nets.config.chunk_size or 1
-    t = _windows(episode, steps * h)
-    if t.numel() == 0:
-        raise ValueError(f"no held-out episode is longer than {steps * h} frames")
-    if t.numel() > max_starts:
-        t = t[torch.linspace(0, t.numel() - 1, max_starts).round().long()]
-    with_state = nets.config.predict_state
-    sums = {
-        key: torch.zeros(steps, dtype=torch.float64)
-        for key in ("image", "image_copy_last", "state", "state_copy_last")
-    }
-    effect = 0.0
-    for part in t.split(chunk):
-        frames, states = open_loop(nets, images, action, part, steps, state)
-        pred = frames.float() / 255.0
-        first = images[part].float() / 255.0
-        for i in range(1, steps + 1):
-            real = images[part + i * h].float() / 255.0
-            sums["image"][i - 1] += ((pred[:, i] - real) ** 2).mean((1, 2, 3)).sum().double()
-            sums["image_copy_last"][i - 1] += ((first - real) ** 2).mean((1, 2, 3)).sum().double()
-            if with_state:
-                true = state[part + i * h]
-                sums["state"][i - 1] += ((states[:, i] - true) ** 2).mean(-1).sum().double()
-                copy = (state[part] - true) ** 2
-                sums["state_copy_last"][i - 1] += copy.mean(-1).sum().double()
-        flipped, _ = open_loop(nets, images, -action, part, steps, state)
-        last = flipped[:, -1].float() / 255.0
-        effect += float(((pred[:, -1] - last) ** 2).mean((1, 2, 3)).sum())
-    n = t.numel()
-    out = {key: (value / n).tolist() for key, value in sums.items()}
-    if not with_state:
-        del out["state"], out["state_copy_last"]
-    return {**out, "action_effect": effect / n, "windows": n}
-
-
-def save_strip(rows: list[torch.Tensor], path: str | Path, scale: int = 2, gap: int = 2):
-    """Write rows of frames (each ``[T, 3, S, S]`` uint8) as one PNG grid, each frame
-    scaled ``scale`` times, ``gap`` white pixels between frames; returns its (width,
-    height)."""
-    from PIL import Image
-
-    count, side = rows[0].shape[0], rows[0].shape[-1] * scale
-    width, height = count * side + (count - 1) * gap, len(rows) * side + (len(rows) - 1) * gap
-    canvas = Image.new("RGB", (width, height), (255, 255, 255))
-    for r, frames in enumerate(rows):
-        for c, frame in enumerate(frames):
-            tile = Image.fromarray(frame.permute(1, 2, 0).contiguous().numpy())
-            tile = tile.resize((side, side), Image.NEAREST)
-            canvas.paste(tile, (c * (side + gap), r * (side + gap)))
-    canvas.save(str(path))
-    return width, height
-
-
-def _strip(nets, images, state, action, episode, held, steps: int, path: Path) -> dict:
-    """Real frames, the model's open-loop frames and 4x their absolute error, for a
-    held-out episode long enough, from a third into it."""
-    h = nets.config.chunk_size or 1
-    span = steps * h
-    for e in held.tolist():
-        rows = (episode == e).nonzero().reshape(-1)
-        if rows.numel() > span:
-            break
-    else:
-        return {}
-    start = int(rows[0]) + min(rows.numel() // 3, rows.numel() - 1 - span)
-    t = torch.tensor([start])
-    pred = open_loop(nets, images, action, t, steps, state)[0][0]
-    real = images[start + h * torch.arange(steps + 1)]
-    error = ((pred.float() - real.float()).abs() * 4).clamp(0, 255).to(torch.uint8)
-    size = save_strip([real, pred, error], path)
-    return {"strip_episode": int(e), "strip_start_frame": start - int(rows[0]), "strip_size": size}
-
-
-@torch.no_grad()
-def _scene_metrics(nets, images: torch.Tensor, count: int) -> dict:
-    """Mean squared pixel error (in [0, 1]) of the scene decoder on held-out frames
-    (``count`` evenly spaced) painted from their own latent (``val_scene_mse``), from
-    another of these frames' latent (``val_scene_mse_shuffled``: the gap is what the latent
-    says about its own frame), and of their mean frame (``val_scene_mse_mean_frame``)."""
-    device = next(nets.parameters()).device
-    rows = torch.linspace(0, images.shape[0] - 1, min(count, images.shape[0])).long()
-    real = images[rows].float() / 255.0
-    latent = torch.cat([nets.encode(images[i].to(device)) for i in rows.split(256)])
-    shuffled = latent[torch.randperm(latent.shape[0], generator=torch.Generator().manual_seed(0))]
-
-    def error(z: torch.Tensor) -> float:
-        painted = torch.cat([nets.decode_scene(part).clamp(0, 1).cpu() for part in z.split(256)])
-        return float(((painted - real) ** 2).mean())
-
-    return {
-        "val_scene_mse": error(latent),
-        "val_scene_mse_shuffled": error(shuffled),
-        "val_scene_mse_mean_frame": float(((real.mean(0) - real) ** 2).mean()),
-    }
-
-
-@torch.no_grad()
-def _progress_metrics(nets, images, action, episode, rows, cfg) -> dict:
-    """Spearman correlation of the progress head with the progress labels on held-out
-    successful episodes: at the keyframes, from their encoded frames
-    (``val_progress_spearman``), and 5 model steps after them from the open-loop latent
-    (``val_progress_spearman_5``, what the search scores)."""
-    h = nets.config.chunk_size or 1
-    device = next(nets.parameters()).device
-    rows = rows.nonzero().reshape(-1)
-    if rows.numel() == 0:
-        return {}
-    index, label = progress_labels(images[rows], episode[rows], cfg.progress_min_change)
-    index = rows[index]
-    pred = torch.cat(
-        [
-            torch.sigmoid(nets.progress_logit(nets.encode(images[i].to(device))))
-            for i in index.split(512)
-        ]
-    ).cpu()
-    out = {"val_progress_spearman": spearman(pred, label), "val_progress_keyframes": index.numel()}
-    dense = dense_progress_labels(images[rows], episode[rows], cfg.progress_min_change)
-    target = torch.full((images.shape[0],), float("nan"))
-    target[rows] = dense
-    start = index[index + 5 * h < images.shape[0]]
-    start = start[episode[start] == episode[start + 5 * h]]  # 5 steps left in the episode
-    if start.numel() > 1:
-        scores = []
-        for part in start.split(256):
-            z = nets.encode(images[part].to(device))
-            for i in range(5):
-                z = nets.transition(z, _step_actions(action, part, i, h).to(device))
-            scores.append(torch.sigmoid(nets.progress_logit(z)).cpu())
-        out["val_progress_spearman_5"] = spearman(torch.cat(scores), target[start + 5 * h])
-    return out
-
-
 def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool = True) -> dict:
     """Train (or resume) the image world model; returns held-out errors, times and the
     folder."""
@@ -384,7 +178,7 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     h, k = mc.chunk_size or 1, cfg.horizon
     held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     train_rows = ~torch.isin(episode, held)
-    t_all = _windows(episode, k * h)
+    t_all = windows(episode, k * h)
     t_train = t_all[train_rows[t_all]]
     if t_train.numel() == 0:
         raise ValueError(
@@ -413,7 +207,7 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     if mc.predict_state:
         nets.state_mean.copy_(state[train_rows].mean(0).to(device))
         nets.state_std.copy_(state[train_rows].std(0).clamp_min(1e-6).to(device))
-        t_one = _windows(episode, h)
+        t_one = windows(episode, h)
         t_one = t_one[train_rows[t_one]]
         delta = state[t_one + h] - state[t_one]
         nets.delta_mean.copy_(delta.mean(0).to(device))
@@ -431,8 +225,8 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
         context = frames[:, 0]
         true_state = state[t.unsqueeze(1) + frame_steps].to(device)  # [B, K + 1, S]
         first_state = true_state[:, 0] if mc.predict_state else None
-        zs, states = _rollout(nets, context, first_state, action, t, k)  # [B, K + 1, ...]
-        pred = _decode(nets, zs, context, states)
+        zs, states = rollout(nets, context, first_state, action, t, k)  # [B, K + 1, ...]
+        pred = decode(nets, zs, context, states)
         image_loss = ((pred - target.reshape(pred.shape)) ** 2).sum((1, 2, 3)).mean()
         if mc.scene_decoder:
             scene = nets.decode_scene(zs.flatten(0, 1))
@@ -477,35 +271,17 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     val = torch.isin(episode, held)
 
     def held_out(rows: torch.Tensor) -> dict:
-        e = image_rollout_errors(
-            nets, images[rows], action[rows], episode[rows], 5, cfg.eval_starts, state=state[rows]
+        return held_out_errors(
+            nets, images[rows], action[rows], episode[rows], state[rows], cfg.eval_starts
         )
-        out = {
-            "val_mse_1": e["image"][0],
-            "val_mse_1_copy_last": e["image_copy_last"][0],
-            "val_mse_5": e["image"][4],
-            "val_mse_5_copy_last": e["image_copy_last"][4],
-        }
-        if "state" in e:
-            out.update(
-                val_state_mse_1=e["state"][0],
-                val_state_mse_1_copy_last=e["state_copy_last"][0],
-                val_state_mse_5=e["state"][4],
-                val_state_mse_5_copy_last=e["state_copy_last"][4],
-            )
-        return {
-            **out,
-            "val_mse_per_step": e["image"],
-            "val_mse_per_step_copy_last": e["image_copy_last"],
-            "val_action_effect_5": e["action_effect"],
-            "val_windows": e["windows"],
-        }
 
     metrics = held_out(val)
     if mc.progress_head:
-        metrics.update(_progress_metrics(nets, images, action, episode, val & labelled, cfg))
+        metrics.update(
+            progress_metrics(nets, images, action, episode, val & labelled, cfg.progress_min_change)
+        )
     if mc.scene_decoder:
-        metrics.update(_scene_metrics(nets, images[val], cfg.eval_starts))
+        metrics.update(scene_metrics(nets, images[val], cfg.eval_starts))
     if len(cfg.data) > 1:  # each dataset's held-out episodes alone (demos vs failures)
         source = cols["dataset_index"]
         metrics["val_by_data"] = {
@@ -521,8 +297,8 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
         final_loss=float(torch.stack(losses[-50:]).mean()) if losses else None,
         train_seconds=train_seconds,
     )
-    strip = run.partial / STRIP_NAME
-    metrics.update(_strip(nets, images, state, action, episode, held, cfg.strip_steps, strip))
+    strip_path = run.partial / STRIP_NAME
+    metrics.update(strip(nets, images, state, action, episode, held, cfg.strip_steps, strip_path))
     metrics["seconds"] = time.perf_counter() - t0
     model.save_pretrained(run.partial, extra={"metrics": metrics})
     return {"out": str(run.finish()), **metrics}

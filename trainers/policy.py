@@ -3,7 +3,8 @@
 Every frame ``t`` is a sample: image, state and instruction in, the H actions
 ``a_t .. a_{t+H-1}`` of its episode out (a chunk running past the episode's end is
 padded with the last action and the padding is left out of the loss). The loss is the
-MSE of the chunk. Images get a random shift of up to ``shift`` pixels (replicate
+MSE of the chunk, computed by TorchRL's ``BCLoss`` with its ``pad_mask`` (see
+:func:`chunk_bc_loss`). Images get a random shift of up to ``shift`` pixels (replicate
 padding, then a random crop), the usual augmentation for behaviour cloning from pixels.
 Episodes are split into train and held-out sets (seeded); the held-out action error is
 reported next to the error of always predicting the training mean action. Runs write
@@ -18,17 +19,28 @@ Examples:
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import BCLoss
 
 from vlar_torchrl.data import read_columns, read_images
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
-__all__ = ["TrainPolicyConfig", "chunk_targets", "random_shift", "train_policy"]
+__all__ = [
+    "TrainPolicyConfig",
+    "chunk_bc_loss",
+    "chunk_step_mse",
+    "chunk_targets",
+    "random_shift",
+    "train_policy",
+]
 
 RUN_CONFIG = "train_policy_config.json"
 
@@ -75,6 +87,47 @@ def chunk_targets(action: torch.Tensor, episode: torch.Tensor, horizon: int):
     last = torch.where(valid, clipped, torch.full_like(clipped, -1)).max(1, keepdim=True).values
     index = torch.where(valid, clipped, last)
     return action[index], valid
+
+
+def chunk_step_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The squared error of each step of ``[N, H, A]`` chunks, averaged over the action's
+    ``A`` values: ``[N, H]``."""
+    return ((pred - target) ** 2).mean(-1)
+
+
+class _ChunkActor(torch.nn.Module):
+    """The policy's network with its image last, so that a state-only policy's module
+    reads no image entry."""
+
+    def __init__(self, net: torch.nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, state, task, image=None):
+        return self.net(image, state, task)
+
+
+def chunk_bc_loss(net: torch.nn.Module, *, image: bool) -> BCLoss:
+    """TorchRL's ``BCLoss`` on the policy network ``net``'s chunks: the mean of
+    :func:`chunk_step_mse` over the steps that are not padding.
+
+    It reads ``"state"`` ``[N, S]``, ``"task"`` ``[N]`` (instruction indices), ``"image"``
+    ``[N, 3, S, S]`` (when ``image``), the target chunk ``"action"`` ``[N, H, A]`` and
+    ``"action_is_pad"`` ``[N, H]`` (``True``: a step past the episode's end), and writes
+    ``"loss_bc"``.
+
+    The loss function is the per-step MSE rather than BCLoss's elementwise ``"mse"``: both
+    are the same mean (every step that counts has ``A`` values), but the per-step form sums
+    the same numbers in the same order as the formula ``(err * valid).sum() /
+    valid.sum()``, so training is bit for bit what it was before BCLoss.
+    """
+    in_keys = ["state", "task"] + (["image"] if image else [])
+    actor = TensorDictModule(_ChunkActor(net), in_keys=in_keys, out_keys=["action"])
+    with warnings.catch_warnings():  # torchrl's note about an annotation of its own class
+        warnings.filterwarnings("ignore", message="The name target_actor_network_params")
+        loss = BCLoss(actor, loss_function=chunk_step_mse)
+    loss.set_keys(pad_mask="action_is_pad")
+    return loss
 
 
 def random_shift(images: torch.Tensor, shift: int, generator: torch.Generator) -> torch.Tensor:
@@ -135,16 +188,19 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
     net.state_std.copy_(state[train_rows].std(0).clamp_min(1e-3))
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
+    bc_loss = chunk_bc_loss(net, image=images is not None)
 
     def batch_loss(rows: torch.Tensor, augment: bool) -> torch.Tensor:
-        image = None
+        batch = {
+            "state": state[rows],
+            "task": task[rows],
+            "action": target[rows],
+            "action_is_pad": ~valid[rows],
+        }
         if images is not None:
             image = images[rows]
-            image = random_shift(image, cfg.shift, g) if augment else image
-        pred = net(image, state[rows], task[rows])
-        err = ((pred - target[rows]) ** 2).mean(-1)
-        mask = valid[rows].float()
-        return (err * mask).sum() / mask.sum()
+            batch["image"] = random_shift(image, cfg.shift, g) if augment else image
+        return bc_loss(TensorDict(batch, batch_size=[rows.numel()]))["loss_bc"]
 
     def loss_fn():
         rows = train_rows[torch.randint(0, train_rows.numel(), (cfg.batch_size,), generator=g)]
@@ -172,8 +228,7 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
         "val_action_mse": float(((pred[:, 0] - first) ** 2).mean()),
         "val_action_mse_mean_baseline": float(((mean_action - first) ** 2).mean()),
         "val_chunk_mse": float(
-            (((pred - target[val_rows]) ** 2).mean(-1) * valid[val_rows]).sum()
-            / valid[val_rows].sum()
+            (chunk_step_mse(pred, target[val_rows]) * valid[val_rows]).sum() / valid[val_rows].sum()
         ),
         "train_frames": int(train_rows.numel()),
         "val_frames": int(val_rows.numel()),

@@ -13,6 +13,11 @@ different times. Here every env has its own queue and history, kept in the Tenso
 under ``("lerobot", ...)`` so rollouts and collectors carry them, restarted where an
 episode starts; chunks are predicted in one batched call for the envs that need one.
 
+The module is this file; reading the folder is :mod:`~vlar_torchrl.policies.lerobot_folder`,
+mapping tensordict entries to the policy's inputs :mod:`~vlar_torchrl.policies.lerobot_inputs`
+and the per-env queues :mod:`~vlar_torchrl.policies.lerobot_queue` (their names are
+importable from here too).
+
 Examples:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
@@ -45,8 +50,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
-import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -63,13 +66,31 @@ from torchrl.data.vla import (
 
 from vlar_torchrl.search.counter_rng import normal, stream_key
 
-__all__ = ["LeRobotPolicy", "resolve_pretrained_folder"]
+from .lerobot_folder import (
+    CONFIG_NAME,
+    POSTPROCESSOR_NAME,
+    PREPROCESSOR_NAME,
+    WEIGHTS_NAME,
+    as_key,
+    check_env,
+    default_inputs,
+    load_weights_strictly,
+    read_config,
+    resolve_pretrained_folder,
+)
+from .lerobot_inputs import action_bounds, clip, lerobot_batch, read_inputs, read_tasks
+from .lerobot_queue import episode_start, queue_keys, read_queue, shift_history, write_queue
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-PREPROCESSOR_NAME = "policy_preprocessor.json"
-POSTPROCESSOR_NAME = "policy_postprocessor.json"
-_STATE = "lerobot"
+__all__ = [
+    "CONFIG_NAME",
+    "POSTPROCESSOR_NAME",
+    "PREPROCESSOR_NAME",
+    "STATELESS_CHUNK_TYPES",
+    "WEIGHTS_NAME",
+    "LeRobotPolicy",
+    "resolve_pretrained_folder",
+]
+
 #: chunk predictors that read only the batch they are given (no history filled by
 #: ``select_action``); ``diffusion`` has its own path below. ACT is tested here; the VLA
 #: family needs files from the model hub and cannot be built on these machines.
@@ -78,77 +99,6 @@ STATELESS_CHUNK_TYPES = frozenset(
 )
 #: a salt so that noise streams differ from the reasoner's search streams
 _NOISE_SALT = 0x1E5B07
-
-
-def resolve_pretrained_folder(path: str | Path) -> Path:
-    """The LeRobot ``pretrained_model`` folder at ``path``: the folder itself, its
-    ``pretrained_model/`` (a ``vlar train lerobot`` run) or its
-    ``checkpoints/last/pretrained_model/`` (a ``lerobot-train`` output folder)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no LeRobot policy folder at {path}: it does not exist")
-    if not path.is_dir():
-        raise ValueError(f"{path} is a file; give the LeRobot policy folder (pretrained_model)")
-    for folder in (path, path / "pretrained_model", path / "checkpoints/last/pretrained_model"):
-        if (folder / CONFIG_NAME).is_file():
-            return folder
-    raise ValueError(
-        f"{path} is not a LeRobot policy folder: it has no {CONFIG_NAME} (nor pretrained_model/ "
-        "or checkpoints/last/pretrained_model/ with one); give the pretrained_model folder "
-        "that lerobot-train or `vlar train lerobot` writes"
-    )
-
-
-def _read_config(folder: Path):
-    """LeRobot's policy config of ``folder``, checked to name a policy type LeRobot knows."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    try:
-        raw = json.loads((folder / CONFIG_NAME).read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"{folder / CONFIG_NAME} is not valid JSON ({err})")
-    if not isinstance(raw, dict) or "type" not in raw:
-        raise ValueError(
-            f"{folder / CONFIG_NAME} is not a LeRobot policy config (no 'type' field); give "
-            "the pretrained_model folder that lerobot-train writes"
-        )
-    known = PreTrainedConfig.get_known_choices()
-    if raw["type"] not in known:
-        raise ValueError(
-            f"{folder} holds a policy of type {raw['type']!r}, which LeRobot does not know "
-            f"(known: {', '.join(sorted(known))})"
-        )
-    try:
-        return PreTrainedConfig.from_pretrained(folder)
-    except Exception as err:  # draccus reports a bad field with its own error types
-        raise ValueError(f"cannot read the LeRobot policy config {folder / CONFIG_NAME}: {err}")
-
-
-def _load_weights_strictly(policy: torch.nn.Module, folder: Path, device: str) -> None:
-    """Load ``model.safetensors`` into ``policy``; raise unless every parameter and buffer
-    matched (LeRobot's own loader only prints the names it could not load)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_model
-
-    path = folder / WEIGHTS_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"{folder} has no {WEIGHTS_NAME}: the policy's weights are missing")
-    try:
-        missing, unexpected = load_model(policy, str(path), strict=False, device=str(device))
-    except SafetensorError as err:
-        raise ValueError(f"{path} is not a readable safetensors file (corrupt or truncated: {err})")
-    except RuntimeError as err:  # shape mismatches
-        raise ValueError(f"the weights in {path} do not fit the policy its config describes: {err}")
-    if missing or unexpected:
-        parts = []
-        if missing:
-            parts.append(f"missing {sorted(missing)}")
-        if unexpected:
-            parts.append(f"unexpected {sorted(unexpected)}")
-        raise ValueError(
-            f"the weights in {path} did not load into the {type(policy).__name__} its config "
-            f"describes: {'; '.join(parts)}. The folder is corrupt or from another model"
-        )
 
 
 class LeRobotPolicy(TensorDictModuleBase):
@@ -268,7 +218,7 @@ class LeRobotPolicy(TensorDictModuleBase):
         self.init_key = init_key
         self.step_key = step_key
         self.episode_key = episode_key
-        low, high = _bounds(action_spec, self.action_dim)
+        low, high = action_bounds(action_spec, self.action_dim)
         self.register_buffer("_low", low, persistent=False)
         self.register_buffer("_high", high, persistent=False)
         self.in_keys = list(dict.fromkeys(inputs.values())) + (
@@ -277,10 +227,7 @@ class LeRobotPolicy(TensorDictModuleBase):
         if self.chunk_output:
             self.out_keys = [action_key, chunk_key]
         else:
-            state = [(_STATE, "actions"), (_STATE, "action_index"), (_STATE, "step")]
-            if self.n_obs_steps > 1:
-                state += [(_STATE, "history", f) for f in self.features]
-            self.out_keys = [action_key] + state
+            self.out_keys = [action_key] + queue_keys(self.features, self.n_obs_steps)
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -314,13 +261,13 @@ class LeRobotPolicy(TensorDictModuleBase):
                     f"{folder} has no {name}: not a complete LeRobot policy folder (lerobot-train "
                     "saves the weights and both processors in pretrained_model/)"
                 )
-        cfg = _read_config(folder)
+        cfg = read_config(folder)
         device = str(torch.device(device))
         cfg.device = device
         if hasattr(cfg, "pretrained_backbone_weights"):
             cfg.pretrained_backbone_weights = None  # the checkpoint holds them; never download
         policy = get_policy_class(cfg.type)(cfg)
-        _load_weights_strictly(policy, folder, device)
+        load_weights_strictly(policy, folder, device)
         policy.to(device)
         policy.eval()
         try:
@@ -332,11 +279,11 @@ class LeRobotPolicy(TensorDictModuleBase):
         except Exception as err:
             raise ValueError(f"cannot load the processors saved in {folder}: {err}")
         # keys may come from JSON (--policy-args) as lists
-        kwargs = {k: _as_key(v) if k.endswith("_key") else v for k, v in kwargs.items()}
-        inputs = {f: _as_key(k) for f, k in (inputs or {}).items()}
-        mapping = _default_inputs(cfg, folder, _as_key(image_key), _as_key(state_key), inputs)
+        kwargs = {k: as_key(v) if k.endswith("_key") else v for k, v in kwargs.items()}
+        inputs = {f: as_key(k) for f, k in (inputs or {}).items()}
+        mapping = default_inputs(cfg, folder, as_key(image_key), as_key(state_key), inputs)
         if env is not None:
-            _check_env(cfg, folder, env, mapping)
+            check_env(cfg, folder, env, mapping)
             kwargs.setdefault("action_spec", env.action_spec)
         return cls(policy, preprocessor, postprocessor, mapping, name=str(folder), **kwargs)
 
@@ -371,66 +318,11 @@ class LeRobotPolicy(TensorDictModuleBase):
     def _keys(self, episode: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
         return stream_key(episode.long().cpu(), self.seed ^ _NOISE_SALT, step.long().cpu())
 
-    def _episode_start(self, td: TensorDictBase) -> torch.Tensor:
-        n = td.batch_size[0]
-        keys = td.keys(True, True)
-        if (_STATE, "action_index") not in keys:
-            return torch.ones(n, dtype=torch.bool)
-        if self.init_key in keys:
-            return td.get(self.init_key).reshape(n, -1).any(-1).cpu()
-        if self.step_key in keys:
-            return (td.get(self.step_key).reshape(n, -1)[:, 0] == 0).cpu()
-        raise KeyError(
-            f"the action queues restart at each episode, but the tensordict has neither "
-            f"{self.init_key!r} nor {self.step_key!r}: add torchrl.envs.InitTracker() (or "
-            "StepCounter()) to the env"
-        )
-
     def _episodes(self, td: TensorDictBase) -> torch.Tensor:
         n = td.batch_size[0]
         if self.episode_key in td.keys(True, True):
             return td.get(self.episode_key).reshape(n, -1)[:, 0].long().cpu()
         return torch.zeros(n, dtype=torch.long)
-
-    def _read_inputs(self, td: TensorDictBase) -> dict[str, torch.Tensor]:
-        """The raw inputs ``{feature: [N, ...]}``, checked against the policy's features."""
-        n = td.batch_size[0]
-        out = {}
-        for feature, key in self.inputs.items():
-            if key not in td.keys(True, True):
-                raise KeyError(
-                    f"{self.name} reads {feature} from {key!r}, which is not in the input"
-                )
-            value = td.get(key)
-            shape = tuple(self.features[feature].shape)
-            if tuple(value.shape[1:]) != shape:
-                raise ValueError(
-                    f"{self.name} expects {feature} of shape {list(shape)} per env, but {key!r} "
-                    f"has {list(value.shape[1:])}"
-                    + (
-                        f": render {shape[-1]} px images (--env.image-size {shape[-1]})"
-                        if len(shape) == 3
-                        else ""
-                    )
-                )
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                raise ValueError(f"{key!r} has non-finite values (NaN or inf)")
-            out[feature] = value.reshape(n, *shape)
-        return out
-
-    def _tasks(self, td: TensorDictBase, n: int) -> list[str] | None:
-        if self.instruction_key is None:
-            return None
-        value = td.get(self.instruction_key, None)
-        if value is None:
-            return None
-        if isinstance(value, str):
-            return [value] * n
-        value = value.tolist() if hasattr(value, "tolist") else list(value)
-        flat = list(_flatten(value))
-        if len(flat) == 1 and n != 1:
-            flat = flat * n
-        return flat
 
     def _predict(
         self,
@@ -440,16 +332,9 @@ class LeRobotPolicy(TensorDictModuleBase):
         step: torch.Tensor,
     ) -> torch.Tensor:
         """Chunks ``[N, K, A]`` (unnormalised) from frames ``{feature: [N, n_obs, ...]}``."""
-        n, n_obs = episode.shape[0], self.n_obs_steps
+        n = episode.shape[0]
         device = self.device
-        batch = {}
-        for feature, value in frames.items():
-            value = value.reshape(n * n_obs, *value.shape[2:]).to(device)
-            if self.features[feature].type.value == "VISUAL" and not value.is_floating_point():
-                value = value.float() / 255.0
-            batch[feature] = value.float() if not value.is_floating_point() else value
-        if tasks is not None:
-            batch["task"] = [t for t in tasks for _ in range(n_obs)]
+        batch = lerobot_batch(frames, tasks, self.features, self.n_obs_steps, device)
         batch = self.preprocessor(batch)
         keys = self._keys(episode, step)
         devices = list(range(torch.cuda.device_count())) if device.type == "cuda" else []
@@ -496,46 +381,21 @@ class LeRobotPolicy(TensorDictModuleBase):
         start = n_obs - 1
         return sample[:, start : start + self.n_action_steps]
 
-    def _clip(self, action: torch.Tensor) -> torch.Tensor:
-        low, high = self._low.to(action.device), self._high.to(action.device)
-        return torch.maximum(torch.minimum(action, high), low)
-
     def _queue(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
-        K, n_obs = self.n_action_steps, self.n_obs_steps
+        K = self.n_action_steps
         out_device = td.device if td.device is not None else self._low.device
-        start = self._episode_start(td)
-        frames = {f: v.cpu() for f, v in self._read_inputs(td).items()}
-        if (_STATE, "action_index") in td.keys(True, True):
-            actions = td.get((_STATE, "actions")).clone().cpu()
-            index = td.get((_STATE, "action_index")).clone().cpu()
-            step = td.get((_STATE, "step")).clone().cpu()
-            if tuple(actions.shape[1:]) != (K, self.action_dim):
-                raise ValueError(
-                    f"the tensordict carries action queues of shape {list(actions.shape[1:])} "
-                    f"but {self.name} executes {K} actions of {self.action_dim} per chunk: "
-                    "another LeRobotPolicy's state; drop the ('lerobot', ...) entries"
-                )
-        else:
-            actions = torch.zeros(n, K, self.action_dim)
-            index = torch.full((n,), K, dtype=torch.long)
-            step = torch.zeros(n, dtype=torch.long)
+        start = episode_start(td, self.init_key, self.step_key)
+        frames = read_inputs(td, self.inputs, self.features, self.name)
+        frames = {f: v.cpu() for f, v in frames.items()}
+        actions, index, step = read_queue(td, K, self.action_dim, self.name)
         index[start] = K
         step[start] = 0
-        history = {}
-        for feature, value in frames.items():
-            fresh = value.unsqueeze(1).expand(n, n_obs, *value.shape[1:])
-            key = (_STATE, "history", feature)
-            if n_obs > 1 and key in td.keys(True, True):
-                past = td.get(key).cpu()
-                shifted = torch.cat([past[:, 1:], value.unsqueeze(1)], 1)
-                # an episode's first frame fills its whole history (as LeRobot's queues)
-                fresh = torch.where(start.reshape(n, *[1] * (fresh.dim() - 1)), fresh, shifted)
-            history[feature] = fresh.contiguous()
+        history = shift_history(td, frames, start, self.n_obs_steps)
         need = index >= K
         if bool(need.any()):
             rows = need.nonzero().squeeze(1)
-            tasks = self._tasks(td, n)
+            tasks = read_tasks(td, self.instruction_key, n)
             chunk = self._predict(
                 {f: h[rows] for f, h in history.items()},
                 [tasks[i] for i in rows.tolist()] if tasks is not None else None,
@@ -544,21 +404,15 @@ class LeRobotPolicy(TensorDictModuleBase):
             )
             actions[rows] = chunk.cpu().to(actions.dtype)
             index[rows] = 0
-        action = self._clip(actions[torch.arange(n), index])
-        out = td.empty()
-        out.set(self.action_key, action.to(out_device))
-        out.set((_STATE, "actions"), actions.to(out_device))
-        out.set((_STATE, "action_index"), (index + 1).to(out_device))
-        out.set((_STATE, "step"), (step + 1).to(out_device))
-        if n_obs > 1:
-            for feature, value in history.items():
-                out.set((_STATE, "history", feature), value.to(out_device))
-        return out
+        action = clip(actions[torch.arange(n), index], self._low, self._high)
+        return write_queue(
+            td, self.action_key, action, actions, index, step, history, self.n_obs_steps, out_device
+        )
 
     def _chunks(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
         out_device = td.device if td.device is not None else self._low.device
-        frames = self._read_inputs(td)
+        frames = read_inputs(td, self.inputs, self.features, self.name)
         frames = {
             f: v.unsqueeze(1).expand(n, self.n_obs_steps, *v.shape[1:]) for f, v in frames.items()
         }
@@ -566,84 +420,9 @@ class LeRobotPolicy(TensorDictModuleBase):
             step = td.get(self.step_key).reshape(n, -1)[:, 0].long().cpu()
         else:
             step = torch.zeros(n, dtype=torch.long)
-        chunk = self._clip(self._predict(frames, self._tasks(td, n), self._episodes(td), step))
+        tasks = read_tasks(td, self.instruction_key, n)
+        chunk = clip(self._predict(frames, tasks, self._episodes(td), step), self._low, self._high)
         out = td.empty()
         out.set(self.chunk_key, chunk.to(out_device))
         out.set(self.action_key, chunk[:, 0].to(out_device))
         return out
-
-
-def _as_key(key):
-    return tuple(key) if isinstance(key, list) else key
-
-
-def _flatten(value):
-    for item in value:
-        if isinstance(item, (list, tuple)):
-            yield from _flatten(item)
-        else:
-            yield item
-
-
-def _default_inputs(cfg, folder, image_key, state_key, inputs) -> dict[str, NestedKey]:
-    """``{feature: key}`` for every input feature: ``inputs`` first, then the one image
-    feature from ``image_key`` and ``observation.state`` from ``state_key``."""
-    mapping = dict(inputs or {})
-    images = [f for f in cfg.image_features if f not in mapping]
-    if len(images) == 1:
-        mapping[images[0]] = image_key
-    elif len(images) > 1:
-        raise ValueError(
-            f"{folder} has the image features {sorted(cfg.image_features)}; say which key feeds "
-            "each with inputs={feature: key} (our envs render one camera, ('observation', 'image'))"
-        )
-    if "observation.state" in cfg.input_features and "observation.state" not in mapping:
-        mapping["observation.state"] = state_key
-    missing = sorted(set(cfg.input_features) - set(mapping))
-    if missing:
-        raise ValueError(
-            f"{folder} reads {missing}, which have no default key; map them with "
-            "inputs={feature: key}"
-        )
-    return mapping
-
-
-def _check_env(cfg, folder, env, mapping) -> None:
-    """The env's observation shapes against the policy's features, and its action size."""
-    spec = env.observation_spec
-    batch = tuple(env.batch_size)
-    for feature, key in mapping.items():
-        want = tuple(cfg.input_features[feature].shape)
-        if key not in spec.keys(True, True):
-            hint = " (render images: --env.render)" if len(want) == 3 else ""
-            raise ValueError(f"{folder} reads {feature} from {key!r}, which the env lacks{hint}")
-        have = tuple(spec[key].shape)[len(batch) :]
-        if have != want:
-            extra = ""
-            if len(want) == 3:
-                extra = (
-                    f"; the policy was trained on {want[-1]} px images: --env.image-size {want[-1]}"
-                )
-            raise ValueError(
-                f"{folder} expects {feature} of shape {list(want)} but the env's {key!r} has "
-                f"{list(have)}{extra}"
-            )
-    action = tuple(env.action_spec.shape)[len(batch) :]
-    want = tuple(cfg.output_features["action"].shape)
-    if action != want:
-        raise ValueError(
-            f"{folder} writes actions of shape {list(want)}; the env takes {list(action)}"
-        )
-
-
-def _bounds(spec, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    space = getattr(spec, "space", None) if spec is not None else None
-    low = getattr(space, "low", None)
-    high = getattr(space, "high", None)
-    if low is None or high is None:
-        inf = torch.full((action_dim,), math.inf)
-        return -inf, inf
-    return (
-        low.detach().cpu().float().reshape(-1, action_dim)[0],
-        high.detach().cpu().float().reshape(-1, action_dim)[0],
-    )
