@@ -9,7 +9,7 @@ from scipy.stats import gaussian_kde
 from tensordict import NonTensorStack, TensorDict
 from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
 
-from vlar_torchrl.prior import KDEPrior, KDEPriorConfig, action_windows
+from vlar_torchrl.prior import KDEPrior, KDEPriorConfig, action_windows, fit_kde
 
 
 def _gen(seed=0):
@@ -358,6 +358,36 @@ def test_load_errors_name_the_problem(tmp_path):
     weights.unlink()
     with pytest.raises(FileNotFoundError, match="has no prior.safetensors"):
         KDEPrior.from_pretrained(tmp_path / "p")
+
+
+def test_the_constructor_takes_fitted_tensors_and_fitting_is_a_classmethod():
+    g = _gen(17)
+    points = {"a": torch.randn(30, 4, generator=g), "b": torch.randn(20, 4, generator=g)}
+    cfg = KDEPriorConfig(per_task=True, covariance="full", chunk_size=2, max_points=25)
+    called = KDEPrior(points, cfg, num_samples=32, num_children=4)
+    fitted = KDEPrior.fit(points, cfg, num_samples=32, num_children=4)
+    fit = fit_kde(points, cfg)
+    built = KDEPrior(config=cfg, **fit.as_kwargs(), num_samples=32, num_children=4)
+    assert fit.tasks == ["a", "b"] and fit.counts.tolist() == [25, 20]
+    assert fit.centres.shape == (2, 25, 4) and fit.kernel.shape == (2, 4, 4)
+    x, task = torch.randn(8, 4, generator=g), torch.tensor([0, 1] * 4)
+    for prior in (fitted, built):
+        assert prior.tasks == called.tasks and prior.num_points == called.num_points
+        assert torch.equal(prior.log_prob(x, task), called.log_prob(x, task))
+        for a, b in zip(prior.buffers(), called.buffers()):
+            assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="not both"):
+        KDEPrior(points, cfg, kernel=fit.kernel)
+    with pytest.raises(ValueError, match="or all the fitted tensors"):
+        KDEPrior(config=cfg, centres=fit.centres, tasks=fit.tasks)
+    with pytest.raises(ValueError, match=r"kernel must be \[2, 4, 4\]"):
+        KDEPrior(config=cfg, **{**fit.as_kwargs(), "kernel": fit.kernel[..., 0]})
+    with pytest.raises(ValueError, match="counts must lie in"):
+        KDEPrior(config=cfg, **{**fit.as_kwargs(), "counts": torch.tensor([26, 20])})
+    with pytest.raises(ValueError, match="per_task=True needs tasks"):
+        KDEPrior(config=cfg, **{**fit.as_kwargs(), "tasks": None})
+    with pytest.raises(ValueError, match="2 distinct instructions"):
+        KDEPrior(config=cfg, **{**fit.as_kwargs(), "tasks": ["a", "a"]})
 
 
 # ---------------------------------------------------------------------------- module

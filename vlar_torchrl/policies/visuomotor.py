@@ -34,10 +34,7 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
@@ -45,12 +42,9 @@ from torch import nn
 from torchrl.modules.vla import VLAWrapperBase
 
 from vlar_torchrl.encoders import conv_encoder
+from vlar_torchrl.pretrained import PretrainedMixin
 
 __all__ = ["VisuomotorConfig", "VisuomotorPolicy"]
-
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-_FORMAT = "vlar_torchrl.VisuomotorPolicy"
 
 
 @dataclass
@@ -154,7 +148,7 @@ def _strings(value, n: int) -> list[str]:
     return flat
 
 
-class VisuomotorPolicy(VLAWrapperBase):
+class VisuomotorPolicy(PretrainedMixin, VLAWrapperBase):
     """Image + state + instruction -> an H-action chunk, clipped to [-1, 1].
 
     Any leading batch shape. Writes ``("vla_action", "chunk")`` ``[*B, H, A]`` and
@@ -164,6 +158,11 @@ class VisuomotorPolicy(VLAWrapperBase):
         config: the architecture (with the instruction vocabulary).
         device: where the parameters live.
     """
+
+    pretrained_format = "vlar_torchrl.VisuomotorPolicy"
+    pretrained_name = "VisuomotorPolicy"
+    pretrained_hint = "train one with `vlar train policy`"
+    config_class = VisuomotorConfig
 
     def __init__(self, config: VisuomotorConfig | None = None, *, device=None):
         config = config or VisuomotorConfig()
@@ -230,48 +229,10 @@ class VisuomotorPolicy(VLAWrapperBase):
         return out
 
     # ------------------------------------------------------------ save / load
-    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` metadata)."""
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
-        save_file(tensors, str(directory / WEIGHTS_NAME))
-        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
-        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
+    # config.json and model.safetensors (the networks): vlar_torchrl.pretrained's layout.
+    def _pretrained_module(self) -> VisuomotorNet:
+        return self.net
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, *, device=None) -> VisuomotorPolicy:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        config_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
-        if not config_path.is_file() or not weights_path.is_file():
-            raise FileNotFoundError(
-                f"{directory} holds no saved VisuomotorPolicy ({CONFIG_NAME} and "
-                f"{WEIGHTS_NAME}); train one with `vlar train policy`"
-            )
-        try:
-            meta = json.loads(config_path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{config_path} is corrupt: {err}")
-        if meta.get("format") != _FORMAT:
-            raise ValueError(f"{directory} does not hold a VisuomotorPolicy ({meta.get('format')})")
-        policy = cls(VisuomotorConfig(**meta["config"]))
-        try:
-            weights = load_file(str(weights_path))
-        except (SafetensorError, OSError) as err:
-            raise ValueError(f"{weights_path} is corrupt ({err}); train the policy again")
-        try:
-            missing, unexpected = policy.net.load_state_dict(weights, strict=False)
-        except RuntimeError as err:  # a tensor of the wrong shape
-            missing, unexpected = [str(err).splitlines()[-1].strip()], []
-        if missing or unexpected:
-            raise ValueError(
-                f"the weights in {weights_path} do not match the config (missing {missing[:3]}, "
-                f"unexpected {unexpected[:3]}): the folder is corrupt"
-            )
-        policy.eval()
-        return policy.to(device) if device is not None else policy
+    def _new_for_loading(cls, config: VisuomotorConfig, device) -> VisuomotorPolicy:
+        return cls(config).eval().to(device)  # a loaded policy acts: eval mode

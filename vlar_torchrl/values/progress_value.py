@@ -22,8 +22,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,12 +32,10 @@ from torch import nn
 from torchrl.data.vla import IMAGE_KEY, STATE_KEY
 
 from vlar_torchrl.encoders import conv_encoder
+from vlar_torchrl.pretrained import PretrainedMixin
 
 __all__ = ["ProgressValue", "ProgressValueConfig"]
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-_FORMAT = "vlar_torchrl.ProgressValue"
 INPUTS = ("state", "image")
 ENCODERS = ("conv", "resnet34")
 
@@ -107,16 +103,28 @@ def _resnet34_encoder(weights: str) -> tuple[nn.Module, int]:
     return net.eval(), 512
 
 
-class ProgressValue(TensorDictModuleBase):
+class ProgressValue(PretrainedMixin, TensorDictModuleBase):
     """``state_value = sigmoid(MLP(phi(obs)))``, trained on progress labels (sec. 3.4).
 
     Reads ``("observation", "state")`` or ``("observation", "image")`` and writes
     ``"state_value"`` ``[*B, 1]`` in [0, 1]; any leading batch shape, so the planner can
     score ``[B, k]`` imagined children at once. A frozen ResNet-34 stays in eval mode and
     sees ImageNet-normalised 224 px images, as it was trained.
+
+    Args:
+        config: the architecture.
+        device: where the parameters live (default: the CPU).
+
+    Saved by :meth:`save_pretrained` as ``config.json`` and ``model.safetensors`` (all
+    its weights), loaded by :meth:`from_pretrained` (:mod:`vlar_torchrl.pretrained`).
     """
 
-    def __init__(self, config: ProgressValueConfig | None = None):
+    pretrained_format = "vlar_torchrl.ProgressValue"
+    pretrained_name = "ProgressValue"
+    pretrained_hint = "train one with `vlar train value`"
+    config_class = ProgressValueConfig
+
+    def __init__(self, config: ProgressValueConfig | None = None, *, device=None):
         super().__init__()
         config = config or ProgressValueConfig()
         config.validate()
@@ -136,6 +144,8 @@ class ProgressValue(TensorDictModuleBase):
         )
         self.register_buffer("_mean", torch.tensor([0.485, 0.456, 0.406]).reshape(3, 1, 1))
         self.register_buffer("_std", torch.tensor([0.229, 0.224, 0.225]).reshape(3, 1, 1))
+        if device is not None:
+            self.to(device)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -163,41 +173,3 @@ class ProgressValue(TensorDictModuleBase):
         obs = tensordict.get(self.in_keys[0])
         tensordict.set("state_value", torch.sigmoid(self.logits(obs)))
         return tensordict
-
-    # ------------------------------------------------------------ save / load
-    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` metadata)."""
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        save_file(tensors, str(directory / WEIGHTS_NAME))
-        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
-        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, *, device=None) -> ProgressValue:
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        config_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
-        if not config_path.is_file() or not weights_path.is_file():
-            raise FileNotFoundError(
-                f"{directory} holds no saved ProgressValue ({CONFIG_NAME} and {WEIGHTS_NAME}); "
-                "train one with `vlar train value`"
-            )
-        try:
-            meta = json.loads(config_path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{config_path} is corrupt: {err}")
-        if meta.get("format") != _FORMAT:
-            raise ValueError(f"{directory} does not hold a ProgressValue ({meta.get('format')})")
-        value = cls(ProgressValueConfig(**meta["config"]))
-        missing, unexpected = value.load_state_dict(load_file(str(weights_path)), strict=False)
-        if missing or unexpected:
-            raise ValueError(
-                f"the weights in {weights_path} do not match the config (missing {missing[:3]}, "
-                f"unexpected {unexpected[:3]}): the folder is corrupt"
-            )
-        return value.to(device) if device is not None else value

@@ -65,10 +65,7 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -79,6 +76,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules.models.model_based import ObsDecoder, ObsEncoder
 
+from vlar_torchrl.pretrained import PretrainedMixin
+
 __all__ = ["ImageLatentModel", "ImageWorldModel", "ImageWorldModelConfig"]
 
 IMAGE = ("observation", "image")
@@ -86,9 +85,6 @@ CONTEXT = ("observation", "context")
 CONTEXT_STATE = ("observation", "context_state")
 LATENT = ("observation", "latent")
 STATE = ("observation", "state")
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-_FORMAT = "vlar_torchrl.ImageWorldModel"
 #: the side Dreamer's ObsEncoder / ObsDecoder work at; other sizes are resized to it
 NET_SIZE = 64
 DECODERS = ("warp", "composite", "full")
@@ -370,14 +366,20 @@ class _Transition(TensorDictModuleBase):
         return td
 
 
-class ImageWorldModel(ModelBasedEnvBase):
+class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` imagining frames (eq. 3 on visual states).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
     success probability; ``"success"`` and ``"done"`` are set above
     ``success_threshold``. Train it with ``vlar train image-world-model``; load it with
-    :meth:`from_pretrained`.
+    :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the networks'
+    weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
     """
+
+    pretrained_format = "vlar_torchrl.ImageWorldModel"
+    pretrained_name = "image world model"
+    pretrained_hint = "train one with `vlar train image-world-model`"
+    config_class = ImageWorldModelConfig
 
     def __init__(self, config: ImageWorldModelConfig | None = None, *, device="cpu"):
         config = config or ImageWorldModelConfig()
@@ -405,6 +407,9 @@ class ImageWorldModel(ModelBasedEnvBase):
     @property
     def networks(self) -> ImageLatentModel:
         return self.world_model.nets
+
+    def _pretrained_module(self) -> ImageLatentModel:
+        return self.networks
 
     def _reset(self, tensordict=None, **kwargs):
         if tensordict is None or IMAGE not in tensordict.keys(True, True):
@@ -442,50 +447,3 @@ class ImageWorldModel(ModelBasedEnvBase):
         out.set("success", torch.zeros(*batch, 1, dtype=torch.bool, device=self.device))
         out.update(self.full_done_spec.zero(batch))
         return out
-
-    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` metadata)."""
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        state = self.networks.state_dict()
-        tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
-        save_file(tensors, str(directory / WEIGHTS_NAME))
-        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
-        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, *, device="cpu") -> ImageWorldModel:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        if not (directory / CONFIG_NAME).is_file() or not (directory / WEIGHTS_NAME).is_file():
-            raise FileNotFoundError(
-                f"{directory} holds no saved image world model ({CONFIG_NAME}, "
-                f"{WEIGHTS_NAME}); train one with `vlar train image-world-model`"
-            )
-        try:
-            meta = json.loads((directory / CONFIG_NAME).read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{directory / CONFIG_NAME} is corrupt: {err}")
-        if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
-            found = meta.get("format") if isinstance(meta, dict) else None
-            raise ValueError(f"{directory} does not hold an image world model ({found})")
-        try:
-            config = ImageWorldModelConfig(**meta["config"])
-        except (KeyError, TypeError) as err:
-            raise ValueError(f"{directory / CONFIG_NAME} is corrupt: bad config ({err})")
-        model = cls(config, device=device)
-        try:
-            weights = load_file(str(directory / WEIGHTS_NAME))
-            missing, unexpected = model.networks.load_state_dict(weights, strict=False)
-        except (SafetensorError, RuntimeError, OSError) as err:
-            raise ValueError(f"the weights in {directory} cannot be loaded, it is corrupt: {err}")
-        if missing or unexpected:
-            raise ValueError(
-                f"the weights in {directory} do not match its config (missing {missing[:3]}, "
-                f"unexpected {unexpected[:3]}): it is corrupt"
-            )
-        return model

@@ -20,11 +20,8 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
@@ -33,13 +30,12 @@ from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from vlar_torchrl.pretrained import PretrainedMixin
+
 __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
 STATE = ("observation", "state")
 STATE_STD = ("observation", "state_std")
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-_FORMAT = "vlar_torchrl.StateEnsembleWorldModel"
 
 
 @dataclass
@@ -161,14 +157,20 @@ class _Transition(TensorDictModuleBase):
         return td
 
 
-class StateEnsembleWorldModel(ModelBasedEnvBase):
+class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` on ``("observation", "state")`` (eq. 3).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
     success probability; ``"success"`` and ``"done"`` are set above
     ``success_threshold``. Train it with ``vlar train world-model``; load it with
-    :meth:`from_pretrained`.
+    :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the ensemble's
+    weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
     """
+
+    pretrained_format = "vlar_torchrl.StateEnsembleWorldModel"
+    pretrained_name = "state world model"
+    pretrained_hint = "train one with `vlar train world-model`"
+    config_class = StateEnsembleConfig
 
     def __init__(self, config: StateEnsembleConfig | None = None, *, device="cpu"):
         config = config or StateEnsembleConfig()
@@ -197,6 +199,9 @@ class StateEnsembleWorldModel(ModelBasedEnvBase):
     def ensemble(self) -> StateEnsemble:
         return self.world_model.ensemble
 
+    def _pretrained_module(self) -> StateEnsemble:
+        return self.ensemble
+
     def _reset(self, tensordict=None, **kwargs):
         if tensordict is None or STATE not in tensordict.keys(True, True):
             raise KeyError(
@@ -208,39 +213,3 @@ class StateEnsembleWorldModel(ModelBasedEnvBase):
         out.set("success", torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool))
         out.update(self.full_done_spec.zero(tensordict.batch_size))
         return out
-
-    def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> None:
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.ensemble.state_dict().items()}
-        save_file(tensors, str(directory / WEIGHTS_NAME))
-        meta = {"format": _FORMAT, "config": dataclasses.asdict(self.config), **(extra or {})}
-        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, *, device="cpu") -> StateEnsembleWorldModel:
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        if not (directory / CONFIG_NAME).is_file() or not (directory / WEIGHTS_NAME).is_file():
-            raise FileNotFoundError(
-                f"{directory} holds no saved world model ({CONFIG_NAME}, {WEIGHTS_NAME}); train "
-                "one with `vlar train world-model`"
-            )
-        try:
-            meta = json.loads((directory / CONFIG_NAME).read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{directory / CONFIG_NAME} is corrupt: {err}")
-        if meta.get("format") != _FORMAT:
-            raise ValueError(
-                f"{directory} does not hold a state world model ({meta.get('format')})"
-            )
-        model = cls(StateEnsembleConfig(**meta["config"]), device=device)
-        missing, unexpected = model.ensemble.load_state_dict(
-            load_file(str(directory / WEIGHTS_NAME)), strict=False
-        )
-        if missing or unexpected:
-            raise ValueError(f"the weights in {directory} do not match its config: it is corrupt")
-        return model
