@@ -61,8 +61,8 @@ def test_import_graph_is_one_way():
                 f"{path} imports {name}: the environments depend on nothing of the library"
             )
     # the method itself serves any environment: no Meta-World, MuJoCo or benchmark envs
-    core = [ROOT / "vlar_torchrl" / "prior.py", ROOT / "vlar_torchrl" / "reasoner.py"]
-    for folder in ("search", "world_models", "values"):
+    core = [ROOT / "vlar_torchrl" / "reasoner.py"]
+    for folder in ("prior", "search", "world_models", "values"):
         core += list((ROOT / "vlar_torchrl" / folder).rglob("*.py"))
     for path in core:
         for name in _imports(path):

@@ -87,7 +87,9 @@ class PipelineConfig:
     value_steps: int = 3000
     world_model_steps: int = 5000
     rollouts_per_task: int = 3
-    reasoner_args: str = "{}"
+    # Algorithm 1 until the state world model has a rollout policy for the visuomotor
+    # base (the horizon search continues leaves with the base, which reads images)
+    reasoner_args: str = '{"planner": "paper"}'
     max_steps: int = 500
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2

@@ -148,6 +148,14 @@ class VLAReasoner(TensorDictModuleBase):
         self.planner = planner
         wm_shape = self.planner.action_shape
         self.chunk_size = config.chunk_size or 1
+        # "action": the planner returns the action to execute (Algorithm 1, CEM, MPPI);
+        # "correction": a correction held over its horizon of closed-loop base actions
+        self.acts_by = getattr(self.planner, "acts_by", "action")
+        if self.acts_by == "correction" and config.chunk_size is not None:
+            raise ValueError(
+                "chunk_size is for planners of whole chunks; the horizon planner holds a "
+                "correction over single steps (its horizon replaces the chunk)"
+            )
         if config.chunk_size is None:
             self.step_shape = wm_shape
         else:
@@ -167,6 +175,8 @@ class VLAReasoner(TensorDictModuleBase):
         self.step_key = step_key
         self.episode_key = episode_key
         keys = ["proposal", "chunk", "chunk_step", "decision", "searched", "search"]
+        if self.acts_by == "correction":
+            keys.append("correction")
         self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
         self.out_keys = [action_key] + [("reasoner", key) for key in keys]
 
@@ -203,6 +213,8 @@ class VLAReasoner(TensorDictModuleBase):
         return torch.ones(n, dtype=torch.bool, device=device)
 
     def _decide(self, td: TensorDictBase) -> TensorDictBase:
+        if self.acts_by == "correction":
+            return self._decide_correction(td)
         n = td.batch_size[0]
         H = self.chunk_size
         device = td.device if td.device is not None else self._low.device
@@ -266,6 +278,73 @@ class VLAReasoner(TensorDictModuleBase):
         out.set(("reasoner", "proposal"), proposal)
         out.set(("reasoner", "chunk"), chunk)
         out.set(("reasoner", "chunk_step"), chunk_step)
+        out.set(("reasoner", "decision"), decision)
+        out.set(("reasoner", "searched"), searched)
+        out.set(("reasoner", "search"), stats)
+        return out
+
+    def _decide_correction(self, td: TensorDictBase) -> TensorDictBase:
+        """A planner of corrections held for H steps (:class:`~vlar_torchrl.search.
+        horizon.HorizonPlanner`): the base policy acts at every step, closed loop, and every
+        H steps the search picks the correction ``c`` added to its actions until the next
+        decision. Eq. 1 with ``a_Reasoner = a_VLA + c``: ``a = a_VLA + (1 - alpha) c``."""
+        n = td.batch_size[0]
+        H = self.planner.horizon
+        device = td.device if td.device is not None else self._low.device
+        start = self._episode_start(td, device)
+        keys = td.keys(True, True)
+        dim = self.step_shape
+        if ("reasoner", "decision") in keys:
+            decision = td.get(("reasoner", "decision")).clone().to(device)
+            since = td.get(("reasoner", "chunk_step")).clone().to(device)
+            correction = td.get(("reasoner", "correction")).clone().to(device)
+        else:
+            decision = torch.zeros(n, dtype=torch.long, device=device)
+            since = torch.full((n,), H, dtype=torch.long, device=device)
+            correction = torch.zeros(n, *dim, dtype=self._low.dtype, device=device)
+        decision[start] = 0
+        since[start] = H
+        correction[start] = 0.0
+        base = self.base_policy(td.clone(recurse=False))
+        a_vla = base.get(self.action_key)
+        if tuple(a_vla.shape[1:]) != tuple(dim):
+            raise ValueError(
+                f"the base policy's {self.action_key!r} has shape {tuple(a_vla.shape)}, "
+                f"expected [*B, {', '.join(map(str, dim))}]"
+            )
+        a_vla = a_vla.to(device=device, dtype=self._low.dtype)
+        need = since >= H
+        stats = self.planner.empty_stats(n).to(device)
+        searched = torch.zeros(n, dtype=torch.bool, device=device)
+        if bool(need.any()):
+            rows = need.nonzero().squeeze(1)
+            do_search = (decision[rows] % self.config.search_every) == 0
+            chosen = torch.zeros(rows.numel(), *dim, dtype=correction.dtype, device=device)
+            if bool(do_search.any()):
+                srow = rows[do_search]
+                roots = td if srow.numel() == n else td[srow]
+                roots = roots.clone(recurse=False)
+                roots.set(("reasoner", "proposal"), a_vla[srow])
+                roots.set(("reasoner", "correction"), correction[srow])
+                roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[srow]))
+                found, sub_stats = self.planner.search(roots)
+                chosen[do_search] = found.to(device=device, dtype=correction.dtype)
+                stats[srow] = sub_stats.to(device)
+                searched[srow] = True
+            correction[rows] = chosen
+            since[rows] = 0
+            decision[rows] += 1
+        low, high = self._low.to(device), self._high.to(device)
+        # eq. 1: a = alpha a_VLA + (1 - alpha) (a_VLA + c)
+        action = torch.maximum(
+            torch.minimum(a_vla + (1.0 - self.config.alpha) * correction, high), low
+        )
+        out = td.empty()
+        out.set(self.action_key, action)
+        out.set(("reasoner", "proposal"), a_vla)
+        out.set(("reasoner", "chunk"), action.unsqueeze(1))
+        out.set(("reasoner", "chunk_step"), since + 1)
+        out.set(("reasoner", "correction"), correction)
         out.set(("reasoner", "decision"), decision)
         out.set(("reasoner", "searched"), searched)
         out.set(("reasoner", "search"), stats)

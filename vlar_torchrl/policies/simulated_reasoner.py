@@ -29,6 +29,7 @@ from vlar_torchrl.gaussian_proposal import GaussianProposal
 from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
 from vlar_torchrl.search import MCTSConfig
+from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
 from vlar_torchrl.search.mpc import MPC_METHODS, MPCConfig, MPCPlanner
 from vlar_torchrl.values import LatentProgressValue, OracleRewardValue, ProgressValue
 from vlar_torchrl.world_models import ImageWorldModel, SimulatorWorldModel, load_world_model
@@ -67,8 +68,9 @@ def make_simulated_reasoner(
     value: str = "oracle",
     world_model: str = "simulator",
     imagine_frames: bool = False,
-    planner: str = "mcts",
-    proposal: str = "kde",
+    planner: str | None = None,
+    horizon: dict | None = None,
+    proposal: str | None = None,
     proposal_std: float = 0.1,
     mpc: dict | None = None,
 ):
@@ -99,7 +101,12 @@ def make_simulated_reasoner(
             (at the evaluation env's image size), so the planner records the imagined
             frames of the search and the logs show them (an image world model always
             imagines frames). It costs one render per branch step.
-        planner: ``"mcts"`` (the reasoner's search, ``search`` options), or TorchRL's
+        planner: ``"horizon"`` (the default, unless ``search`` or ``proposal`` options
+            are given, which choose ``"paper"``: corrections held for H closed-loop steps of
+            the base, leaves continued by the base, ``horizon`` options, see
+            :class:`~vlar_torchrl.search.horizon.HorizonConfig`), ``"paper"`` or
+            ``"mcts"`` (Algorithm 1 as written, one control step per edge, ``search``
+            options; ``"paper"`` is the name of that preset), or TorchRL's
             ``"cem"`` or ``"mppi"`` on the same world model and value (``mpc`` options,
             see :class:`~vlar_torchrl.search.mpc.MPCConfig`; ``prior`` is then unused).
         proposal: the MCTS children: ``"kde"`` (eq. 2's Top-k of the prior) or
@@ -107,6 +114,8 @@ def make_simulated_reasoner(
             :class:`~vlar_torchrl.gaussian_proposal.GaussianProposal`). Best-of-N
             re-ranking is ``{"max_depth": 1, "num_children": N}`` with either.
         proposal_std: sigma of the Gaussian proposal.
+        horizon: fields of :class:`~vlar_torchrl.search.horizon.HorizonConfig` for
+            ``"horizon"`` (``horizon``, ``continuation``, ``num_children``...).
         mpc: fields of :class:`~vlar_torchrl.search.mpc.MPCConfig` for ``"cem"``/``"mppi"``.
     """
     if env is not None and "sim_state" not in env.observation_spec.keys(True, True):
@@ -115,17 +124,31 @@ def make_simulated_reasoner(
             "the env does not write 'sim_state': build it with return_sim_state=True "
             "(vlar eval does this for the reasoner)"
         )
-    if planner not in ("mcts", *MPC_METHODS):
-        raise ValueError(f"planner must be 'mcts', 'cem' or 'mppi', got {planner!r}")
+    if planner is None:
+        # options of Algorithm 1's tree (search, proposal) choose it; else the default
+        planner = "mcts" if (search is not None or proposal is not None) else "horizon"
+    if planner == "paper":
+        planner = "mcts"
+    if planner not in ("horizon", "mcts", *MPC_METHODS):
+        raise ValueError(
+            f"planner must be 'horizon', 'paper' (or 'mcts'), 'cem' or 'mppi', got {planner!r}"
+        )
+    proposal = proposal or "kde"
     if proposal not in ("kde", "gaussian"):
         raise ValueError(f"proposal must be 'kde' or 'gaussian', got {proposal!r}")
     try:
         search_config = MCTSConfig(**(search or {}))
-        method = planner if planner != "mcts" else "cem"
+        method = planner if planner in MPC_METHODS else "cem"
         mpc_config = MPCConfig(**{"method": method, **(mpc or {})})
+        horizon_options = dict(horizon or {})
+        for name in ("scales", "correction_dims"):
+            if isinstance(horizon_options.get(name), list):
+                horizon_options[name] = tuple(horizon_options[name])
+        horizon_config = HorizonConfig(**horizon_options)
     except TypeError as err:
-        raise ValueError(f"bad search options {json.dumps(search or mpc)}: {err}")
-    if planner != "mcts" and mpc_config.method != planner:
+        raise ValueError(f"bad search options {json.dumps(search or mpc or horizon)}: {err}")
+    horizon_config.validate()
+    if planner in MPC_METHODS and mpc_config.method != planner:
         raise ValueError(f"planner={planner!r} but mpc.method={mpc_config.method!r}")
     config = ReasonerConfig(alpha=alpha, search_every=search_every, search=search_config)
     base_policy = load_policy_factory(base)(task, env, **(base_args or {}))
@@ -173,8 +196,18 @@ def make_simulated_reasoner(
         scorer = LatentProgressValue(model).eval()
     else:
         scorer = ProgressValue.from_pretrained(value).eval()
-    if planner != "mcts":
+    if planner in MPC_METHODS:
         search_planner = MPCPlanner(model, scorer, mpc_config)
+        return VLAReasoner(base_policy, config=config, planner=search_planner)
+    if planner == "horizon":
+        # a prior is loaded (and so checked) when given; only "kde" corrections draw on it
+        kde = None if prior is None else load_prior(prior, per_task=per_task_prior)
+        if horizon_config.source == "kde" and kde is None:
+            raise ValueError(
+                'the horizon search\'s "kde" corrections need "prior": a saved prior or a '
+                "LeRobot dataset folder"
+            )
+        search_planner = HorizonPlanner(model, base_policy, scorer, horizon_config, prior=kde)
         return VLAReasoner(base_policy, config=config, planner=search_planner)
     if proposal == "gaussian":
         dim = math.prod(model.action_spec.shape)

@@ -187,7 +187,10 @@ class SimulatorTransition(TensorDictModuleBase):
                     TensorDict({self.state_key: state}, batch_size=[], device=env.device)
                 )
             for action in actions:
-                obs = env.step(obs.set("action", action.to(env.device)))["next"]
+                # EnvBase._step: the env's own transition, without step()'s per-call
+                # wrapping (key checks, the "next" sub-TensorDict), which cost as much as
+                # the physics here; the done flags are checked below
+                obs = env._step(obs.set("action", action.to(env.device)))
                 step_reward = obs["reward"].reshape(1).float().cpu()
                 reward = reward + step_reward if self.reward_reduction == "sum" else step_reward
                 if bool(obs["done"].any()):

@@ -1,0 +1,280 @@
+"""The horizon search: multi-step edges, leaves continued by the base, batching, options."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from toy_world import PointMassWorld, distance_value
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
+
+from vlar_torchrl.policies import DriftingExpert
+from vlar_torchrl.prior import KDEPrior
+from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
+from vlar_torchrl.search import MCTSConfig, MCTSPlanner
+from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+from vlar_torchrl.search.imagine import imagine
+from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.world_models import SimulatorWorldModel
+
+GOAL = torch.tensor([0.5, 0.5])
+
+
+def _biased_controller(bias=(0.3, -0.2), gain=0.5):
+    """A base policy of the point mass that settles ``bias`` away from the goal."""
+    target = GOAL + torch.tensor(bias)
+    return TensorDictModule(
+        lambda s: ((target - s) * gain).clamp(-1.0, 1.0),
+        in_keys=[("observation", "state")],
+        out_keys=["action"],
+    )
+
+
+def _toy_roots(states):
+    states = torch.as_tensor(states, dtype=torch.float32)
+    n = states.shape[0]
+    return TensorDict(
+        {
+            ("observation", "state"): states,
+            ("observation", "marker"): torch.zeros(n, 1),
+            ("reasoner", "proposal"): torch.zeros(n, 2),
+            ("reasoner", "rng_key"): torch.arange(n) + 11,
+        },
+        batch_size=[n],
+    )
+
+
+def _toy_planner(**options):
+    world = PointMassWorld()
+    config = HorizonConfig(
+        **{"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None, **options}
+    )
+    return HorizonPlanner(world, _biased_controller(), distance_value(), config), world
+
+
+def test_search_corrects_a_biased_base_and_separates_its_children():
+    planner, _ = _toy_planner(num_expansions=1, max_depth=1, scales=(0.2,))
+    correction, stats = planner.search(_toy_roots([[0.0, 0.0]]))
+    q = stats["child_q"][0]
+    # siblings H + R = 7 steps ahead differ clearly (one-step edges differ by ~1e-3)
+    assert float(q.max() - q.min()) > 0.05
+    # the chosen correction points against the bias (0.3, -0.2) and beats no correction
+    assert int(stats["chosen"][0]) != 0 and float(q.max()) > float(q[0])
+    assert float(correction[0] @ torch.tensor([0.3, -0.2])) < 0
+    assert torch.equal(stats["child_correction"][0, 0], torch.zeros(2))
+
+
+def test_one_world_model_call_per_imagined_step_for_all_children():
+    planner, world = _toy_planner(num_expansions=2, max_depth=2)
+    planner.search(_toy_roots([[0.0, 0.0], [0.2, 0.1], [-0.3, 0.4]]))
+    # 2 expansions x (H + R) = 14 steps, each one call over every root and child
+    assert world.world_model.calls == 2 * (3 + 4)
+    assert planner.world_model_steps_per_control_step == pytest.approx(2 * 6 * 7 / 3)
+
+
+def test_batched_search_equals_each_root_alone():
+    planner, _ = _toy_planner(num_expansions=3, max_depth=2)
+    roots = _toy_roots([[0.0, 0.0], [0.2, 0.1], [-0.3, 0.4]])
+    correction, stats = planner.search(roots)
+    for i in range(3):
+        alone, alone_stats = planner.search(roots[i : i + 1].clone())
+        assert torch.equal(alone[0], correction[i])
+        for key in ("child_q", "child_correction", "chosen", "world_model_steps"):
+            assert torch.equal(alone_stats[key][0], stats[key][i]), key
+
+
+def test_same_seed_same_search_and_seed_matters():
+    planner, _ = _toy_planner()
+    roots = _toy_roots([[0.0, 0.0]])
+    a = planner.search(roots.clone())[1]["child_correction"]
+    b = planner.search(roots.clone())[1]["child_correction"]
+    assert torch.equal(a, b)
+    other, _ = _toy_planner(seed=1)
+    assert not torch.equal(other.search(roots.clone())[1]["child_correction"], a)
+
+
+def test_previous_correction_is_child_one():
+    planner, _ = _toy_planner(num_expansions=1)
+    roots = _toy_roots([[0.0, 0.0]])
+    roots["reasoner", "correction"] = torch.tensor([[-0.1, 0.05]])
+    stats = planner.search(roots)[1]
+    assert torch.equal(stats["child_correction"][0, 1], torch.tensor([-0.1, 0.05]))
+
+
+def test_continuation_is_batched_and_equals_a_step_by_step_rollout():
+    """imagine() over 3 rows (restored exact states) equals, bit for bit, the same policy
+    stepped one env at a time from a fresh reset of the same layout."""
+    task, seed, warmup, steps, held = "push", 5, 6, 9, 4
+    base = DriftingExpert(task)
+    cfg = MetaWorldConfig(
+        render=False, return_sim_state=True, terminate_on_success=True, steps_after_success=0
+    )
+
+    def warmed_up_env():
+        env = make_env(task, cfg)
+        td = env.reset(TensorDict({"episode_seed": torch.tensor([seed])}, batch_size=[]))
+        for _ in range(warmup):
+            td = env.step(base(td))["next"]
+        return env, td
+
+    _, start = warmed_up_env()
+    corrections = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, -0.4, 0.3, 0.0]])
+    model = SimulatorWorldModel(lambda: make_env(task, cfg), pool_size=1)
+    keys = [("observation", "state"), "sim_state", "episode_seed", "step_count", "success"]
+    rows = start.select(*keys).unsqueeze(0).expand(3).clone()
+    out = imagine(
+        model,
+        base,
+        OracleRewardValue(),
+        rows,
+        steps,
+        correction=corrections,
+        correction_steps=held,
+        record_at=held,
+        low=-torch.ones(4),
+        high=torch.ones(4),
+    )
+    for i in range(3):
+        env, td = warmed_up_env()
+        best = None
+        for t in range(steps):
+            action = base(td.clone())["action"]
+            if t < held:
+                action = (action + corrections[i]).clamp(-1.0, 1.0)
+            td = env.step(td.set("action", action))["next"]
+            value = OracleRewardValue()(td.select("reward", "success"))["state_value"].item()
+            best = value if best is None else max(best, value)
+            if t + 1 == held:
+                assert torch.equal(out.recorded["sim_state"][i], td["sim_state"])
+            if bool(td["done"]) or bool(td["success"]):
+                break
+        assert int(out.steps[i]) == t + 1
+        assert out.score[i].item() == pytest.approx(1.0 if bool(td["success"]) else best, abs=0)
+
+
+def test_reasoner_holds_the_correction_for_h_closed_loop_steps():
+    env = make_batched_env("reach", 2, MetaWorldConfig(render=False, return_sim_state=True))
+    base = DriftingExpert("reach")
+    model = SimulatorWorldModel(
+        lambda: make_env(
+            "reach",
+            render=False,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        ),
+        pool_size=2,
+    )
+    config = HorizonConfig(horizon=3, continuation=2, num_children=3, num_expansions=1, max_depth=1)
+    planner = HorizonPlanner(model, base, OracleRewardValue(), config)
+    reasoner = VLAReasoner(base, config=ReasonerConfig(alpha=0.25), planner=planner)
+    torch.manual_seed(0)
+    td = env.rollout(7, reasoner, break_when_any_done=False)
+    searched = td["reasoner", "searched"]
+    assert searched[:, [0, 3, 6]].all() and not searched[:, [1, 2, 4, 5]].any()
+    correction = td["reasoner", "correction"]
+    assert torch.equal(correction[:, 1], correction[:, 0])
+    assert torch.equal(correction[:, 2], correction[:, 0])
+    # eq. 1 with a_Reasoner = a_VLA + c: a = a_VLA + (1 - alpha) c, clipped
+    expected = (td["reasoner", "proposal"] + 0.75 * correction).clamp(-1.0, 1.0)
+    assert torch.equal(td["action"], expected)
+    # alpha = 1 executes the base policy alone
+    alone = VLAReasoner(base, config=ReasonerConfig(alpha=1.0), planner=planner)
+    td = env.rollout(4, alone, break_when_any_done=False)
+    assert torch.equal(td["action"], td["reasoner", "proposal"])
+
+
+def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
+    from vlar_torchrl.policies.simulated_reasoner import make_simulated_reasoner
+
+    KDEPrior(
+        torch.rand(300, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    ).save_pretrained(tmp_path / "prior")
+    env = make_batched_env("reach", 1, MetaWorldConfig(render=False, return_sim_state=True))
+    preset = make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), planner="paper")
+    assert isinstance(preset.planner, MCTSPlanner) and preset.planner.config == MCTSConfig()
+    model = SimulatorWorldModel(
+        lambda: make_env(
+            "reach",
+            render=False,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        ),
+        pool_size=1,
+    )
+    direct = VLAReasoner(
+        DriftingExpert("reach"),
+        KDEPrior.from_pretrained(tmp_path / "prior"),
+        model,
+        OracleRewardValue(reward_scale=10.0),
+        ReasonerConfig(),
+    )
+    reset = TensorDict({"episode_seed": torch.tensor([[3]])}, batch_size=[1])
+    a = env.rollout(4, preset, tensordict=env.reset(reset.clone()), auto_reset=False)
+    b = env.rollout(4, direct, tensordict=env.reset(reset.clone()), auto_reset=False)
+    assert torch.equal(a["action"], b["action"])
+    # MCTS options alone still choose Algorithm 1; no options choose the horizon search
+    tiny = {"num_samples": 16, "num_children": 4, "max_depth": 1}
+    chosen = make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), search=tiny)
+    assert isinstance(chosen.planner, MCTSPlanner)
+    assert isinstance(make_simulated_reasoner("reach", env).planner, HorizonPlanner)
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ({"horizon": 0}, "horizon must be an integer >= 1"),
+        ({"continuation": -1}, "continuation must be an integer >= 0"),
+        ({"num_children": 0}, "num_children must be an integer >= 1"),
+        ({"scales": (0.0,)}, "scales must be finite numbers > 0"),
+        ({"source": "grid"}, "source must be one of"),
+        ({"leaf_score": "mean"}, "leaf_score must be one of"),
+        ({"correction_dims": (5,)}, "correction_dims"),
+    ],
+)
+def test_bad_options_name_the_option(options, match):
+    with pytest.raises(ValueError, match=match):
+        _toy_planner(**options)
+
+
+def test_rollout_policy_must_read_what_the_world_model_produces():
+    sees_images = TensorDictModule(
+        lambda x: x[..., :2], in_keys=[("observation", "image")], out_keys=["action"]
+    )
+    with pytest.raises(ValueError, match=r"rollout policy reads \[\('observation', 'image'\)\]"):
+        HorizonPlanner(
+            PointMassWorld(), sees_images, distance_value(), HorizonConfig(correction_dims=None)
+        )
+
+
+def test_kde_corrections_need_a_prior_of_the_edge_action_dim():
+    config = HorizonConfig(source="kde", correction_dims=None)
+    with pytest.raises(ValueError, match="needs a prior"):
+        HorizonPlanner(PointMassWorld(), _biased_controller(), distance_value(), config)
+    with pytest.raises(ValueError, match="models 3-dim actions"):
+        HorizonPlanner(
+            PointMassWorld(),
+            _biased_controller(),
+            distance_value(),
+            config,
+            prior=KDEPrior(torch.rand(50, 3)),
+        )
+    planner = HorizonPlanner(
+        PointMassWorld(),
+        _biased_controller(),
+        distance_value(),
+        HorizonConfig(
+            source="kde",
+            visit_prior="kde",
+            correction_dims=None,
+            num_samples=16,
+            num_children=6,
+            num_expansions=1,
+        ),
+        prior=KDEPrior(torch.rand(50, 2) * 2 - 1),
+    )
+    stats = planner.search(_toy_roots([[0.0, 0.0]]))[1]
+    counts = stats["child_count"][0]
+    assert torch.isfinite(stats["child_log_prior"]).all() and counts.sum() == pytest.approx(6.0)

@@ -1,0 +1,203 @@
+"""Closed-loop rollouts of a policy inside a world model, batched over every row.
+
+The horizon search (:mod:`vlar_torchrl.search.horizon`) scores a candidate by what
+happens when the frozen base policy acts on from it: each tree edge is H control steps
+of the base policy with the candidate's correction added, and each new leaf is continued
+for R more steps by the base policy alone. This module runs those rollouts for all the
+``[N]`` rows of a batch (all roots times all children) at once: one policy call and one
+world-model ``step`` per control step, only for the rows still running.
+
+Imagination needs what the base policy reads. A world model predicts the state, but
+nothing of the episode's identity (the layout seed a scripted policy keys its noise by),
+so ``context_keys`` are copied from the start states into every imagined state; a model
+that does not count steps gets ``step_key`` advanced by one per step.
+
+Examples:
+    >>> import torch
+    >>> from vlar_torchrl.envs import make_env
+    >>> from vlar_torchrl.policies import ScriptedExpert
+    >>> from vlar_torchrl.search.imagine import imagine
+    >>> from vlar_torchrl.values import OracleRewardValue
+    >>> from vlar_torchrl.world_models import SimulatorWorldModel
+    >>> env = make_env("reach", render=False, return_sim_state=True)
+    >>> model = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True,
+    ...                                      terminate_on_success=True, steps_after_success=0))
+    >>> start = env.reset().unsqueeze(0).expand(3).clone()  # 3 rows from the same state
+    >>> correction = torch.tensor([[0.0] * 4, [0.5, 0, 0, 0], [-0.5, 0, 0, 0]])
+    >>> out = imagine(model, ScriptedExpert("reach"), OracleRewardValue(), start, steps=6,
+    ...               correction=correction, correction_steps=3, record_at=3)
+    >>> out.score.shape, out.recorded["observation", "state"].shape, out.steps.tolist()
+    (torch.Size([3]), torch.Size([3, 39]), [6, 6, 6])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+__all__ = ["ImaginedRollout", "LEAF_SCORES", "imagine"]
+
+#: How a rollout's values become its score: the best value seen along it, or the last.
+LEAF_SCORES = ("max", "last")
+
+
+@dataclass
+class ImaginedRollout:
+    """What :func:`imagine` returns for ``N`` rows.
+
+    Attributes:
+        score: ``[N]`` the rollout's score (1 where the model predicted success).
+        success: ``[N]`` the model predicted success at some step.
+        done: ``[N]`` the rollout ended (success or the model's done) before its last step.
+        recorded: ``[N]`` the state after ``record_at`` steps (or at the step the row
+            ended, if earlier); ``None`` without ``record_at``.
+        recorded_done: ``[N]`` the row had ended by ``record_at`` steps.
+        steps: ``[N]`` world-model steps taken by each row.
+        model_time_s, value_time_s: seconds spent in the world model and in the value.
+    """
+
+    score: torch.Tensor
+    success: torch.Tensor
+    done: torch.Tensor
+    recorded: TensorDictBase | None
+    recorded_done: torch.Tensor
+    steps: torch.Tensor
+    model_time_s: float
+    value_time_s: float
+
+
+@torch.no_grad()
+def imagine(
+    world_model: ModelBasedEnvBase,
+    policy: TensorDictModuleBase,
+    value: TensorDictModuleBase,
+    start: TensorDictBase,
+    steps: int,
+    *,
+    correction: torch.Tensor | None = None,
+    correction_steps: int = 0,
+    record_at: int | None = None,
+    state_keys: list | None = None,
+    context_keys: tuple = ("episode_seed",),
+    step_key: NestedKey = "step_count",
+    action_key: NestedKey = "action",
+    value_key: NestedKey = "state_value",
+    success_key: NestedKey = "success",
+    leaf_score: str = "max",
+    low: torch.Tensor | None = None,
+    high: torch.Tensor | None = None,
+) -> ImaginedRollout:
+    """Roll ``policy`` out for ``steps`` steps in ``world_model`` from the ``[N]`` rows of
+    ``start``; the first ``correction_steps`` actions get ``correction`` ``[N, A]`` added.
+
+    Each step calls ``policy`` once on the rows still running, adds the correction (while
+    ``t < correction_steps``), clips to ``[low, high]``, calls ``world_model.step`` once,
+    then ``value`` once on the predicted states. A row stops when the model says done or
+    success. Its score is the best (``leaf_score="max"``) or last (``"last"``) value of
+    the states it reached, and 1 where success was predicted.
+
+    Args:
+        world_model: a ``ModelBasedEnvBase`` with batch size ``()``.
+        policy: writes ``action_key`` from the world model's state (plus the context).
+        value: writes ``value_key`` ``[..., 1]`` from the world model's next state.
+        start: ``[N]`` start states: the world model's state keys (and the non-tensor
+            observations and context the policy reads).
+        steps: control steps to imagine (>= 1).
+        correction: ``[N, A]`` added to the policy's action during the first
+            ``correction_steps`` steps, or None.
+        record_at: also return the state after this many steps (0 <= record_at <= steps).
+        state_keys: the entries carried from one step to the next (default: every entry of
+            ``start`` that is a tensor).
+        context_keys: entries of ``start`` copied into every imagined state.
+        step_key: a step counter the policy may read: advanced by one per step where the
+            world model does not predict it.
+        leaf_score: ``"max"`` or ``"last"``.
+        low, high: bounds of the executed action (broadcast to ``[N, A]``).
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if leaf_score not in LEAF_SCORES:
+        raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {leaf_score!r}")
+    if record_at is not None and not 0 <= record_at <= steps:
+        raise ValueError(f"record_at must be in [0, {steps}], got {record_at}")
+    import time
+
+    n = start.batch_size[0]
+    device = start.device if start.device is not None else torch.device("cpu")
+    current = start.clone(recurse=True)
+    keys = current.keys(True, True)
+    context = {key: current.get(key) for key in context_keys if key in keys}
+    best = torch.zeros(n, device=device)
+    last = torch.zeros(n, device=device)
+    success = torch.zeros(n, dtype=torch.bool, device=device)
+    done = torch.zeros(n, dtype=torch.bool, device=device)
+    taken = torch.zeros(n, dtype=torch.long, device=device)
+    recorded = current.clone() if record_at == 0 else None
+    recorded_done = torch.zeros(n, dtype=torch.bool, device=device)
+    model_time = value_time = 0.0
+    has_step = step_key in keys
+    for t in range(steps):
+        rows = (~done).nonzero().squeeze(1)
+        if rows.numel() == 0:
+            break
+        full = rows.numel() == n
+        sub = current.clone(recurse=False) if full else current[rows]
+        sub = policy(sub)
+        action = sub.get(action_key)
+        if correction is not None and t < correction_steps:
+            action = action + correction[rows].to(action.dtype).reshape(action.shape)
+        if low is not None:
+            action = torch.maximum(torch.minimum(action, high.to(action)), low.to(action))
+        sub.set(action_key, action)
+        t0 = time.perf_counter()
+        nxt = world_model.step(sub).get("next")
+        t1 = time.perf_counter()
+        nxt = value(nxt)
+        value_time += time.perf_counter() - t1
+        model_time += t1 - t0
+        v = nxt.get(value_key).reshape(-1).to(best.dtype)
+        hit = nxt.get(success_key, None)
+        hit = (
+            torch.zeros_like(v, dtype=torch.bool)
+            if hit is None
+            else hit.reshape(-1).to(device=device, dtype=torch.bool)
+        )
+        ended = nxt.get("done").reshape(-1).to(device) | hit
+        v = torch.where(hit, torch.ones_like(v), v)
+        best[rows] = torch.maximum(best[rows], v) if t else v
+        last[rows] = v
+        success[rows] |= hit
+        taken[rows] += 1
+        nxt = nxt.select(*[key for key in current.keys(True, True) if key in nxt.keys(True, True)])
+        if has_step and step_key not in nxt.keys(True, True):
+            nxt.set(step_key, sub.get(step_key) + 1)
+        for key, val in context.items():
+            nxt.set(key, val[rows])
+        if full:
+            current = current.clone(recurse=False).update(nxt)
+        else:
+            current[rows] = nxt
+        done[rows] = ended
+        if record_at is not None and t + 1 == record_at:
+            recorded = current.clone()
+            recorded_done = done.clone()
+    if record_at is not None and recorded is None:
+        # every row ended before record_at: its last state is the recorded one
+        recorded = current.clone()
+        recorded_done = done.clone()
+    score = best if leaf_score == "max" else last
+    score = torch.where(success, torch.ones_like(score), score)
+    return ImaginedRollout(
+        score=score,
+        success=success,
+        done=done,
+        recorded=recorded,
+        recorded_done=recorded_done,
+        steps=taken,
+        model_time_s=model_time,
+        value_time_s=value_time,
+    )
