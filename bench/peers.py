@@ -1,10 +1,14 @@
 """The reasoner's MCTS against best-of-N, CEM and MPPI at equal world-model steps.
 
-For each budget B of world-model steps per decision (default 8, 24, 64) and each planner,
-evaluates the same base policy, wrapped with the same world model and value and blended
-by the same alpha, on the same layouts, with ``vlar eval``'s runner:
+For each budget B of world-model steps per executed control step (default 8, 24, 64; a
+tree edge of H steps counts H, each step of a leaf's continuation counts one) and each
+planner, evaluates the same base policy, wrapped with the same world model and value and
+blended by the same alpha, on the same layouts, with ``vlar eval``'s runner:
 
-* ``mcts``: the reasoner's search, Algorithm 1's descent, k = 8 KDE Top-k children per
+* ``horizon``: the reasoner's default search, corrections held for H = 8 closed-loop
+  steps of the base, each new child continued R steps by the base, one decision every
+  H steps: (expansions, k, R) = (1, 4, 8) at 8, (1, 8, 16) at 24, (2, 8, 24) at 64;
+* ``mcts``: the ``paper`` preset, Algorithm 1's descent, k = 8 KDE Top-k children per
   expansion (``--prior``), depth B / 8;
 * ``best-of-n``: depth 1, N = B children: the proposal plus B - 1 Gaussian perturbations
   of it (``--noise``), the best by value (the idea of V-GPS and RoboMonkey);
@@ -39,12 +43,22 @@ from vlar_torchrl.envs import MetaWorldConfig  # noqa: E402
 from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes  # noqa: E402
 from vlar_torchrl.evaluation.inspect_run import inspect_mcap  # noqa: E402
 
-PLANNERS = ("mcts", "best-of-n", "cem", "mppi")
+PLANNERS = ("horizon", "mcts", "best-of-n", "cem", "mppi")
+#: the horizon search at B world-model steps per executed control step: (expansions, k,
+#: H, R), B = expansions * k * (H + R) / H; 64 is its default
+HORIZON_SHAPES = {8: (1, 4, 8, 8), 24: (1, 8, 8, 16), 64: (2, 8, 8, 24)}
 MPC_SHAPES = {8: (4, 1), 24: (4, 3), 64: (8, 4)}  # budget: (candidates, iterations), H = 2
 
 
 def planner_options(planner: str, budget: int, noise: float) -> dict:
-    """The ``reasoner`` policy options of one planner at ``budget`` world-model steps."""
+    """The ``reasoner`` policy options of one planner at ``budget`` world-model steps per
+    executed control step (an edge of H steps counts H, a continuation step counts one)."""
+    if planner == "horizon":
+        if budget not in HORIZON_SHAPES:
+            raise ValueError(f"horizon budgets are {sorted(HORIZON_SHAPES)}, got {budget}")
+        expansions, k, h, r = HORIZON_SHAPES[budget]
+        search = {"num_expansions": expansions, "max_depth": expansions, "num_children": k}
+        return {"planner": "horizon", "horizon": {**search, "horizon": h, "continuation": r}}
     if planner == "mcts":
         if budget % 8:
             raise ValueError(f"mcts runs k = 8 children per level: budget {budget} is no multiple")

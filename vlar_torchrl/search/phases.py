@@ -155,7 +155,8 @@ def write_children(
     ``rows`` ``[R]`` selects the trees being expanded (all by default); ``leaf`` ``[R]``,
     ``action`` ``[R, k, D]``, ``log_prior``, ``value``, ``terminal`` ``[R, k]`` and
     ``states`` ``[R, k]`` are given for those rows. A new child has no children, so its
-    Q is its value (the default of ALGORITHM.md for eq. 4 without children).
+    Q is its value (docs/algorithm.md, "Open choices and their defaults": eq. 4 without
+    children).
     """
     k = tree.num_children
     if rows is None:

@@ -42,7 +42,7 @@ RECORD_IMAGES = ("none", "chosen", "children")
 
 @dataclass
 class MCTSConfig:
-    """Options of :class:`MCTSPlanner`; the defaults are those of ALGORITHM.md.
+    """Options of :class:`MCTSPlanner` (the `paper` preset); the defaults are docs/algorithm.md's.
 
     Attributes:
         num_samples: N, candidates drawn from the prior per expansion (eq. 2).
@@ -58,10 +58,11 @@ class MCTSConfig:
         q_normalization: ``"minmax"`` (Q rescaled by the min and max Q of the tree before
             eq. 5, as MuZero does, so ``c`` is relative to the spread of the values rather
             than to their absolute scale) or ``"none"`` (eq. 5 as written, the paper's).
-            The one default that differs from ALGORITHM.md: with a shaped-reward value a
-            few steps ahead, sibling Q values differ by about 1e-3, so eq. 5's bonus (of
-            order c = 0.71) alone picks the path, by prior count; on mw-dev with the
-            simulator and the oracle value, 160 paired episodes, the drifting expert
+            The one default that differs from the paper (docs/algorithm.md): with a
+            shaped-reward value a few steps ahead, sibling Q values differ by about
+            1e-3, so eq. 5's bonus (of order c = 0.71) alone picks the path, by prior
+            count; on mw-dev with the simulator and the oracle value, 160 paired
+            episodes, the drifting expert
             succeeded 50.6%, the reasoner 54.4% with ``"none"`` and 56.9% with
             ``"minmax"``.
         visit_prior: ``"kde"`` (sec. 3.3: a child's prior count is ``k p(a) / sum p``
