@@ -26,6 +26,8 @@ __all__ = [
     "PolicyFactory",
     "load_policy_factory",
     "parse_json_object",
+    "reads_frames",
+    "reasoner_env_requirements",
     "register_policy",
 ]
 
@@ -45,12 +47,16 @@ def _drifting_expert(task: str, env=None, **kwargs):
     return DriftingExpert(task, **kwargs)
 
 
-def _reasoner(task: str, env=None, **kwargs):
-    """The reasoner with the simulator world model and the oracle value, see
-    :func:`vlar_torchrl.policies.simulated_reasoner.make_simulated_reasoner`."""
-    from .simulated_reasoner import make_simulated_reasoner
+#: the ``reasoner`` policy's factory, as an import path: it builds its base policy
+#: through this registry, so the registry refers to it by name, not by an import (no cycle)
+REASONER_FACTORY = "vlar_torchrl.components.policy_args:make_reasoner_policy"
 
-    return make_simulated_reasoner(task, env, **kwargs)
+
+def _reasoner(task: str, env=None, **kwargs):
+    """The reasoner (by default the simulator world model, the oracle value and the
+    horizon search), see :func:`vlar_torchrl.components.policy_args.make_reasoner_policy`
+    for its options."""
+    return load_policy_factory(REASONER_FACTORY)(task, env, **kwargs)
 
 
 def _visuomotor(task: str, env=None, *, path: str, device=None):
@@ -95,7 +101,7 @@ _lerobot.env_requirements = {"render": True}  # LeRobot's visuomotor policies se
 REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
 
 
-def _reads_frames(folder) -> bool:
+def reads_frames(folder) -> bool:
     """Whether the saved world model or value in ``folder`` starts from camera frames
     (an image world model, an image value); ``False`` for names and unreadable folders
     (the factory then reports them)."""
@@ -116,7 +122,7 @@ def reasoner_env_requirements(kwargs: dict) -> dict:
     required = getattr(base, "env_requirements", None) or {}
     if callable(required):
         required = required(kwargs.get("base_args") or {})
-    frames = any(_reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
+    frames = any(reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
     return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
 
 

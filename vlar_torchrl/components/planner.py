@@ -1,0 +1,167 @@
+"""Planners of the reasoner: the horizon search (the default), Algorithm 1 as written
+(``paper``), best-of-N re-ranking, and TorchRL's CEM and MPPI.
+
+Examples:
+    >>> from vlar_torchrl.components import PlannerSpec
+    >>> PlannerSpec.choices()
+    ('best-of-n', 'cem', 'horizon', 'mppi', 'paper')
+    >>> spec = PlannerSpec.from_dict({"type": "paper", "search": {"max_depth": 1},
+    ...                               "proposal": {"type": "gaussian"}})
+    >>> spec.search.max_depth, spec.proposal.std
+    (1, 0.1)
+    >>> PlannerSpec.from_dict({"type": "best-of-n", "n": 4}).search_config().num_children
+    4
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from vlar_torchrl.search import MCTSConfig, MCTSPlanner
+from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+from vlar_torchrl.search.mpc import MPCConfig, MPCPlanner
+
+from .base import ComponentSpec
+from .prior import PriorSpec
+from .proposal import GaussianProposalSpec, KDEProposalSpec, ProposalSpec
+
+__all__ = [
+    "BestOfNPlannerSpec",
+    "CEMPlannerSpec",
+    "HorizonPlannerSpec",
+    "MPPIPlannerSpec",
+    "PaperPlannerSpec",
+    "PlannerSpec",
+]
+
+
+@dataclass
+class PlannerSpec(ComponentSpec):
+    """A planner with the contract :class:`~vlar_torchrl.reasoner.VLAReasoner` takes
+    (``search(roots)``, ``empty_stats``, ``state_keys``, ``action_shape``,
+    ``world_model``): ``build(world_model, value, base_policy, prior, chunk_size=)``."""
+
+    kind = "planner"
+
+    #: whether it plans whole chunks of a chunked base policy (``chunk_size``)
+    accepts_chunks = False
+
+    def build(
+        self,
+        world_model,
+        value,
+        base_policy,
+        prior: PriorSpec | None,
+        *,
+        chunk_size: int | None = None,
+    ):
+        raise NotImplementedError
+
+    def search_config(self) -> MCTSConfig | None:
+        """The MCTS options the planner runs (``ReasonerConfig.search``), if any."""
+        return None
+
+
+@PlannerSpec.register_subclass("horizon")
+@dataclass
+class HorizonPlannerSpec(PlannerSpec):
+    """Corrections held for H closed-loop steps of the base, leaves continued by the base
+    (:class:`~vlar_torchrl.search.horizon.HorizonPlanner`); the reasoner's ``prior`` is
+    loaded (and so checked) when given, and drawn on by ``source="kde"``."""
+
+    horizon: HorizonConfig = field(default_factory=HorizonConfig)
+
+    def validate(self) -> None:
+        self.horizon.validate()
+
+    def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
+        kde = None if prior is None else prior.build()
+        if self.horizon.source == "kde" and kde is None:
+            raise ValueError(
+                'the horizon search\'s "kde" corrections need "prior": a saved prior or a '
+                "LeRobot dataset folder"
+            )
+        return HorizonPlanner(world_model, base_policy, value, self.horizon, prior=kde)
+
+
+@PlannerSpec.register_subclass("paper")
+@dataclass
+class PaperPlannerSpec(PlannerSpec):
+    """Algorithm 1 as written (:class:`~vlar_torchrl.search.MCTSPlanner`): one control
+    step (or one chunk) per edge, children from ``proposal``."""
+
+    search: MCTSConfig = field(default_factory=MCTSConfig)
+    proposal: ProposalSpec = field(default_factory=KDEProposalSpec)
+
+    accepts_chunks = True
+
+    def validate(self) -> None:
+        self.search_config().validate()
+        self.proposal.validate()
+
+    def search_config(self) -> MCTSConfig:
+        return self.search
+
+    def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
+        children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
+        return MCTSPlanner(world_model, children, value, self.search_config())
+
+
+@PlannerSpec.register_subclass("best-of-n")
+@dataclass
+class BestOfNPlannerSpec(PlannerSpec):
+    """Best-of-N re-ranking (V-GPS, RoboMonkey): ``n`` candidates around the base
+    policy's action (its own among them), one step each, the best by value; Algorithm 1's
+    tree with ``max_depth=1`` and ``num_children=n``.
+
+    Attributes:
+        n: candidates per decision.
+        num_samples: draws they are chosen from (the KDE's Top-k; ``None``: ``n``).
+        proposal: where the candidates come from (default: Gaussian noise).
+        seed: seed of the draws.
+    """
+
+    n: int = 8
+    num_samples: int | None = None
+    proposal: ProposalSpec = field(default_factory=GaussianProposalSpec)
+    seed: int = 0
+
+    accepts_chunks = True
+
+    def validate(self) -> None:
+        self.search_config().validate()
+        self.proposal.validate()
+
+    def search_config(self) -> MCTSConfig:
+        samples = self.n if self.num_samples is None else self.num_samples
+        return MCTSConfig(num_samples=samples, num_children=self.n, max_depth=1, seed=self.seed)
+
+    def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
+        children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
+        return MCTSPlanner(world_model, children, value, self.search_config())
+
+
+@PlannerSpec.register_subclass("cem")
+@dataclass
+class CEMPlannerSpec(PlannerSpec):
+    """TorchRL's ``CEMPlanner`` on the same world model and value, warm-started at the
+    base policy's action (:class:`~vlar_torchrl.search.mpc.MPCPlanner`); no prior."""
+
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(method="cem"))
+
+    def validate(self) -> None:
+        name = self.choice_name()
+        if self.mpc.method != name:
+            raise ValueError(f"planner={name!r} but mpc.method={self.mpc.method!r}")
+        self.mpc.validate()
+
+    def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
+        return MPCPlanner(world_model, value, self.mpc)
+
+
+@PlannerSpec.register_subclass("mppi")
+@dataclass
+class MPPIPlannerSpec(CEMPlannerSpec):
+    """TorchRL's ``MPPIPlanner``, otherwise as ``cem``."""
+
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(method="mppi"))

@@ -1,0 +1,98 @@
+"""Values of the reasoner: the simulator's reward, a trained progress value, or the image
+world model's own progress head.
+
+Examples:
+    >>> from vlar_torchrl.components import ValueSpec
+    >>> ValueSpec.choices()
+    ('latent', 'oracle', 'progress')
+    >>> ValueSpec.from_dict("oracle")
+    OracleValueSpec(type='oracle', reward_scale=10.0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vlar_torchrl.policies.registry import reads_frames
+from vlar_torchrl.values import LatentProgressValue, OracleRewardValue, ProgressValue
+from vlar_torchrl.world_models import ImageWorldModel
+
+from .base import ComponentSpec
+
+__all__ = ["LatentValueSpec", "OracleValueSpec", "ProgressValueSpec", "ValueSpec"]
+
+
+@dataclass
+class ValueSpec(ComponentSpec):
+    """A value: ``build(world_model, world_model_spec)`` returns a TensorDict module writing
+    ``"state_value"`` from the world model's observations."""
+
+    kind = "value"
+
+    def build(self, world_model, world_model_spec=None):
+        raise NotImplementedError
+
+    def env_requirements(self) -> dict:
+        return {}
+
+    def check_world_model(self, world_model_spec) -> None:
+        """Refuse a world model this value cannot read (before anything is built)."""
+
+
+@ValueSpec.register_subclass("oracle")
+@dataclass
+class OracleValueSpec(ValueSpec):
+    """The simulator's shaped reward (:class:`~vlar_torchrl.values.OracleRewardValue`),
+    scaled by ``reward_scale``; it needs the simulator world model."""
+
+    reward_scale: float = 10.0
+
+    def check_world_model(self, world_model_spec) -> None:
+        if not world_model_spec.is_simulator:
+            raise ValueError(
+                "the oracle value reads the simulator's reward, which a learned world model "
+                'does not predict; pass a trained value ("value": FOLDER)'
+            )
+
+    def build(self, world_model, world_model_spec=None):
+        return OracleRewardValue(reward_scale=self.reward_scale)
+
+
+@ValueSpec.register_subclass("progress")
+@dataclass
+class ProgressValueSpec(ValueSpec):
+    """A trained :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``, state
+    or image input) from the folder ``path``."""
+
+    path: str
+
+    def env_requirements(self) -> dict:
+        return {"render": True} if reads_frames(self.path) else {}
+
+    def build(self, world_model, world_model_spec=None):
+        return ProgressValue.from_pretrained(self.path).eval()
+
+
+@ValueSpec.register_subclass("latent")
+@dataclass
+class LatentValueSpec(ValueSpec):
+    """The image world model's own progress head on its latent
+    (:class:`~vlar_torchrl.values.LatentProgressValue`, the paper's reward head); it needs
+    an image world model trained with ``--model.progress-head``."""
+
+    def check_world_model(self, world_model_spec) -> None:
+        if world_model_spec.is_simulator:
+            raise ValueError(
+                'value "latent" is the image world model\'s progress head: pass "world_model": '
+                "the folder of an image world model trained with --model.progress-head"
+            )
+
+    def build(self, world_model, world_model_spec=None):
+        if not isinstance(world_model, ImageWorldModel):
+            where = getattr(world_model_spec, "path", "the world model")
+            raise ValueError(
+                f'value "latent" reads an image world model\'s latent, but {where} holds '
+                f"a {type(world_model).__name__}; train one with `vlar train image-world-model "
+                "--model.progress-head`"
+            )
+        return LatentProgressValue(world_model).eval()
