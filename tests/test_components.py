@@ -119,7 +119,7 @@ def test_nested_components_round_trip():
         ({"horizon": {"horizn": 4}}, r"unknown option 'horizon\.horizn' of HorizonConfig"),
         ({"search": {"num_childen": 4}}, r"unknown option 'search\.num_childen'"),
         ({"planner": "cem", "mpc": {"topk": 2}}, r"unknown option 'mpc\.topk'"),
-        ({"alpha": "high"}, r"option 'alpha' must be a number, got 'high'"),
+        ({"alpha": "high"}, r"option 'alpha' must be a number or null, got 'high'"),
         ({"search_every": 1.5}, r"option 'search_every' must be an integer, got 1\.5"),
         ({"imagine_frames": "yes"}, r"option 'imagine_frames' must be true or false"),
         ({"search": {"num_children": "8"}}, r"option 'search\.num_children' must be an integer"),

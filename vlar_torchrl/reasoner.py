@@ -44,7 +44,9 @@ class ReasonerConfig:
     """Options of :class:`VLAReasoner`.
 
     Attributes:
-        alpha: injection strength of eq. 1 (1: the base policy alone, 0: the search alone).
+        alpha: injection strength of eq. 1 (1: the base policy alone, 0: the search alone);
+            ``None``: the planner's ``default_alpha`` (0 for the horizon search, whose
+            corrections' norms set its step away from the base; the paper's 0.6 else).
         search_every: m, run the search at every m-th decision of an episode and execute
             the base policy's proposal as is in between (the sparse search of sec. 3.2).
         chunk_size: H for a base policy that writes action chunks under
@@ -55,13 +57,13 @@ class ReasonerConfig:
         search: the :class:`~vlar_torchrl.search.MCTSConfig` of the planner.
     """
 
-    alpha: float = 0.6
+    alpha: float | None = None
     search_every: int = 1
     chunk_size: int | None = None
     search: MCTSConfig = field(default_factory=MCTSConfig)
 
     def validate(self) -> None:
-        if not (0.0 <= self.alpha <= 1.0):
+        if self.alpha is not None and not (0.0 <= self.alpha <= 1.0):
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         if self.search_every < 1:
             raise ValueError(f"search_every must be >= 1, got {self.search_every}")
@@ -146,6 +148,8 @@ class VLAReasoner(TensorDictModuleBase):
         elif world_model is None:
             world_model = planner.world_model
         self.planner = planner
+        alpha = config.alpha
+        self.alpha = float(getattr(planner, "default_alpha", 0.6) if alpha is None else alpha)
         wm_shape = self.planner.action_shape
         self.chunk_size = config.chunk_size or 1
         # "action": the planner returns the action to execute (Algorithm 1, CEM, MPPI);
@@ -260,7 +264,7 @@ class VLAReasoner(TensorDictModuleBase):
                 roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[rows][srow]))
                 action, sub_stats = self.planner.search(roots)
                 a_vla = new[srow]
-                alpha = self.config.alpha
+                alpha = self.alpha
                 # eq. 1: a = alpha a_VLA + (1 - alpha) a_Reasoner
                 injected = alpha * a_vla + (1.0 - alpha) * action.to(device).reshape(a_vla.shape)
                 refined[srow] = injected
@@ -337,7 +341,7 @@ class VLAReasoner(TensorDictModuleBase):
         low, high = self._low.to(device), self._high.to(device)
         # eq. 1: a = alpha a_VLA + (1 - alpha) (a_VLA + c)
         action = torch.maximum(
-            torch.minimum(a_vla + (1.0 - self.config.alpha) * correction, high), low
+            torch.minimum(a_vla + (1.0 - self.alpha) * correction, high), low
         )
         out = td.empty()
         out.set(self.action_key, action)

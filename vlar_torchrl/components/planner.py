@@ -45,6 +45,8 @@ class PlannerSpec(ComponentSpec):
 
     #: whether it plans whole chunks of a chunked base policy (``chunk_size``)
     accepts_chunks = False
+    #: eq. 1's alpha when the reasoner's is not given: the paper's 0.6
+    default_alpha = 0.6
 
     def build(
         self,
@@ -70,6 +72,10 @@ class HorizonPlannerSpec(PlannerSpec):
     loaded (and so checked) when given, and drawn on by ``source="kde"``."""
 
     horizon: HorizonConfig = field(default_factory=HorizonConfig)
+
+    #: the executed action is ``a_VLA + (1 - alpha) c``: the corrections' norms already
+    #: set the step away from the base (docs/algorithm.md, "The horizon search")
+    default_alpha = 0.0
 
     def validate(self) -> None:
         self.horizon.validate()

@@ -67,7 +67,9 @@ class ReasonerPolicyArgs:
         prior: a saved prior folder, or a LeRobot dataset folder to fit one from.
         base: the base policy, a registered name or ``module:factory``.
         base_args: keyword arguments of the base policy's factory.
-        alpha: injection strength of eq. 1.
+        alpha: injection strength of eq. 1 (``None``: 0 for the horizon search, whose
+            corrections' norms set its step away from the base; the paper's 0.6 for the
+            other planners).
         search_every: run the search at every m-th step.
         chunk_size: H for a base policy writing chunks of H actions under
             ``("vla_action", "chunk")``: Algorithm 1's tree (``"paper"``) refines whole
@@ -110,7 +112,7 @@ class ReasonerPolicyArgs:
     prior: str | None = None
     base: str = "drifting-expert"
     base_args: dict[str, Any] | None = None
-    alpha: float = 0.6
+    alpha: float | None = None
     search_every: int = 1
     chunk_size: int | None = None
     search: dict[str, Any] | None = None

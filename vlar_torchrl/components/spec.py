@@ -48,7 +48,8 @@ class ReasonerSpec:
         planner: the search (default: the horizon search).
         prior: the KDE prior, for the ``kde`` proposal and the horizon search's ``"kde"``
             corrections (loaded, and so checked, by the planners that use it).
-        alpha: injection strength of eq. 1.
+        alpha: injection strength of eq. 1 (``None``: the planner's default, 0 for the
+            horizon search, the paper's 0.6 for the others).
         search_every: run the search at every m-th decision.
         chunk_size: H for a base policy writing chunks of H actions under
             ``("vla_action", "chunk")``: the search refines whole chunks (one world-model
@@ -61,7 +62,7 @@ class ReasonerSpec:
     value: ValueSpec = field(default_factory=OracleValueSpec)
     planner: PlannerSpec = field(default_factory=HorizonPlannerSpec)
     prior: PriorSpec | None = None
-    alpha: float = 0.6
+    alpha: float | None = None
     search_every: int = 1
     chunk_size: int | None = None
 
@@ -77,7 +78,7 @@ class ReasonerSpec:
 
     def reasoner_config(self) -> ReasonerConfig:
         return ReasonerConfig(
-            alpha=self.alpha,
+            alpha=self.planner.default_alpha if self.alpha is None else self.alpha,
             search_every=self.search_every,
             chunk_size=self.chunk_size,
             search=self.planner.search_config() or MCTSConfig(),
