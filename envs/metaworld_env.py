@@ -86,7 +86,10 @@ class MetaWorldEnv(EnvBase):
     the same trajectory bit for bit. ``env.reset(TensorDict({"episode_seed": s}))`` picks a
     layout; a reset without one draws the next seed from the env's generator
     (:meth:`set_seed`). Automatic resets inside rollouts and collectors pass only
-    ``"_reset"``, so they always draw a fresh seed.
+    ``"_reset"``, so they always draw a fresh seed. ``"episode_seed"`` (and ``"sim_state"``)
+    are declared in the env's ``state_spec``, so a ``TransformedEnv`` (``InitTracker``,
+    ``StepCounter``, ``Compose``...) and ``SerialEnv`` / ``ParallelEnv`` pass them on to
+    the reset (TorchRL hands reset only the keys the ``state_spec`` declares).
 
     **Exact state.** With ``return_sim_state=True`` observations carry ``"sim_state"``
     (float64 ``[512]``, see :mod:`vlar_torchrl.envs.sim_state`), and
@@ -167,11 +170,19 @@ class MetaWorldEnv(EnvBase):
             step_count=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             device=self.device,
         )
+        # what reset reads from its input: TorchRL's transforms and batched envs pass on
+        # to reset only the keys declared here (undeclared ones were silently dropped)
+        state = Composite(
+            episode_seed=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            device=self.device,
+        )
         if cfg.return_sim_state:
             spec["sim_state"] = Unbounded(
                 shape=(_sim_state.SIM_STATE_DIM,), dtype=torch.float64, device=self.device
             )
+            state["sim_state"] = spec["sim_state"].clone()
         self.observation_spec = spec
+        self.state_spec = state
         self.action_spec = Bounded(
             -1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=self.device
         )

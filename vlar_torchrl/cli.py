@@ -65,6 +65,14 @@ def _interrupt(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM while starting up: nothing ran yet
+        print("vlar: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
@@ -188,6 +196,13 @@ def main(argv: list[str] | None = None) -> int:
             print(format_inspect(summary))
             if summary["strip"] is not None:
                 print(f"strip: {summary['strip']}")
+            if summary["damage"] is not None and not cfg.allow_damaged:
+                print(
+                    f"vlar: error: {summary['warning']}; the numbers above stop at the "
+                    "damage (pass --allow-damaged to accept them with exit status 0)",
+                    file=sys.stderr,
+                )
+                return 3
         elif isinstance(cfg, ReportConfig):
             info = write_report(cfg)
             print(info["table"])

@@ -109,7 +109,7 @@ def _env_and_policy(cfg, task: str, n: int):
     if key not in _CACHE:
         for old in [k for k in _CACHE if k[:2] != key[:2]]:
             env, _ = _CACHE.pop(old)
-            env.close()
+            _close(env)
         factory = load_policy_factory(cfg.policy)
         kwargs = cfg.policy_kwargs()
         env_cfg = policy_env_config(cfg.env, factory, kwargs)
@@ -118,11 +118,18 @@ def _env_and_policy(cfg, task: str, n: int):
     return _CACHE[key]
 
 
+def _close(env) -> None:
+    """Close ``env``, which may never have started: a batched env starts at its first
+    reset and counts as closed until then, so an interrupt (Ctrl-C) before that reset
+    would otherwise end in "trying to close a closed environment"."""
+    env.close(raise_if_closed=False)
+
+
 def close_cached() -> None:
     """Close the envs this process keeps between jobs."""
     while _CACHE:
         env, _ = _CACHE.popitem()[1]
-        env.close()
+        _close(env)
 
 
 def run_job(cfg, job: EpisodeJob) -> list[dict]:

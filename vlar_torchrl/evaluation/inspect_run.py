@@ -7,6 +7,13 @@ how often they fell back to the proposal or kept the proposal child (index 0 whe
 ``MCTSConfig.include_proposal``), how far apart the Q values of the root children were,
 and how far the executed action moved from the VLA's. :func:`format_inspect` prints it.
 
+A damaged file (see :func:`~vlar_torchrl.evaluation.mcap_log.check_log`: a CRC mismatch, a
+record that does not parse, a finished run's file cut short...) is summarised up to the
+damage, and the summary says so (``damage``; a ``warning:`` line naming the file and how
+many episodes could be read); ``vlar inspect`` then exits with status 3 unless
+``--allow-damaged``. A killed run's file, cut inside its unfinished last episode, is no
+damage.
+
 :func:`export_strip` draws one episode as a PNG strip, the paper's Fig. 4: in the first
 row the real camera frames at every ``every``-th searched step, in the second the frame
 the world model imagined for the chosen child (grey "no image" where it imagines none),
@@ -55,6 +62,8 @@ from .mcap_log import (
     SEARCH_TOPIC,
     STEP_TOPIC,
     iter_complete_messages,
+    read_log,
+    recorded_episodes,
 )
 from .search_log import IMAGINED_WIDTH, crop_frame, display_width, render_tile
 
@@ -85,6 +94,9 @@ class InspectConfig:
         strip: write a PNG strip of the episode (real frames over imagined ones) here.
         every: draw every n-th searched step.
         max_frames: most steps in the strip.
+        allow_damaged: exit with status 0 for a damaged file too. Without it a damaged
+            file (its summary covers only the episodes before the damage, and says so
+            in a ``warning:`` line) makes ``vlar inspect`` exit with status 3.
     """
 
     path: tyro.conf.Positional[Path]
@@ -92,6 +104,7 @@ class InspectConfig:
     strip: Path | None = None
     every: int = 10
     max_frames: int = 12
+    allow_damaged: bool = False
 
     def validate(self) -> None:
         if self.every < 1:
@@ -122,14 +135,21 @@ def _mcap_path(path: str | os.PathLike) -> Path:
     return path
 
 
-def _read(path: Path, *, images_of: str | None = None, times: set | None = None) -> dict:
+def _read(
+    path: Path,
+    *,
+    images_of: str | None = None,
+    times: set | None = None,
+    messages: list | None = None,
+) -> dict:
     """Summaries and ``/search`` records by episode; for the episode ``images_of`` also the
     stamps of its steps and its camera PNGs, and the ``/search/imagined`` PNGs at
-    ``times``, by stamp (the writer puts a step's ``/step`` before its frames)."""
+    ``times``, by stamp (the writer puts a step's ``/step`` before its frames).
+    ``messages``: the file's complete messages, already read."""
     summaries, searches, stamps = [], {}, {}
     camera, imagined = {}, {}
     steps_seen = set()
-    for topic, message in iter_complete_messages(path):
+    for topic, message in iter_complete_messages(path) if messages is None else messages:
         if topic == EPISODE_TOPIC:
             summaries.append(json.loads(message.data))
         elif topic == SEARCH_TOPIC:
@@ -219,12 +239,18 @@ def inspect_mcap(path: str | os.PathLike, episode: str | None = None) -> dict:
     """Summary of the evaluation run in ``path`` (an ``.mcap`` file or a run folder).
 
     Returns ``path``, ``episodes``, ``successes``, ``success_rate``, ``tasks`` (per task:
-    ``episodes``, ``successes``, ``success_rate``), ``policies``, ``episode`` and
+    ``episodes``, ``successes``, ``success_rate``), ``policies``, ``episode``,
     ``search``: :func:`search_statistics` of every searched step (of ``episode`` alone
-    when given), ``None`` for a run whose policy never searched.
+    when given), ``None`` for a run whose policy never searched, ``closed`` (the file
+    ends with its footer: the run finished), ``damage`` (``None``, or what is wrong with
+    the file: then the rest covers only the episodes before the damage) and ``warning``
+    (the line saying so, or ``None``).
     """
     path = _mcap_path(path)
-    data = _read(path)
+    beside = path.parent  # a run folder's results.json counts what its log must hold
+    is_run = path.name == "eval.mcap" and (beside / "config.json").exists()
+    check, messages = read_log(path, recorded_episodes(beside) if is_run else None)
+    data = _read(path, messages=messages)
     summaries = data["summaries"]
     if episode is not None and episode not in {s["episode"] for s in summaries}:
         raise _unknown_episode(episode, summaries)
@@ -249,6 +275,9 @@ def inspect_mcap(path: str | os.PathLike, episode: str | None = None) -> dict:
         "policies": sorted({str(s.get("policy", "?")) for s in summaries}),
         "episode": episode,
         "search": search_statistics(records),
+        "closed": check.closed,
+        "damage": check.damage,
+        "warning": None if check.damage is None else check.warning(),
     }
 
 
@@ -259,6 +288,8 @@ def _percent(x: float) -> str:
 def format_inspect(summary: dict) -> str:
     """:func:`inspect_mcap`'s summary as readable text."""
     lines = [f"run: {summary['path']}"]
+    if summary.get("warning"):
+        lines.append(f"warning: {summary['warning']}")
     lines.append(
         f"episodes: {summary['episodes']}, successes: {summary['successes']} "
         f"({_percent(summary['success_rate'])})"

@@ -9,11 +9,21 @@ batches). A run writes into its output folder:
 * ``eval.mcap`` - every episode (camera, state, action, reward, success per step, and a
   summary per episode), see :mod:`vlar_torchrl.evaluation.mcap_log`;
 * ``results.json`` - success per task and overall with 95% Wilson intervals, mean episode
-  length and steps per second.
+  length and steps per second, written once the run finished. It is strict JSON: a number
+  that is not finite (the success rate of a task without episodes, the mean length and
+  speed of a run whose episodes all failed) is written as ``null``; :func:`evaluate`
+  returns it as NaN;
+* ``.lock`` - held (``fcntl.flock``) while a run writes the folder, so a second run on the
+  same folder is refused at once (naming the first run's process id) instead of losing
+  episodes; the OS releases it when the run ends, however it ends.
 
 Running the same command again on the same folder continues where it stopped: finished
 episodes are read back from ``eval.mcap`` and never run or counted twice. The same command
-with more ``episodes`` extends a finished run with the next layouts.
+with more ``episodes`` extends a finished run with the next layouts. Another configuration
+is refused, except in a folder that holds no finished episode (a run that failed at its
+start): that folder is replaced, with one printed line. A damaged ``eval.mcap`` (see
+:func:`~vlar_torchrl.evaluation.mcap_log.check_log`; a killed run's unfinished last
+episode is no damage) is not resumed: the error names the file and says how to go on.
 
 Examples:
     >>> import tempfile
@@ -26,8 +36,11 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -39,12 +52,27 @@ from vlar_torchrl.policies import load_policy_factory
 from vlar_torchrl.policies.registry import parse_json_object
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
-from .mcap_log import EpisodeLogWriter, read_episodes
+from .mcap_log import (
+    DamagedLogError,
+    EpisodeLogWriter,
+    check_log,
+    damaged_resume_message,
+    json_safe,
+    recorded_episodes,
+)
 from .policy_env import policy_env_config
 from .stats import wilson_interval
 from .tables import text_table
 
-__all__ = ["EvalConfig", "evaluate", "format_table", "policy_env_config", "summarise"]
+__all__ = [
+    "EvalConfig",
+    "RunInProgressError",
+    "evaluate",
+    "format_table",
+    "output_lock",
+    "policy_env_config",
+    "summarise",
+]
 
 
 @dataclass
@@ -112,39 +140,156 @@ class EvalConfig:
 
 
 _PLACEMENT = ("out", "backend", "workers", "ray_address", "parallel")
+LOCK_NAME = ".lock"
+#: what a run writes into its folder (replaced together when it holds no finished episode)
+_RUN_FILES = (
+    "config.json",
+    "config.json.tmp",
+    "eval.mcap",
+    "eval.mcap.tmp",
+    "results.json",
+    "results.json.tmp",
+)
 
 
-def _check_out_dir(cfg: EvalConfig) -> bool:
-    """Create the output folder, or accept it for resuming; True when resuming."""
-    out = Path(cfg.out)
-    config_path = out / "config.json"
-    if config_path.exists():
+class RunInProgressError(FileExistsError):
+    """Another evaluation is writing the same output folder."""
+
+
+@contextlib.contextmanager
+def output_lock(out: str | os.PathLike):
+    """Hold the exclusive lock of the run folder ``out`` (created if missing).
+
+    An OS lock (``fcntl.flock`` on ``out/.lock``, which records the holder's process id):
+    a second holder is refused at once with :class:`RunInProgressError`, and the lock
+    goes with the process that holds it, whether it returns, raises or is killed.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise RunInProgressError(
+                f"{out} is in use by another evaluation (pid {holder}): two runs on one "
+                "folder would lose episodes; wait for that run to end (or stop it), or "
+                "choose another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock; the file stays (removing it would race)
+
+
+def _write_json(path: Path, data) -> None:
+    """Strict JSON (no NaN), written whole or not at all."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def _foreign(out: Path) -> bool:
+    """``out`` holds files but no run of vlar."""
+    if not out.exists():
+        return False
+    if not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder; choose another --out")
+    others = [p for p in out.iterdir() if p.name != LOCK_NAME]
+    return bool(others) and not (out / "config.json").exists()
+
+
+def _refuse_foreign(out: Path) -> None:
+    if _foreign(out):
+        raise FileExistsError(
+            f"{out} exists and is not an evaluation run of vlar (no config.json); choose "
+            "another --out"
+        )
+
+
+def _saved_config(config_path: Path) -> tuple[dict | None, str | None]:
+    """The saved configuration, or ``None`` and why it cannot be read."""
+    try:
         saved = json.loads(config_path.read_text())
-        mine = cfg.to_json()
-        for where in _PLACEMENT:  # where episodes run does not change their results
-            saved.pop(where, None), mine.pop(where, None)
-        # more episodes per task extend a run: episode e always runs layout seed + e
-        grown = mine.get("episodes", 0) > saved.get("episodes", 0)
-        if grown:
-            saved["episodes"] = mine["episodes"]
-        if saved != mine:
-            diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        return None, str(err)
+    if not isinstance(saved, dict):
+        return None, f"it holds a JSON {type(saved).__name__}, not an object"
+    return saved, None
+
+
+def _difference(saved: dict, cfg: EvalConfig) -> tuple[list[str], bool]:
+    """The options in which ``cfg`` differs from the saved run (those that change
+    results), and whether it asks for more episodes."""
+    saved, mine = dict(saved), cfg.to_json()
+    for where in _PLACEMENT:  # where episodes run does not change their results
+        saved.pop(where, None), mine.pop(where, None)
+    # more episodes per task extend a run: episode e always runs layout seed + e
+    try:
+        grown = int(mine["episodes"]) > int(saved.get("episodes", 0))
+    except (TypeError, ValueError):  # an edited file: the comparison below says so
+        grown = False
+    if grown:
+        saved["episodes"] = mine["episodes"]
+    diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+    return diff, grown
+
+
+def _check_out_dir(cfg: EvalConfig) -> tuple[bool, list[dict]]:
+    """Create the output folder, or accept it for resuming (under its lock).
+
+    Returns whether the run resumes, and the summaries of the episodes it already
+    finished.
+    """
+    out = Path(cfg.out)
+    config_path, mcap_path = out / "config.json", out / "eval.mcap"
+    _refuse_foreign(out)
+    finished = []
+    if mcap_path.exists():
+        check = check_log(mcap_path, recorded_episodes(out))
+        if check.damage is not None:
+            raise DamagedLogError(damaged_resume_message(check))
+        finished = check.summaries
+    else:  # what a results.json counts is in no log (moved away): it is stale
+        (out / "results.json").unlink(missing_ok=True)
+    if config_path.exists():
+        saved, unreadable = _saved_config(config_path)
+        diff, grown = ([], False) if saved is None else _difference(saved, cfg)
+        if (unreadable or diff) and not finished:  # a run that failed at its start
+            why = f"an unreadable {config_path.name}" if unreadable else "another configuration"
+            print(
+                f"vlar: {out} holds no finished episode (its run, with {why}, stopped "
+                "before its first); replacing it with this run",
+                file=sys.stderr,
+            )
+            for name in _RUN_FILES:
+                (out / name).unlink(missing_ok=True)
+            _write_json(config_path, cfg.to_json())
+            return False, []
+        if unreadable:
+            raise ValueError(
+                f"{config_path} cannot be read as a run configuration ({unreadable}), and "
+                f"{out} holds {len(finished)} finished episode(s): restore the file (or "
+                "move the folder away) to resume, or choose another --out"
+            )
+        if diff:
             raise FileExistsError(
                 f"{out} holds a run with a different configuration (differs in: "
                 f"{', '.join(diff)}); resume it with the same options (or more --episodes) "
                 "or choose another --out"
             )
         if grown:
-            config_path.write_text(json.dumps({**saved, **cfg.to_json()}, indent=2))
-        return True
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(
-            f"{out} exists and is not an evaluation run of vlar (no config.json); choose "
-            "another --out"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    config_path.write_text(json.dumps(cfg.to_json(), indent=2))
-    return False
+            _write_json(config_path, {**saved, **cfg.to_json()})
+        return True, finished
+    _write_json(config_path, cfg.to_json())
+    return False, finished
 
 
 def summarise(episodes: list[dict], tasks: list[str]) -> dict:
@@ -200,11 +345,17 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     when run again, whatever the backend.
     """
     cfg.validate()
+    out = Path(cfg.out)
+    _refuse_foreign(out)  # before writing a lock into someone else's folder
+    with output_lock(out):
+        return _evaluate(cfg, progress)
+
+
+def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
     tasks = resolve_tasks(cfg.suite)
-    resuming = _check_out_dir(cfg)
+    resuming, done = _check_out_dir(cfg)
     out = Path(cfg.out)
     mcap_path = out / "eval.mcap"
-    done = read_episodes(mcap_path) if resuming and mcap_path.exists() else []
     finished = {(e["task"], e["episode_index"]) for e in done}
     jobs = []
     for task in tasks:
@@ -215,15 +366,15 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
         ]
     factory = load_policy_factory(cfg.policy)
     env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
+    log = EpisodeLogWriter(
+        mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}
+    )
     bar = tqdm(
         total=len(tasks) * cfg.episodes,
         initial=len(finished),
         desc=f"eval ({cfg.backend})",
         unit="ep",
         disable=not progress,
-    )
-    log = EpisodeLogWriter(
-        mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}
     )
     try:
         with make_backend(cfg.backend, cfg, cfg.workers, cfg.ray_address) as backend:
@@ -236,7 +387,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     result = summarise(done, tasks)
     result["config"] = cfg.to_json()
     result["env_used"] = dataclasses.asdict(env_cfg)  # with the policy's requirements
-    (out / "results.json").write_text(json.dumps(result, indent=2))
+    _write_json(out / "results.json", result)
     return result
 
 

@@ -1,0 +1,251 @@
+"""Faults and bad inputs around `vlar eval` and `vlar inspect` (issue 18): two runs on one
+folder, Ctrl-C, a failed start, NaN in results.json, damaged MCAP files, a corrupt
+config.json, and seeded resets through TorchRL transforms and batched envs."""
+
+import json
+import math
+import os
+import random
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, InitTracker, RewardSum, SerialEnv, StepCounter, TransformedEnv
+from vlar_torchrl.envs import MetaWorldConfig, make_env
+
+from vlar_torchrl.cli import main
+from vlar_torchrl.evaluation import EvalConfig, evaluate, inspect_mcap, read_episodes
+from vlar_torchrl.evaluation.mcap_log import DamagedLogError, check_log
+from vlar_torchrl.evaluation.runner import RunInProgressError, output_lock
+from vlar_torchrl.policies import ScriptedExpert
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+
+
+def _cfg(out, **kw):
+    env = kw.pop("env", MetaWorldConfig(image_size=32, max_steps=10))
+    return EvalConfig(suite="reach,push", episodes=2, num_envs=1, out=out, env=env, **kw)
+
+
+def _strict_json(text: str):
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+# ------------------------------------------------------------------ 1. two runs, Ctrl-C
+def test_second_run_on_the_same_folder_is_refused_at_once(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "vlar_torchrl.cli", "eval", "--suite", "reach"]
+    cmd += ["--episodes", "5000", "--num-envs", "1", "--env.max-steps", "10"]
+    cmd += ["--env.no-render", "--no-log-images", "--out", str(out)]
+    first = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 240
+        while not (out / "config.json").exists():  # written under the lock
+            assert first.poll() is None, first.stderr.read().decode()
+            assert time.time() < deadline
+            time.sleep(0.2)
+        second = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=120)
+        assert first.poll() is None  # the first run is still going
+        assert second.returncode == 2, second.stdout + second.stderr
+        assert f"{out} is in use by another evaluation (pid {first.pid})" in second.stderr
+        assert "Traceback" not in second.stderr
+    finally:
+        first.send_signal(signal.SIGKILL)  # a crash: the OS releases the lock
+        first.wait()
+    with output_lock(out):  # free again
+        with pytest.raises(RunInProgressError, match=f"pid {os.getpid()}"):
+            with output_lock(out):
+                pass
+    read_episodes(out / "eval.mcap")  # the killed run's file reads
+
+
+def test_interrupt_before_the_first_reset_ends_without_a_traceback(tmp_path, monkeypatch, capsys):
+    import vlar_torchrl.evaluation.episodes as episodes
+
+    def interrupted(*args, **kwargs):  # Ctrl-C while the batched env has not started
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(episodes, "run_episodes", interrupted)
+    out = tmp_path / "run"
+    argv = ["eval", "--suite", "reach", "--episodes", "1", "--env.max-steps", "10"]
+    argv += ["--env.image-size", "32", "--out", str(out)]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted; run the same command again" in err
+    assert "closed environment" not in err
+    monkeypatch.undo()
+    assert main(argv) == 0  # the lock went with the interrupted run
+    assert len(read_episodes(out / "eval.mcap")) == 1
+
+
+# ------------------------------------------------------------------ 2. a failed start
+def test_a_run_that_finished_no_episode_does_not_block_its_correction(tmp_path, capsys):
+    out = tmp_path / "run"
+    bad = _cfg(out, policy="crash_policy:make_policy", policy_args='{"no_such_option": 1}')
+    with pytest.raises(TypeError, match="no_such_option"):  # fails in its first job
+        evaluate(bad, progress=False)
+    assert (out / "config.json").exists() and read_episodes(out / "eval.mcap") == []
+    (out / "eval.mcap.tmp").write_bytes(b"partial")  # as a kill during a rewrite leaves
+    capsys.readouterr()
+    fixed = _cfg(out, policy="crash_policy:make_policy")
+    result = evaluate(fixed, progress=False)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert [line for line in err if "replacing" in line] == [
+        f"vlar: {out} holds no finished episode (its run, with another configuration, "
+        "stopped before its first); replacing it with this run"
+    ]
+    assert result["overall"]["episodes"] == 4 and not (out / "eval.mcap.tmp").exists()
+    assert json.loads((out / "config.json").read_text())["policy_args"] == "{}"
+    # with finished episodes, another configuration is still refused
+    with pytest.raises(FileExistsError, match="different configuration.*seed"):
+        evaluate(_cfg(out, policy="crash_policy:make_policy", seed=3), progress=False)
+
+
+# ------------------------------------------------------------------ 3. NaN
+def test_results_json_is_strict_json(tmp_path):
+    out = tmp_path / "run"
+    cfg = _cfg(out, policy="crash_policy:make_policy", policy_args='{"raise_seed": 0}')
+    cfg.suite, cfg.episodes = "reach", 1  # its only episode fails: no length, no speed
+    result = evaluate(cfg, progress=False)
+    assert result["overall"]["errors"] == 1 and math.isnan(result["overall"]["mean_length"])
+    saved = _strict_json((out / "results.json").read_text())
+    assert saved["overall"]["mean_length"] is None
+    assert saved["overall"]["steps_per_second"] is None
+    assert saved["overall"]["episodes"] == 1 and saved["overall"]["successes"] == 0
+
+
+# ------------------------------------------------------------------ 4. damaged MCAP
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished") / "run"
+    evaluate(_cfg(out), progress=False)
+    return out
+
+
+def _damaged_copy(finished_run, tmp_path, how):
+    out = tmp_path / how
+    shutil.copytree(finished_run, out)
+    path = out / "eval.mcap"
+    data = bytearray(path.read_bytes())
+    if how == "half":
+        data = data[: len(data) // 2]
+    else:  # 2000 flipped bytes
+        rng = random.Random(0)
+        for i in rng.sample(range(8, len(data)), 2000):  # past the magic: still MCAP
+            data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return out
+
+
+@pytest.mark.parametrize("how", ["half", "flipped"])
+def test_damaged_mcap_is_reported_and_not_resumed(finished_run, tmp_path, how, capsys):
+    out = _damaged_copy(finished_run, tmp_path, how)
+    path = out / "eval.mcap"
+    assert main(["inspect", str(out)]) == 3
+    captured = capsys.readouterr()
+    assert f"warning: {path} is damaged" in captured.out
+    assert "--allow-damaged" in captured.err
+    assert main(["inspect", str(out), "--allow-damaged"]) == 0
+    assert f"warning: {path} is damaged" in capsys.readouterr().out
+    summary = inspect_mcap(out)
+    readable = summary["episodes"]
+    assert readable < 4 and summary["damage"]
+    assert summary["warning"].startswith(f"{path} is damaged")
+    assert f"{readable} finished episode(s) could be read" in summary["warning"]
+
+    before = path.read_bytes()
+    with pytest.raises(
+        DamagedLogError, match=f"{re.escape(str(path))} is damaged.*mv {re.escape(str(path))}"
+    ):
+        evaluate(_cfg(out), progress=False)
+    assert path.read_bytes() == before  # nothing re-run, nothing rewritten
+    shutil.move(path, out / "eval.mcap.damaged")  # the fix the message gives
+    assert evaluate(_cfg(out), progress=False)["overall"]["episodes"] == 4
+
+
+def test_a_killed_runs_unfinished_tail_still_resumes(finished_run, tmp_path):
+    out = tmp_path / "killed"
+    shutil.copytree(finished_run, out)
+    (out / "results.json").unlink()  # a killed run never wrote it
+    path = out / "eval.mcap"
+    data = path.read_bytes()
+    boundaries, offset = [], 8  # between records: where a kill after an fsync lands
+    while data[offset] != 0x02:  # up to the footer
+        offset += 9 + struct.unpack_from("<Q", data, offset + 1)[0]
+        boundaries.append(offset)
+    cuts = range(len(data) // 3, len(data) - 8, max(1, len(data) // 40))
+    for cut in [*boundaries, *cuts]:
+        path.write_bytes(data[:cut])  # a prefix: what a kill -9 leaves
+        assert check_log(path).damage is None, cut
+    path.write_bytes(data[: len(data) // 2])
+    kept = read_episodes(path)
+    assert evaluate(_cfg(out), progress=False)["overall"]["episodes"] == 4
+    assert read_episodes(path)[: len(kept)] == kept
+    assert check_log(path).closed and check_log(path).damage is None
+
+
+# ------------------------------------------------------------------ 5. corrupt config.json
+def test_a_corrupt_config_json_is_named(finished_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(finished_run, out)
+    (out / "config.json").write_text('{"policy": "expert", ')
+    with pytest.raises(ValueError, match=f"{re.escape(str(out / 'config.json'))} cannot be read"):
+        evaluate(_cfg(out), progress=False)
+    argv = ["eval", "--suite", "reach,push", "--episodes", "2", "--num-envs", "1"]
+    argv += ["--env.max-steps", "10", "--env.image-size", "32", "--out", str(out)]
+    assert main(argv) == 2
+    assert str(out / "config.json") in capsys.readouterr().err
+    (out / "eval.mcap").unlink()  # no finished episode left: the folder is replaced
+    assert main(argv) == 0
+
+
+# ------------------------------------------------------------------ 6. transforms
+def _expert_episode(env, task, seed, steps=25, batch=None):
+    bs = [] if batch is None else [batch]
+    seeds = torch.tensor([seed], dtype=torch.int64)
+    if batch is not None:
+        seeds = torch.arange(seed, seed + batch, dtype=torch.int64).reshape(batch, 1)
+    start = env.reset(TensorDict({"episode_seed": seeds}, batch_size=bs))
+    return env.rollout(steps, ScriptedExpert(task), tensordict=start, auto_reset=False)
+
+
+def test_transforms_and_serial_env_honour_seeded_resets():
+    kw = dict(render=False, max_steps=25, return_sim_state=True)
+    bare = make_env("push", **kw)
+    reference = [_expert_episode(bare, "push", s) for s in (3, 4)]
+    transformed = TransformedEnv(
+        make_env("push", **kw), Compose(InitTracker(), StepCounter(), RewardSum())
+    )
+    serial = TransformedEnv(SerialEnv(2, lambda: make_env("push", **kw)), InitTracker())
+    got = [_expert_episode(transformed, "push", 3), _expert_episode(transformed, "push", 4)]
+    batched = _expert_episode(serial, "push", 3, batch=2)
+    got += [batched[0], batched[1]]
+    for ep, ref in zip(got, reference + reference):
+        assert (ep["episode_seed"] == ref["episode_seed"]).all()
+        assert torch.equal(ep["action"], ref["action"])  # action for action
+        assert torch.equal(ep["next", "observation", "state"], ref["next", "observation", "state"])
+    reward_sum = got[0]["next", "episode_reward"][-1]
+    assert torch.allclose(reward_sum, reference[0]["next", "reward"].sum(0))
+
+    # an exact state restores through the transforms too
+    saved = reference[0]["next", "sim_state"][9]
+    restored = transformed.reset(TensorDict({"sim_state": saved}))
+    assert torch.equal(
+        restored["observation", "state"], reference[0]["next", "observation", "state"][9]
+    )
+    # automatic resets inside a rollout still draw fresh layouts
+    transformed.set_seed(0)
+    run = transformed.rollout(60, ScriptedExpert("push"), break_when_any_done=False)
+    assert len(set(run["episode_seed"].reshape(-1).tolist())) >= 2
+    for env in (bare, transformed, serial):
+        env.close()
