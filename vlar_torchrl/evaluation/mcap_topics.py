@@ -1,0 +1,122 @@
+"""The topics of an evaluation MCAP file, their JSON schemas, and JSON-safe values.
+
+What each topic holds is described in :mod:`vlar_torchrl.evaluation.mcap_log`; the writer
+registers each channel as ``_TOPICS`` says, and the readers
+(:mod:`vlar_torchrl.evaluation.mcap_read`) find episodes on :data:`EPISODE_TOPIC`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "CAMERA_TOPIC",
+    "EPISODE_TOPIC",
+    "GAP_NS",
+    "SEARCH_CHILDREN_TOPIC",
+    "SEARCH_IMAGINED_TOPIC",
+    "SEARCH_TOPIC",
+    "STEP_NS",
+    "STEP_TOPIC",
+    "json_safe",
+]
+
+
+CAMERA_TOPIC = "/camera"
+STEP_TOPIC = "/step"
+EPISODE_TOPIC = "/episode"
+SEARCH_TOPIC = "/search"
+SEARCH_IMAGINED_TOPIC = "/search/imagined"
+SEARCH_CHILDREN_TOPIC = "/search/children"
+STEP_NS = 12_500_000  # Meta-World's 80 Hz control step
+GAP_NS = 500_000_000
+
+_STEP_SCHEMA = {
+    "type": "object",
+    "title": "vlar.Step",
+    "properties": {
+        "episode": {"type": "string"},
+        "task": {"type": "string"},
+        "episode_index": {"type": "integer"},
+        "step": {"type": "integer"},
+        "state": {"type": "array", "items": {"type": "number"}},
+        "action": {"type": "array", "items": {"type": "number"}},
+        "reward": {"type": "number"},
+        "success": {"type": "boolean"},
+    },
+}
+_EPISODE_SCHEMA = {
+    "type": "object",
+    "title": "vlar.EpisodeSummary",
+    "properties": {
+        "episode": {"type": "string"},
+        "task": {"type": "string"},
+        "episode_index": {"type": "integer"},
+        "episode_seed": {"type": "integer"},
+        "success": {"type": "boolean"},
+        "length": {"type": "integer"},
+        "return": {"type": "number"},
+        "first_success_step": {"type": ["integer", "null"]},
+        "policy": {"type": "string"},
+    },
+}
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+_MAYBE_NUMBER = {"type": ["number", "null"]}
+_SEARCH_SCHEMA = {
+    "type": "object",
+    "title": "vlar.Search",
+    "properties": {
+        "episode": {"type": "string"},
+        "task": {"type": "string"},
+        "episode_index": {"type": "integer"},
+        "step": {"type": "integer"},
+        "decision": {"type": ["integer", "null"]},
+        "vla_action": _NUMBERS,
+        "search_action": _NUMBERS,
+        "executed_action": _NUMBERS,
+        "chosen": {"type": "integer"},
+        "chosen_q": _MAYBE_NUMBER,
+        "chosen_value": _MAYBE_NUMBER,
+        "fallback": {"type": "boolean"},
+        "expansions": {"type": "integer"},
+        "time_s": {"type": "number"},
+        "model_time_s": {"type": "number"},
+        "value_time_s": {"type": "number"},
+        "image_shape": {"type": ["array", "null"], "items": {"type": "integer"}},
+        "children": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "index": {"type": "integer"},
+                    "action": _NUMBERS,
+                    "q": _MAYBE_NUMBER,
+                    "count": _MAYBE_NUMBER,
+                    "visits": _MAYBE_NUMBER,
+                    "value": _MAYBE_NUMBER,
+                    "log_prior": _MAYBE_NUMBER,
+                },
+            },
+        },
+    },
+}
+#: how each topic's channel is registered: ("json", schema) or ("image", None)
+_TOPICS = {
+    CAMERA_TOPIC: ("image", None),
+    STEP_TOPIC: ("json", _STEP_SCHEMA),
+    EPISODE_TOPIC: ("json", _EPISODE_SCHEMA),
+    SEARCH_TOPIC: ("json", _SEARCH_SCHEMA),
+    SEARCH_IMAGINED_TOPIC: ("image", None),
+    SEARCH_CHILDREN_TOPIC: ("image", None),
+}
+
+
+def json_safe(value):
+    """``value`` with non-finite floats as ``None`` (JSON has no NaN), in dicts and lists."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
