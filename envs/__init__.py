@@ -1,24 +1,49 @@
-"""Benchmark environments: the 50 Meta-World v3 tasks as TorchRL environments.
+"""Benchmark environments: the 50 Meta-World v3 tasks, and a point mass, as TorchRL envs.
 
-Installed as ``vlar_torchrl.envs`` (the folder ``envs/`` of the repository).
+Installed as ``vlar_torchrl.envs`` (the folder ``envs/`` of the repository). Importing it
+configures headless MuJoCo rendering first (EGL unless ``MUJOCO_GL`` is set, see
+:mod:`.headless`), before any of its modules imports ``mujoco``. Each benchmark is
+described by an object of the :class:`vlar_torchrl.benchmarks.Benchmark` protocol:
+:class:`MetaWorldBenchmark` (``"metaworld"``, :mod:`.benchmark`) and
+:class:`PointMassBenchmark` (``"point-mass"``, :mod:`.point_mass`).
 """
 
 from __future__ import annotations
 
-from .batched import make_batched_env
-from .metaworld_env import MAX_EPISODE_STEPS, MetaWorldConfig, MetaWorldEnv, make_env
-from .rendering import CAMERAS
-from .sim_state import SIM_STATE_DIM
-from .tasks import MW_DEV, all_tasks, instruction_for, resolve_tasks, suite_names, task_index
+from .headless import configure_headless_rendering
+
+configure_headless_rendering()  # before anything below imports mujoco
+
+from .base import BenchmarkBase  # noqa: E402
+from .batched import make_batched_env  # noqa: E402
+from .benchmark import MetaWorldBenchmark  # noqa: E402
+from .metaworld_env import MAX_EPISODE_STEPS, MetaWorldConfig, MetaWorldEnv, make_env  # noqa: E402
+from .point_mass import PointMassBenchmark, PointMassConfig, PointMassEnv  # noqa: E402
+from .rendering import CAMERAS  # noqa: E402
+from .sim_state import SIM_STATE_DIM  # noqa: E402
+from .tasks import (  # noqa: E402
+    MW_DEV,
+    all_tasks,
+    instruction_for,
+    resolve_tasks,
+    suite_names,
+    task_index,
+)
 
 __all__ = [
+    "BenchmarkBase",
     "CAMERAS",
     "MAX_EPISODE_STEPS",
     "MW_DEV",
+    "MetaWorldBenchmark",
     "MetaWorldConfig",
     "MetaWorldEnv",
+    "PointMassBenchmark",
+    "PointMassConfig",
+    "PointMassEnv",
     "SIM_STATE_DIM",
     "all_tasks",
+    "configure_headless_rendering",
     "instruction_for",
     "make_batched_env",
     "make_env",

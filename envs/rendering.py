@@ -6,7 +6,7 @@ multisampled offscreen buffer dominate. Turning both off (and mirror reflections
 frames are rotated by 180 degrees so every camera gives an upright image.
 
 Examples:
-    >>> import vlar_torchrl  # sets MUJOCO_GL for headless rendering
+    >>> import vlar_torchrl.envs  # sets MUJOCO_GL for headless rendering
     >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS
     >>> sim = ALL_V3_ENVIRONMENTS["reach-v3"]()
     >>> renderer = SceneRenderer(sim.model, size=64, camera="corner4")
@@ -19,8 +19,12 @@ from __future__ import annotations
 import atexit
 import weakref
 
-import mujoco
-import numpy as np
+from .headless import configure_headless_rendering
+
+configure_headless_rendering()  # before mujoco is imported here
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 __all__ = ["CAMERAS", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE", "SceneRenderer"]
 

@@ -4,6 +4,10 @@
 ``ModelBasedEnvBase`` (TorchRL's world-model env contract), not a mock of the simulator:
 the planner is written against that contract, and this model makes its results easy to
 predict by hand.
+
+This is a world *model* for the planner. The point-mass *benchmark* (a real environment
+with exact save/restore, a scripted expert and a suite, run by ``vlar eval --benchmark
+point-mass``) is :mod:`vlar_torchrl.envs.point_mass`.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
-"""Episodes of Meta-World tasks, written as a LeRobot dataset (v3 format).
+"""Episodes of a benchmark's tasks (Meta-World by default), written as a LeRobot dataset (v3).
 
+The tasks, envs, instructions, scripted experts and control rate come from the
+collection's benchmark (``CollectConfig.benchmark``, see :mod:`vlar_torchrl.benchmarks`).
 By default these are the scripted expert's demonstrations, on chosen layouts (seeds
 ``seed, seed + 1, ...``). With ``policy`` set to any registered policy (the learned base
 policy, say), episodes are gathered with a TorchRL ``Collector`` that resets each env
@@ -13,7 +15,8 @@ Each task's episodes are collected into a LeRobot dataset of their own in a stag
 command again collects only the missing ones.
 
 Frames follow LeRobot's conventions: ``observation.image`` (H, W, 3), ``observation.state``
-(39), ``action`` (4), ``next.reward``, ``next.success``, ``next.done``, the per-frame
+(the benchmark's ``state_dim``: 39 for Meta-World), ``action`` (4 for Meta-World),
+``next.reward``, ``next.success``, ``next.done``, the per-frame
 ``task`` string (the language instruction), and ``episode_seed`` (the layout).
 
 Examples:
@@ -38,16 +41,22 @@ from typing import Literal
 import numpy as np
 import torch
 from tqdm.auto import tqdm
-from vlar_torchrl.envs import MetaWorldConfig, instruction_for, make_batched_env, resolve_tasks
+from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
 
+from vlar_torchrl.benchmarks import (
+    DEFAULT_BENCHMARK,
+    Benchmark,
+    env_config_for,
+    get_benchmark,
+    policy_factory,
+)
 from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
-from vlar_torchrl.policies import ScriptedExpert, load_policy_factory
 from vlar_torchrl.policies.registry import parse_json_object
 
 __all__ = ["CollectConfig", "collect", "dataset_features", "split_by_outcome"]
 
-FPS = 80  # Meta-World's control rate
+FPS = 80  # Meta-World's control rate; a dataset gets its benchmark's ``fps``
 KEEP = ("successes", "failures", "all")
 
 
@@ -65,8 +74,9 @@ class CollectConfig:
         out: the dataset folder (must not exist unless ``append``).
         seed: episode seeds of a task start here (after the existing ones with ``append``).
         action_noise: standard deviation of Gaussian noise on the expert's actions.
-        policy: ``"expert"`` (the scripted expert on seeded layouts), or a registered
-            policy name or ``module:factory``, run through a TorchRL ``Collector``.
+        policy: ``"expert"`` (the benchmark's scripted expert on seeded layouts), or a
+            registered policy name or ``module:factory``, run through a TorchRL
+            ``Collector``.
         policy_args: the policy factory's options, a JSON object string.
         keep: which episodes to keep: ``"successes"``, ``"failures"`` or ``"all"``.
         max_attempts: at most this many episodes per kept episode are tried.
@@ -74,8 +84,11 @@ class CollectConfig:
         append: add episodes to an existing dataset with the same features.
         num_envs: environments stepped together.
         repo_id: the LeRobot ``repo_id`` written in the dataset's metadata.
-        env: environment options; demonstrations end ``steps_after_success`` steps after
-            the first success.
+        benchmark: the benchmark (``metaworld``, ``point-mass``, a registered name or an
+            import path), see :mod:`vlar_torchrl.benchmarks`; the saved configuration
+            names it only when it is not ``metaworld``.
+        env: environment options (the benchmark's env config); demonstrations end
+            ``steps_after_success`` steps after the first success.
     """
 
     suite: str = "mw-dev"
@@ -90,15 +103,34 @@ class CollectConfig:
     video: bool = False
     append: bool = False
     num_envs: int = 4
-    repo_id: str = "vlar/metaworld-demos"
-    env: MetaWorldConfig = field(
-        default_factory=lambda: MetaWorldConfig(max_steps=500, steps_after_success=5)
-    )
+    repo_id: str = "vlar/metaworld-demos"  # another benchmark's: vlar/<name>-demos
+    benchmark: str = DEFAULT_BENCHMARK
+    env: MetaWorldConfig = field(default_factory=lambda: _default_env())
+
+    def __post_init__(self) -> None:
+        try:
+            bench = get_benchmark(self.benchmark)
+        except (ValueError, TypeError):  # validate() says why
+            return
+        self.env = env_config_for(bench, self.env, _default_env())
+        if self.suite == _DEFAULT_SUITE and _DEFAULT_SUITE not in bench.suites():
+            self.suite = bench.default_suite
+        if self.repo_id == _DEFAULT_REPO_ID and bench.name != DEFAULT_BENCHMARK:
+            self.repo_id = f"vlar/{bench.name}-demos"
+
+    def get_benchmark(self) -> Benchmark:
+        return get_benchmark(self.benchmark)
 
     def validate(self) -> None:
-        resolve_tasks(self.suite)
+        bench = self.get_benchmark()
+        if not isinstance(self.env, bench.config_type):
+            raise ValueError(
+                f"env must be a {bench.config_type.__name__} for benchmark {bench.name!r}, "
+                f"got {type(self.env).__name__}"
+            )
+        tasks = bench.resolve_tasks(self.suite)
         self.env.validate()
-        if not self.env.terminate_on_success:
+        if not getattr(self.env, "terminate_on_success", True):
             raise ValueError("demonstrations are cut after success: keep terminate_on_success")
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
@@ -107,9 +139,13 @@ class CollectConfig:
         if self.keep not in KEEP:
             raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
         if self.policy != "expert":
-            load_policy_factory(self.policy)
+            policy_factory(bench, self.policy)
             if self.action_noise:
                 raise ValueError("action_noise applies to the scripted expert only")
+        elif bench.expert(tasks[0]) is None:
+            raise ValueError(
+                f"benchmark {bench.name!r} has no scripted expert: collect with --policy"
+            )
         self.policy_kwargs()
 
     def policy_kwargs(self) -> dict:
@@ -118,20 +154,33 @@ class CollectConfig:
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)
         data["out"] = str(self.out)
+        if data["benchmark"] == DEFAULT_BENCHMARK:  # as before benchmarks: resumes unchanged
+            del data["benchmark"]
         return data
 
 
-def dataset_features(env: MetaWorldConfig, video: bool) -> dict:
-    """The LeRobot feature specification of the demonstrations."""
+_DEFAULT_SUITE = "mw-dev"
+_DEFAULT_REPO_ID = "vlar/metaworld-demos"
+
+
+def _default_env() -> MetaWorldConfig:
+    return MetaWorldConfig(max_steps=500, steps_after_success=5)
+
+
+def dataset_features(env, video: bool, benchmark: Benchmark | str = DEFAULT_BENCHMARK) -> dict:
+    """The LeRobot feature specification of the demonstrations of ``benchmark``, whose
+    env config is ``env``."""
+    bench = get_benchmark(benchmark)
+    names = list(bench.action_names)
     features = {
-        "observation.state": {"dtype": "float32", "shape": (39,), "names": None},
-        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
+        "observation.state": {"dtype": "float32", "shape": (bench.state_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": (len(names),), "names": names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
         "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
     }
-    if env.render:
+    if getattr(env, "render", False):
         size = env.image_size
         features["observation.image"] = {
             "dtype": "video" if video else "image",
@@ -156,7 +205,7 @@ def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset(cfg.repo_id, root=out)
-    wanted = _comparable(dataset_features(cfg.env, cfg.video))
+    wanted = _comparable(dataset_features(cfg.env, cfg.video, cfg.get_benchmark()))
     have = _comparable(dataset.meta.features)
     if wanted != have:
         diff = sorted(k for k in set(wanted) | set(have) if wanted.get(k) != have.get(k))
@@ -173,14 +222,15 @@ def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
 def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    bench = cfg.get_benchmark()
     dataset = LeRobotDataset.create(
         cfg.repo_id,
-        FPS,
-        dataset_features(cfg.env, cfg.video),
+        bench.fps,
+        dataset_features(cfg.env, cfg.video, bench),
         root=root,
         use_videos=cfg.video,
     )
-    policy = ScriptedExpert(task, noise_std=cfg.action_noise, seed=cfg.seed)
+    policy = bench.expert(task, noise_std=cfg.action_noise, seed=cfg.seed)
     kept, tried, frames = 0, 0, 0
     budget = cfg.max_attempts * cfg.episodes_per_task
     env = None
@@ -189,14 +239,14 @@ def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar)
         if env is None or env.batch_size[0] != n:
             if env is not None:
                 env.close()
-            env = make_batched_env(task, n, cfg.env)
+            env = bench.make_batched_env(task, n, cfg.env)
         seeds = list(range(seed_start + tried, seed_start + tried + n))
         tried += n
         for traj in run_episodes(env, policy, seeds, cfg.env.max_steps):
             success = bool(traj.get(("next", "success")).any())
             if not _wanted(success, cfg.keep) or kept >= cfg.episodes_per_task:
                 continue
-            frames += _add_episode(dataset, traj, instruction_for(task))
+            frames += _add_episode(dataset, traj, bench.instruction_for(task))
             kept += 1
             bar.update(1)
     if env is not None:
@@ -215,12 +265,17 @@ def _stage_task_collected(task: str, cfg: CollectConfig, root: Path, seed: int, 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from torchrl.collectors import Collector
 
-    factory = load_policy_factory(cfg.policy)
+    bench = cfg.get_benchmark()
+    factory = policy_factory(bench, cfg.policy)
     env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
     dataset = LeRobotDataset.create(
-        cfg.repo_id, FPS, dataset_features(cfg.env, cfg.video), root=root, use_videos=cfg.video
+        cfg.repo_id,
+        bench.fps,
+        dataset_features(cfg.env, cfg.video, bench),
+        root=root,
+        use_videos=cfg.video,
     )
-    env = make_batched_env(task, cfg.num_envs, env_cfg)
+    env = bench.make_batched_env(task, cfg.num_envs, env_cfg)
     env.set_seed(seed)  # the layouts: each env draws its episode seeds from this
     policy = factory(task, env, **cfg.policy_kwargs())
     collector = Collector(
@@ -246,7 +301,7 @@ def _stage_task_collected(task: str, cfg: CollectConfig, root: Path, seed: int, 
                     success = bool(traj.get(("next", "success")).any())
                     successes += success
                     if _wanted(success, cfg.keep) and kept < cfg.episodes_per_task:
-                        frames += _add_episode(dataset, traj, instruction_for(task))
+                        frames += _add_episode(dataset, traj, bench.instruction_for(task))
                         kept += 1
                         bar.update(1)
                 if start < done.shape[1]:
@@ -303,7 +358,7 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
 
     datasets.disable_progress_bars()  # one bar per saved episode would bury ours
     cfg.validate()
-    tasks = resolve_tasks(cfg.suite)
+    tasks = cfg.get_benchmark().resolve_tasks(cfg.suite)
     out = Path(cfg.out)
     if out.exists() and not cfg.append:
         raise FileExistsError(

@@ -26,8 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from vlar_torchrl.envs import MetaWorldConfig
-
+from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
@@ -74,6 +73,8 @@ class PipelineConfig:
             runs (one per base policy) then share the same demonstrations.
         eval_expert: evaluate the scripted expert (the reference row); off when another
             run on the same layouts has it.
+        benchmark: the benchmark of every stage (``metaworld``, ``point-mass``, a
+            registered name or an import path), see :mod:`vlar_torchrl.benchmarks`.
     """
 
     suite: str = "mw-dev"
@@ -96,6 +97,7 @@ class PipelineConfig:
     out: Path = Path("runs/main")
     demos: Path | None = None
     eval_expert: bool = True
+    benchmark: str = DEFAULT_BENCHMARK
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -115,6 +117,10 @@ class PipelineConfig:
     def json_args(self, name: str) -> dict:
         return parse_json_object(getattr(self, name), name)
 
+    def env_config(self, **options):
+        """The benchmark's env config with ``max_steps`` and ``options`` set."""
+        return get_benchmark(self.benchmark).config_type(max_steps=self.max_steps, **options)
+
 
 #: evaluation layouts are seeds ``seed + EVAL_SEED_OFFSET`` on: unseen in the
 #: demonstrations (seeds ``seed`` on) and the rollouts (``seed + 30000`` on), and the same
@@ -133,7 +139,8 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
             backend=cfg.backend,
             workers=cfg.workers,
             out=out / "eval-expert",
-            env=MetaWorldConfig(max_steps=cfg.max_steps),
+            benchmark=cfg.benchmark,
+            env=cfg.env_config(),
         ),
         progress=progress,
     )
@@ -167,6 +174,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 out=demos,
                 seed=cfg.seed,
                 num_envs=cfg.num_envs,
+                benchmark=cfg.benchmark,
             ),
             progress=progress,
         )
@@ -212,7 +220,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 out=rollouts,
                 seed=cfg.seed + 30_000,
                 num_envs=cfg.num_envs,
-                env=MetaWorldConfig(max_steps=cfg.max_steps),
+                benchmark=cfg.benchmark,
+                env=cfg.env_config(),
             ),
             progress=progress,
         )
@@ -302,7 +311,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 workers=cfg.workers,
                 log_images=False,
                 out=out / stage,
-                env=MetaWorldConfig(render=False, max_steps=cfg.max_steps),
+                benchmark=cfg.benchmark,
+                env=cfg.env_config(render=False),
             ),
             progress=progress,
         )

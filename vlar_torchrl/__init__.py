@@ -1,30 +1,12 @@
 """vlar-torchrl: test-time reasoning (VLA-Reasoner) for robot policies, built on TorchRL.
 
-Importing the package configures headless MuJoCo rendering: EGL, unless the user chose a
-backend with ``MUJOCO_GL``. ``torchrl.envs`` imports ``mujoco`` itself, and MuJoCo picks
-its GL backend when first imported, so when ``mujoco`` is already loaded the backend is
-switched in place.
+Importing the package sets nothing up: the benchmark environments
+(:mod:`vlar_torchrl.envs`) configure headless MuJoCo rendering themselves when they are
+imported (see :mod:`vlar_torchrl.envs.headless`), so the method's modules
+(``vlar_torchrl.search``, ``vlar_torchrl.reasoner``...) never touch ``MUJOCO_GL``.
 """
 
 from __future__ import annotations
-
-import os
-import sys
-
-
-def _configure_headless_rendering() -> None:
-    if "MUJOCO_GL" in os.environ:
-        return  # the user's choice
-    os.environ["MUJOCO_GL"] = "egl"
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    gl_context = sys.modules.get("mujoco.gl_context")
-    if gl_context is not None:
-        from mujoco.egl import GLContext
-
-        gl_context.GLContext = GLContext
-
-
-_configure_headless_rendering()
 
 __version__ = "0.1.0"
 

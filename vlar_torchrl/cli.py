@@ -7,6 +7,7 @@ Examples::
 
     vlar collect --suite mw-dev --episodes-per-task 50 --out data/mw-dev
     vlar eval --policy expert --suite mw-dev --episodes 20 --out runs/expert
+    vlar eval --benchmark point-mass --policy expert --episodes 5 --out runs/pm
     vlar fit-prior --dataset data/mw-dev --prior.per-task --out runs/prior
     vlar train value --data data/mw-dev --out runs/value
     vlar eval --policy reasoner --policy-args '{"prior": "runs/prior"}' --out runs/reasoner
@@ -16,6 +17,7 @@ Examples::
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -25,8 +27,42 @@ import tyro
 
 __all__ = ["main"]
 
+#: the commands whose config has a ``benchmark`` and a nested ``env`` config
+_BENCHMARK_COMMANDS = ("eval", "collect")
 
-def _commands():
+
+def _benchmark_arg(argv: list[str]) -> str | None:
+    """The value of ``--benchmark`` for ``vlar eval`` / ``vlar collect``, if given."""
+    if not argv or argv[0] not in _BENCHMARK_COMMANDS:
+        return None
+    for i, arg in enumerate(argv):
+        if arg == "--benchmark" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--benchmark="):
+            return arg.partition("=")[2]
+    return None
+
+
+def _with_env_type(cls, env_type):
+    """``cls`` with its ``env`` field typed as ``env_type``, so that tyro offers the
+    benchmark's own env options (``--env.FIELD``)."""
+    sub = dataclasses.make_dataclass(
+        cls.__name__,
+        [("env", env_type, dataclasses.field(default_factory=env_type))],
+        bases=(cls,),
+    )
+    sub.__doc__, sub._env_retyped = cls.__doc__, True
+    return sub
+
+
+def _as_base(cfg):
+    """A config of a class made by :func:`_with_env_type` as its (importable, picklable)
+    base class, for the worker processes."""
+    base = type(cfg).__mro__[1]
+    return base(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
+
+
+def _commands(benchmark: str | None = None):
     from typing import Annotated, Union
 
     from vlar_torchrl.evaluation import EvalConfig
@@ -49,6 +85,14 @@ def _commands():
         Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
         Annotated[TrainLeRobotConfig, tyro.conf.subcommand("lerobot")],
     ]
+    if benchmark is not None:  # another benchmark's env options
+        from vlar_torchrl.benchmarks import get_benchmark
+        from vlar_torchrl.envs import MetaWorldConfig
+
+        env_type = get_benchmark(benchmark).config_type
+        if env_type is not MetaWorldConfig:
+            CollectConfig = _with_env_type(CollectConfig, env_type)  # noqa: N806
+            EvalConfig = _with_env_type(EvalConfig, env_type)  # noqa: N806
     return {
         "collect": CollectConfig,
         "fit-prior": FitPriorConfig,
@@ -78,12 +122,21 @@ def _main(argv: list[str] | None) -> int:
 
     torch.set_num_threads(int(os.environ.get("VLAR_NUM_THREADS", "1")))
     signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops a run as Ctrl-C does
+    args = sys.argv[1:] if argv is None else list(argv)
+    benchmark = _benchmark_arg(args)
+    try:
+        commands = _commands(benchmark)
+    except (ValueError, TypeError) as err:  # an unknown --benchmark
+        print(f"vlar: error: {err}", file=sys.stderr)
+        return 2
     cfg = tyro.extras.subcommand_cli_from_dict(
-        _commands(),
-        args=argv,
+        commands,
+        args=args,
         prog="vlar",
         description="VLA-Reasoner on TorchRL: collect, fit the prior, evaluate, run the pipeline.",
     )
+    if getattr(type(cfg), "_env_retyped", False):
+        cfg = _as_base(cfg)
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.evaluation.inspect_run import InspectConfig, format_inspect, run_inspect
     from vlar_torchrl.evaluation.report import ReportConfig, write_report

@@ -1,8 +1,9 @@
 """Where evaluation episodes run: in this process, in worker processes, or on Ray.
 
 An evaluation is cut into :class:`EpisodeJob` s: a wave of up to ``num_envs`` episodes of
-one task, run together on one batched env by :func:`run_job` (a TorchRL rollout, see
-:func:`~vlar_torchrl.evaluation.run_episodes`). A backend runs jobs and hands back
+one task, run together on one batched env of the run's benchmark (its
+``make_batched_env``, see :mod:`vlar_torchrl.benchmarks`) by :func:`run_job` (a TorchRL
+rollout, see :func:`~vlar_torchrl.evaluation.run_episodes`). A backend runs jobs and hands back
 :class:`concurrent.futures.Future` s:
 
 * ``serial``: in this process, one job after another;
@@ -101,8 +102,7 @@ _CACHE: dict = {}  # per process: (config, task, n) -> (env, policy), reused bet
 
 
 def _env_and_policy(cfg, task: str, n: int):
-    from vlar_torchrl.envs import make_batched_env
-    from vlar_torchrl.policies import load_policy_factory
+    from vlar_torchrl.benchmarks import policy_factory
 
     config = json.dumps(cfg.to_json(), sort_keys=True)  # a job's config arrives pickled anew
     key = (config, task, n)
@@ -110,10 +110,11 @@ def _env_and_policy(cfg, task: str, n: int):
         for old in [k for k in _CACHE if k[:2] != key[:2]]:
             env, _ = _CACHE.pop(old)
             _close(env)
-        factory = load_policy_factory(cfg.policy)
+        bench = cfg.get_benchmark()
+        factory = policy_factory(bench, cfg.policy)
         kwargs = cfg.policy_kwargs()
         env_cfg = policy_env_config(cfg.env, factory, kwargs)
-        env = make_batched_env(task, n, env_cfg, parallel=cfg.parallel)
+        env = bench.make_batched_env(task, n, env_cfg, parallel=cfg.parallel)
         _CACHE[key] = (env, factory(task, env, **kwargs))
     return _CACHE[key]
 

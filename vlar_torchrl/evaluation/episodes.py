@@ -1,5 +1,8 @@
 """Run whole episodes of chosen layouts through TorchRL rollouts on a batched env.
 
+The env is any benchmark's (see :mod:`vlar_torchrl.benchmarks`): its reset reads
+``"episode_seed"`` (the layout) and its observations carry ``("next", "done")``.
+
 Examples:
     >>> from vlar_torchrl.envs import make_batched_env
     >>> from vlar_torchrl.policies import ScriptedExpert

@@ -15,22 +15,24 @@ from __future__ import annotations
 
 import dataclasses
 
-from vlar_torchrl.envs import MetaWorldConfig
-
 __all__ = ["policy_env_config"]
 
 
-def policy_env_config(env: MetaWorldConfig, factory, kwargs: dict | None = None) -> MetaWorldConfig:
-    """``env`` with what the policy factory declares it needs switched on (exact states
-    for a simulator world model, images for a visuomotor policy).
+def policy_env_config(env, factory, kwargs: dict | None = None):
+    """``env`` (any benchmark's env config dataclass, :class:`MetaWorldConfig` by default)
+    with what the policy factory declares it needs switched on (exact states for a
+    simulator world model, images for a visuomotor policy).
 
-    ``factory.env_requirements`` is a dict of :class:`MetaWorldConfig` fields, or a
-    function of the factory's ``kwargs`` returning one (a wrapper whose needs depend on
-    the policy it wraps)."""
+    ``factory.env_requirements`` is a dict of env config fields, or a function of the
+    factory's ``kwargs`` returning one (a wrapper whose needs depend on the policy it
+    wraps); a field the env config lacks is a ``ValueError`` naming it."""
     required = getattr(factory, "env_requirements", None) or {}
     if callable(required):
         required = required(kwargs or {})
-    unknown = set(required) - {f.name for f in dataclasses.fields(MetaWorldConfig)}
+    unknown = set(required) - {f.name for f in dataclasses.fields(env)}
     if unknown:
-        raise ValueError(f"policy factory requires unknown env options {sorted(unknown)}")
+        raise ValueError(
+            f"policy factory requires unknown env options {sorted(unknown)} (not options "
+            f"of {type(env).__name__})"
+        )
     return dataclasses.replace(env, **required)

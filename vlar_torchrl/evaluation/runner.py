@@ -1,4 +1,8 @@
-"""The evaluation runner: any TensorDict policy, on batched Meta-World envs, logged to MCAP.
+"""The evaluation runner: any TensorDict policy, on a benchmark's batched envs, logged to MCAP.
+
+The envs come from the run's benchmark (``EvalConfig.benchmark``, Meta-World by default;
+see :mod:`vlar_torchrl.benchmarks`): its tasks and suites, its env config and
+``make_batched_env``, and its scripted expert for ``policy="expert"``.
 
 Episode ``e`` of every task runs the layout of episode seed ``seed + e``, so layouts do not
 depend on how episodes are batched (a neural policy's batched forward pass may still differ
@@ -47,8 +51,14 @@ from typing import Literal
 
 from tqdm.auto import tqdm
 
-from vlar_torchrl.envs import MetaWorldConfig, resolve_tasks
-from vlar_torchrl.policies import load_policy_factory
+from vlar_torchrl.benchmarks import (
+    DEFAULT_BENCHMARK,
+    Benchmark,
+    env_config_for,
+    get_benchmark,
+    policy_factory,
+)
+from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
 from vlar_torchrl.policies.registry import parse_json_object
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
@@ -80,10 +90,13 @@ class EvalConfig:
     """What to evaluate, on what, and where to write it.
 
     Attributes:
-        policy: a registered policy name (``expert``) or an import path ``module:factory``
-            of a factory ``factory(task, env, **policy_args) -> TensorDict policy``.
+        policy: a registered policy name, ``expert`` (the benchmark's scripted expert), or
+            an import path ``module:factory`` of a factory
+            ``factory(task, env, **policy_args) -> TensorDict policy``.
         policy_args: keyword arguments of the factory, as a JSON object string.
-        suite: a suite (``mw-dev``, ``mt50``, ``easy``...), a task, or a comma-separated list.
+        suite: a suite (``mw-dev``, ``mt50``, ``easy``...), a task, or a comma-separated
+            list, of the benchmark; the default ``mw-dev`` stands for the benchmark's
+            ``default_suite`` when the benchmark has no suite of that name.
         episodes: episodes per task.
         seed: episode ``e`` of a task runs the layout of episode seed ``seed + e``.
         num_envs: environments stepped together (one batch) per task.
@@ -97,7 +110,13 @@ class EvalConfig:
             starts a local Ray instance with ``workers`` CPUs.
         log_images: write camera frames to the MCAP file.
         out: output folder.
-        env: environment options.
+        benchmark: the benchmark (``metaworld``, ``point-mass``, a registered name, or an
+            import path ``package.module:attribute``), see :mod:`vlar_torchrl.benchmarks`.
+            ``config.json`` names it only when it is not ``metaworld``, so Meta-World runs
+            written before benchmarks existed resume unchanged.
+        env: environment options: the benchmark's env config (``--env.max-steps``...); a
+            Meta-World config given for another benchmark is converted (its changed fields
+            carried over, see :func:`~vlar_torchrl.benchmarks.env_config_for`).
     """
 
     policy: str = "expert"
@@ -112,12 +131,32 @@ class EvalConfig:
     ray_address: str | None = None
     log_images: bool = True
     out: Path = Path("runs/eval")
+    benchmark: str = DEFAULT_BENCHMARK
     env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
 
+    def __post_init__(self) -> None:
+        try:
+            bench = get_benchmark(self.benchmark)
+        except (ValueError, TypeError):  # validate() says why
+            return
+        self.env = env_config_for(bench, self.env, MetaWorldConfig())
+        if self.suite == _DEFAULT_SUITE and _DEFAULT_SUITE not in bench.suites():
+            self.suite = bench.default_suite
+
+    def get_benchmark(self) -> Benchmark:
+        """The run's benchmark (``ValueError`` for an unknown name)."""
+        return get_benchmark(self.benchmark)
+
     def validate(self) -> None:
-        resolve_tasks(self.suite)
+        bench = self.get_benchmark()
+        if not isinstance(self.env, bench.config_type):
+            raise ValueError(
+                f"env must be a {bench.config_type.__name__} for benchmark {bench.name!r}, "
+                f"got {type(self.env).__name__}"
+            )
+        bench.resolve_tasks(self.suite)
         self.env.validate()
-        load_policy_factory(self.policy)
+        policy_factory(bench, self.policy)
         self.policy_kwargs()
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
@@ -136,9 +175,12 @@ class EvalConfig:
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)
         data["out"] = str(self.out)
+        if data["benchmark"] == DEFAULT_BENCHMARK:  # as before benchmarks: runs resume
+            del data["benchmark"]
         return data
 
 
+_DEFAULT_SUITE = "mw-dev"
 _PLACEMENT = ("out", "backend", "workers", "ray_address", "parallel")
 LOCK_NAME = ".lock"
 #: what a run writes into its folder (replaced together when it holds no finished episode)
@@ -352,7 +394,8 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
 
 
 def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
-    tasks = resolve_tasks(cfg.suite)
+    bench = cfg.get_benchmark()
+    tasks = bench.resolve_tasks(cfg.suite)
     resuming, done = _check_out_dir(cfg)
     out = Path(cfg.out)
     mcap_path = out / "eval.mcap"
@@ -364,7 +407,7 @@ def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
             EpisodeJob(task, tuple(todo[i : i + cfg.num_envs]))
             for i in range(0, len(todo), cfg.num_envs)
         ]
-    factory = load_policy_factory(cfg.policy)
+    factory = policy_factory(bench, cfg.policy)
     env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
     log = EpisodeLogWriter(
         mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}

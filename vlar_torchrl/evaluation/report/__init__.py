@@ -4,8 +4,9 @@
 ``results.json`` and ``eval.mcap`` and writes into ``out``:
 
 * ``report.md`` - the runs (policy, policy arguments, seed, episodes), success per task,
-  per Meta-World difficulty suite and overall for every run (``xx.x% [lo, hi] (s/n)``, the
-  95% Wilson interval and successes over episodes), the paired outcomes of every run
+  per difficulty suite of the runs' benchmark (Meta-World's ``easy`` to ``very_hard``)
+  and overall for every run (``xx.x% [lo, hi] (s/n)``, the 95% Wilson interval and
+  successes over episodes), the paired outcomes of every run
   against the baseline run (episodes of the same task and layout seed that it fixed or
   broke, and the exact sign test; a layout that errored in either run is left out, see
   :mod:`vlar_torchrl.evaluation.pairing`), and the figures below;

@@ -2,9 +2,9 @@
 
 :func:`analyse` loads every run (:func:`load_run`: its ``config.json``, ``results.json``
 and, for pairing, ``eval.mcap``) and works out the rows of the success table (tasks,
-Meta-World difficulty suites, overall), the paired outcomes against the baseline (by
-:func:`~vlar_torchrl.evaluation.pairing.pair_episodes`), and the sweep over one varying
-setting or the grid over two.
+the difficulty groups of the runs' benchmarks, overall), the paired outcomes against the
+baseline (by :func:`~vlar_torchrl.evaluation.pairing.pair_episodes`), and the sweep over
+one varying setting or the grid over two.
 """
 
 from __future__ import annotations
@@ -31,8 +31,9 @@ __all__ = [
     "sweep",
 ]
 
-#: Meta-World's difficulty groups (LeRobot's table, see :mod:`vlar_torchrl.envs.tasks`),
-#: the per-suite rows of the success table (those the envs package defines).
+#: Meta-World's difficulty groups (LeRobot's table, see :mod:`vlar_torchrl.envs.tasks`);
+#: the success table's per-suite rows are the ``difficulty_groups()`` of each run's
+#: benchmark (these, for Meta-World runs).
 DIFFICULTY_SUITES = ("easy", "medium", "hard", "very_hard")
 
 
@@ -163,13 +164,35 @@ def pair_grid(runs: list[Run], settings: list[dict], keys: list[str]) -> dict:
     }
 
 
-def suite_rows(runs: list[Run], tasks: list[str]) -> list[dict]:
-    """A row per Meta-World difficulty suite with tasks in the report, episodes pooled."""
-    from vlar_torchrl.envs import resolve_tasks, suite_names
+def _difficulty_groups(runs: list[Run]) -> dict[str, list[str]]:
+    """The difficulty groups of the runs' benchmarks (``config.json``'s ``benchmark``,
+    Meta-World when it names none), merged in order; a benchmark not registered in this
+    process has none here."""
+    from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
 
+    groups: dict[str, list[str]] = {}
+    names = []
+    for r in runs:
+        name = r.config.get("benchmark", DEFAULT_BENCHMARK)
+        if name not in names:
+            names.append(name)
+    for name in names:
+        try:
+            bench = get_benchmark(name)
+        except (ValueError, TypeError):
+            continue
+        for group, members in bench.difficulty_groups().items():
+            have = groups.setdefault(group, [])
+            have += [t for t in members if t not in have]
+    return groups
+
+
+def suite_rows(runs: list[Run], tasks: list[str]) -> list[dict]:
+    """A row per difficulty group of the runs' benchmarks (Meta-World's ``easy`` to
+    ``very_hard``) with tasks in the report, episodes pooled."""
     rows = []
-    for suite in (s for s in DIFFICULTY_SUITES if s in suite_names()):
-        members = [t for t in resolve_tasks(suite) if t in tasks]
+    for suite, group in _difficulty_groups(runs).items():
+        members = [t for t in group if t in tasks]
         if not members:
             continue
         rows.append(

@@ -86,7 +86,7 @@ def _success_section(analysis: Analysis, figures: dict[str, str]) -> list[str]:
     md = ["", "## Success", ""]
     md.append(
         "Success rate, its 95% Wilson interval and (successes/episodes) per task, per "
-        "Meta-World difficulty suite (episodes pooled over its tasks here) and overall; "
+        "difficulty suite (episodes pooled over its tasks here) and overall; "
         "`-`: the run has no such task."
     )
     md.append("")
