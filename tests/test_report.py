@@ -237,7 +237,8 @@ def test_overwrite_protection(runs, tmp_path, capsys):
     # a folder that is not a report is never written into
     with pytest.raises(FileExistsError, match="not a report of `vlar report`"):
         write_report(ReportConfig(runs=[runs["expert"]], out=runs["expert"], overwrite=True))
-    assert sorted(p.name for p in runs["expert"].iterdir()) == [
+    # (the run's own lock file, .lock, stays beside them)
+    assert sorted(p.name for p in runs["expert"].iterdir() if p.name != ".lock") == [
         "config.json",
         "eval.mcap",
         "results.json",
