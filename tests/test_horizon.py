@@ -278,3 +278,80 @@ def test_kde_corrections_need_a_prior_of_the_edge_action_dim():
     stats = planner.search(_toy_roots([[0.0, 0.0]]))[1]
     counts = stats["child_count"][0]
     assert torch.isfinite(stats["child_log_prior"]).all() and counts.sum() == pytest.approx(6.0)
+
+
+def _row_by_row_imagine(world_model, policy, value, start, steps, **kw):
+    """imagine() written out as a plain loop over rows and steps: one row at a time, its
+    state a fresh copy of the world model's prediction at each step."""
+    from vlar_torchrl.search.imagine import ImaginedRollout
+
+    correction, held = kw["correction"], kw["correction_steps"]
+    record_at, low, high = kw["record_at"], kw["low"], kw["high"]
+    results = []
+    for i in range(start.shape[0]):
+        td = start[i : i + 1].clone()
+        values, ended, recorded, recorded_done = [], False, None, False
+        for t in range(steps):
+            action = policy(td.clone())["action"]
+            if t < held:
+                action = action + correction[i : i + 1]
+            action = torch.maximum(torch.minimum(action, high), low)
+            nxt = world_model.step(td.clone().set("action", action))["next"]
+            values.append(value(nxt.clone())["state_value"].reshape(1))
+            for key in td.keys(True, True):
+                if key in nxt.keys(True, True):
+                    td.set(key, nxt.get(key).clone())
+            ended = bool(nxt["done"].any())
+            if t + 1 == record_at:
+                recorded, recorded_done = td.clone(), ended
+            if ended:
+                break
+        if recorded is None:
+            recorded, recorded_done = td.clone(), ended
+        score = values[0]
+        for v in values[1:]:
+            score = torch.maximum(score, v) if kw["leaf_score"] == "max" else v
+        results.append((score, ended, recorded, recorded_done, len(values)))
+    score, done, recorded, recorded_done, taken = zip(*results)
+    return ImaginedRollout(
+        score=torch.cat(score),
+        success=torch.zeros(len(results), dtype=torch.bool),
+        done=torch.tensor(done),
+        recorded=torch.cat(recorded),
+        recorded_done=torch.tensor(recorded_done),
+        steps=torch.tensor(taken),
+        model_time_s=0.0,
+        value_time_s=0.0,
+    )
+
+
+@pytest.mark.parametrize("source", ["directions", "kde"])
+def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source):
+    """Seeded: the batched search (rollouts of all roots and children at once, rows leaving
+    the batch as they end) chooses the same correction, with the same child Q, bit for bit,
+    as the same search whose rollouts are computed one row at a time by a plain loop."""
+    import vlar_torchrl.search.horizon as horizon
+
+    torch.manual_seed(0)
+    world = PointMassWorld(done_within=0.15)  # corrections towards the goal end rollouts
+    options = dict(num_expansions=4, max_depth=2, scales=(0.15, 0.3), seed=7)
+    if source == "kde":
+        options.update(source="kde", visit_prior="kde", num_samples=24)
+    config = HorizonConfig(
+        horizon=3, continuation=4, num_children=6, correction_dims=None, **options
+    )
+    prior = KDEPrior(torch.rand(300, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1)
+    planner = HorizonPlanner(world, _biased_controller(), distance_value(), config, prior=prior)
+    roots = _toy_roots([[0.0, 0.0], [0.1, 0.6], [0.3, 0.45], [-0.3, 0.4], [0.2, 0.7]])
+    roots["reasoner", "correction"] = torch.randn(5, 2) * 0.1
+    correction, stats = planner.search(roots.clone())
+    monkeypatch.setattr(horizon, "imagine", _row_by_row_imagine)
+    ref_correction, ref_stats = planner.search(roots.clone())
+    assert torch.equal(correction, ref_correction)
+    for key in ("chosen", "child_q", "child_value", "child_count", "child_correction"):
+        assert torch.equal(stats[key], ref_stats[key]), key
+    assert torch.equal(stats["world_model_steps"], ref_stats["world_model_steps"])
+    # rollouts ended at different steps (so rows left the batch), and the search chose
+    full = config.num_expansions * config.num_children * (config.horizon + config.continuation)
+    assert bool((stats["world_model_steps"] < full).any())
+    assert bool((stats["chosen"] > 0).any())

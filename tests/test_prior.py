@@ -473,3 +473,61 @@ def test_max_points_subsamples_with_the_seed():
     assert a.num_points == [100]
     assert torch.equal(a.centers(), b.centers()) and not torch.equal(a.centers(), c.centers())
     assert ((a.centers()[:, None] == data).all(-1).any(-1)).all()  # a subset of the data
+
+
+# ------------------------------------------------------------- expansion density
+def test_expansion_density_is_exact_up_to_density_points():
+    points = torch.randn(300, 3, generator=_gen(20))
+    x = torch.randn(7, 5, 3, generator=_gen(21))
+    for density in (None, 300, 4096):  # at most density_points points: the exact density
+        prior = KDEPrior(points, KDEPriorConfig(density_points=density))
+        assert torch.equal(prior.expansion_log_prob(x), prior.log_prob(x))
+        children, log_prob = prior.expand(x[:, 0], 32, 4, generator=_gen(22))
+        assert torch.equal(log_prob, prior.log_prob(children))
+    for bad in (4, True, 100.0):
+        with pytest.raises(ValueError, match="density_points must be None"):
+            KDEPriorConfig(density_points=bad).validate()
+
+
+@pytest.mark.parametrize("covariance", ["diagonal", "full"])
+def test_expansion_density_of_a_large_prior_is_close_batch_invariant_and_bounded(covariance):
+    g = _gen(23)
+    points = torch.cat([torch.randn(3000, 3, generator=g) * 0.3, torch.rand(3000, 3, generator=g)])
+    exact = KDEPrior(points, KDEPriorConfig(covariance=covariance))
+    fast = KDEPrior(points, KDEPriorConfig(covariance=covariance, density_points=1024))
+    x = exact.sample(512, generator=g)
+    log_prob = fast.expansion_log_prob(x)
+    err = (log_prob - exact.log_prob(x)).abs()
+    assert err.median() < 5e-3 and err.quantile(0.99) < 0.1 and err.max() < 0.3
+    for i in (0, 17, 511):  # a row alone gets what it gets in the batch
+        assert torch.equal(fast.expansion_log_prob(x[i : i + 1])[0], log_prob[i])
+    # a fixed number of terms per row (density_points), whatever the dataset's size
+    centres, index, log_weight = fast._region_index(0)
+    assert centres.shape == (512, 3) and index.shape == log_weight.shape == (512, 1024)
+    assert bool((index < 6000).all()) and bool(torch.isfinite(log_weight[:, :768]).all())
+    # the expansions' log prior is this density
+    children, child_log_prob = fast.expand(x[:4], 64, 8, generator=_gen(24))
+    assert torch.equal(child_log_prob, fast.expansion_log_prob(children))
+
+
+def test_per_task_expansion_density_and_saved_priors(tmp_path):
+    g = _gen(25)
+    points = {"big": torch.rand(3000, 2, generator=g), "small": torch.rand(100, 2, generator=g)}
+    prior = KDEPrior(points, KDEPriorConfig(per_task=True, density_points=512))
+    x = torch.rand(6, 2, generator=g)
+    task = prior.task_index(["big", "small", "big", "small", "small", "big"])
+    log_prob, exact = prior.expansion_log_prob(x, task), prior.log_prob(x, task)
+    small = task == prior.task_index("small")
+    assert torch.equal(log_prob[small], exact[small])  # 100 points: exact
+    assert float((log_prob[~small] - exact[~small]).abs().max()) < 0.1
+    prior.save_pretrained(tmp_path / "p")
+    loaded = KDEPrior.from_pretrained(tmp_path / "p")
+    assert loaded.config.density_points == 512
+    assert torch.equal(loaded.expansion_log_prob(x, task), log_prob)
+    # a prior saved before density_points existed loads, with the default
+    meta = json.loads((tmp_path / "p" / "config.json").read_text())
+    del meta["config"]["density_points"]
+    (tmp_path / "p" / "config.json").write_text(json.dumps(meta))
+    old = KDEPrior.from_pretrained(tmp_path / "p")
+    assert old.config.density_points == KDEPriorConfig().density_points
+    assert torch.equal(old.log_prob(x, task), exact)

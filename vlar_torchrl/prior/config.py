@@ -41,6 +41,24 @@ class KDEPriorConfig:
         min_bandwidth: floor on a rule's kernel standard deviation in each dimension, so a
             dimension that never changes in the data (a gripper that stays closed over a
             task) keeps a proper density; a numeric ``bandwidth`` is used as given.
+        density_points: how many stored points the *expansions'* log density (the log
+            prior of eq. 2's Top-k children and of the horizon search's KDE corrections,
+            behind the visit-count prior of sec. 3.3) sums over per child, so an expansion
+            costs the same whatever the dataset's size: a KDE of more points than this
+            evaluates each child on the ``3/4`` of them nearest the child's region (one of
+            ``density_points / 2`` regions, centred on seeded stored points) plus a seeded
+            sample of ``1/4`` of the others, weighted for all the others. ``None``: every
+            point (exact). :meth:`KDEPrior.log_prob` is always exact, and so is a KDE of
+            at most this many points. Within tolerance (``bench/planner.py
+            --check-density``): on 4-d action priors of 25000 to 30000 points, 4096 points
+            give the children's log prior within 0.0013 to 0.014 nats at the 99th
+            percentile (0.087 at most) and the same chosen root child in 256 of 256 paper
+            preset decisions each; 2048 points do not (0.043 nats, 254 of 256).
+        density_max_dim: ``density_points`` applies to priors of at most this many dims
+            (``chunk_size * action_dim``); larger ones stay exact. In 16 dims (chunks of 4
+            actions) 4096 points are outside the tolerance (0.087 nats at the 99th
+            percentile, 5.2 at most): the region of a child holds too few of its nearest
+            points.
     """
 
     chunk_size: int = 1
@@ -50,6 +68,8 @@ class KDEPriorConfig:
     max_points: int | None = None
     seed: int = 0
     min_bandwidth: float = 1e-3
+    density_points: int | None = 4096
+    density_max_dim: int = 4
 
     def validate(self) -> None:
         if isinstance(self.chunk_size, bool) or int(self.chunk_size) != self.chunk_size:
@@ -81,6 +101,16 @@ class KDEPriorConfig:
             raise ValueError(f"max_points must be None or >= 2, got {self.max_points}")
         if not (math.isfinite(self.min_bandwidth) and self.min_bandwidth > 0):
             raise ValueError(f"min_bandwidth must be positive and finite, got {self.min_bandwidth}")
+        points = self.density_points
+        if points is not None and (
+            isinstance(points, bool) or not isinstance(points, int) or points < 8
+        ):
+            raise ValueError(
+                f"density_points must be None (exact) or an integer >= 8, got {points!r}"
+            )
+        dims = self.density_max_dim
+        if isinstance(dims, bool) or not isinstance(dims, int) or dims < 1:
+            raise ValueError(f"density_max_dim must be an integer >= 1, got {dims!r}")
 
     @property
     def rule(self) -> str | None:

@@ -158,6 +158,9 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
         self.register_buffer("_whiten", whiten.to(device=device, dtype=dtype), persistent=False)
         self.register_buffer("_white", white.to(device=device, dtype=dtype), persistent=False)
         self.register_buffer("_log_norm", log_norm.to(device=device, dtype=dtype), persistent=False)
+        # task -> the regions of the expansions' density (config.density_points), built on
+        # first use: derived from the stored points, never saved
+        self._regions: dict[int, tuple[torch.Tensor, ...]] = {}
 
     @classmethod
     def fit(
@@ -230,6 +233,15 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
     @property
     def dtype(self) -> torch.dtype:
         return self._points.dtype
+
+    @property
+    def density_points(self) -> int | None:
+        """Stored points the expansions' density sums over per child (None: all of them);
+        see :meth:`expansion_log_prob`."""
+        cfg = self.config
+        if cfg.density_points is None or self.dim > cfg.density_max_dim:
+            return None
+        return int(cfg.density_points)
 
     @property
     def num_points(self) -> list[int]:
@@ -322,13 +334,17 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
                 f"task of shape {tuple(task.shape)} does not match batch {tuple(batch)}"
             )
 
+    def _whitened(self, x: torch.Tensor, t: int) -> torch.Tensor:
+        """``x [..., D]`` in task ``t``'s whitened coordinates (the kernel becomes N(0, I))."""
+        if self.config.covariance == "diagonal":
+            return x * self._whiten[t]
+        # L^-1 x as an explicit sum: no batched matmul, so rows are batch invariant
+        return (self._whiten[t] * x[..., None, :]).sum(-1)
+
     def _log_prob_rows(self, x: torch.Tensor, t: int) -> torch.Tensor:
         """``log pi_KDE(x)`` of eq. (6) for rows ``x [Q, D]`` under task ``t``."""
         n = int(self._counts[t])
-        if self.config.covariance == "diagonal":
-            wx = x * self._whiten[t]
-        else:  # L^-1 x as an explicit sum: no batched matmul, so rows are batch invariant
-            wx = (self._whiten[t] * x[:, None, :]).sum(-1)
+        wx = self._whitened(x, t)
         centres = self._white[t, :n]
         out = []
         for block in wx.split(max(1, _DIST_CHUNK // n)):
@@ -353,6 +369,94 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
             rows = task == t
             out[rows] = self._log_prob_rows(flat[rows], t)
         return out.reshape(batch)
+
+    def expansion_log_prob(
+        self, x: torch.Tensor, task: torch.LongTensor | None = None
+    ) -> torch.Tensor:
+        """The log density at ``x [..., D]`` (``task [...]`` picks each row's KDE) that
+        expansions use: the log prior of eq. (2)'s Top-k children and of the horizon
+        search's KDE corrections, behind the visit-count prior of sec. 3.3.
+
+        :meth:`log_prob` exactly, unless ``config.density_points`` is set, the prior has
+        at most ``config.density_max_dim`` dims and a task's KDE holds more points than
+        ``density_points``: then each row is evaluated on the ``density_points`` stored
+        points of the region nearest it (see :class:`~vlar_torchrl.prior.KDEPriorConfig`),
+        so its cost does not grow with the dataset. Each row depends on its own value
+        only (batch invariant).
+        """
+        limit = self.density_points
+        counts = self._counts.tolist()
+        if limit is None or max(counts) <= limit:
+            return self.log_prob(x, task)
+        x = self._check_x(x, "x")
+        batch = x.shape[:-1]
+        task = self._check_task(task, batch).reshape(-1)
+        flat = x.reshape(-1, self.dim)
+        if self.tasks is None:  # one KDE, of more than density_points points
+            return self._region_log_prob(flat, 0).reshape(batch)
+        out = flat.new_empty(flat.shape[0])
+        for t in torch.unique(task).tolist():
+            rows = task == t
+            if counts[t] <= limit:
+                out[rows] = self._log_prob_rows(flat[rows], t)
+            else:
+                out[rows] = self._region_log_prob(flat[rows], t)
+        return out.reshape(batch)
+
+    def _region_log_prob(self, x: torch.Tensor, t: int) -> torch.Tensor:
+        """The expansions' density of rows ``x [Q, D]`` under task ``t``: each row on the
+        ``density_points`` weighted points of its region (see :meth:`_region_index`)."""
+        centres, index, log_weight = self._region_index(t)
+        white = self._white[t, : int(self._counts[t])]
+        mode = "donot_use_mm_for_euclid_dist"
+        out = []
+        # blocks of rows whose gathered points stay within _DIST_CHUNK values
+        rows = max(1, _DIST_CHUNK // (index.shape[1] * (self.dim + 1)))
+        for block in self._whitened(x, t).split(rows):
+            region = torch.cdist(block, centres, compute_mode=mode).argmin(-1)  # [Q]
+            # a row gather (what white[index[region]] gives, copied faster)
+            near = torch.nn.functional.embedding(index[region], white)  # [Q, M, D]
+            dist = torch.cdist(block[:, None, :], near, compute_mode=mode)[:, 0]  # [Q, M]
+            if dist.requires_grad:
+                terms = dist.square().mul(-0.5) + log_weight[region]
+            else:
+                terms = dist.square_().mul_(-0.5).add_(log_weight[region])
+            out.append(torch.logsumexp(terms, dim=-1))
+        return torch.cat(out) + self._log_norm[t]
+
+    def _region_index(self, t: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(centres [C, D], index [C, M], log_weight [C, M])`` of task ``t``'s regions.
+
+        ``C = M / 2`` region centres are seeded stored points (whitened). Region ``c``
+        keeps the ``3/4 M`` stored points nearest its centre (weight 1) and the points of
+        one seeded sample of ``M / 4`` that are not among them, each weighted for all the
+        points it is not near (``(n - 3/4 M) / count``): the sum over the near points is
+        exact, the sample's an unbiased estimate of the rest.
+        """
+        cached = self._regions.get(t)
+        if cached is not None and cached[0].device == self.device:
+            return cached
+        limit = int(self.density_points)
+        n = int(self._counts[t])
+        n_near = limit - limit // 4
+        n_far = limit - n_near
+        white = self._white[t, :n]
+        g = torch.Generator().manual_seed(int(self.config.seed) * 1_000_003 + t)
+        centres = white[torch.randperm(n, generator=g)[: max(1, limit // 2)].to(self.device)]
+        sample = torch.randperm(n, generator=g)[:n_far].to(self.device)
+        index, log_weight = [], []
+        for block in centres.split(64):
+            dist = torch.cdist(block, white, compute_mode="donot_use_mm_for_euclid_dist")
+            near = dist.topk(n_near, dim=-1, largest=False, sorted=False).indices
+            is_near = torch.zeros_like(dist, dtype=torch.bool).scatter_(1, near, True)
+            covered = is_near[:, sample]  # sample points already among the near ones
+            count = (~covered).sum(-1, keepdim=True).clamp(min=1).double()
+            far = torch.where(covered, -math.inf, torch.log((n - n_near) / count).to(self.dtype))
+            index.append(torch.cat([near, sample.expand(len(block), -1)], -1))
+            log_weight.append(torch.cat([torch.zeros_like(dist[:, :n_near]), far], -1))
+        cached = (centres, torch.cat(index), torch.cat(log_weight))
+        self._regions[t] = cached
+        return cached
 
     # ----------------------------------------------------------------- sampling
     def sample_with_noise(
@@ -441,7 +545,8 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
 
         Returns:
             ``(children [M, k, D], log_prob [M, k])``: children sorted by distance to the
-            anchor (after the anchor itself with ``include_anchor``), and their log density.
+            anchor (after the anchor itself with ``include_anchor``), and their log density
+            (:meth:`expansion_log_prob`: over ``density_points`` stored points per child).
         """
         anchor = self._check_x(anchor, "anchor")
         batch = anchor.shape[:-1]
@@ -470,7 +575,7 @@ class KDEPrior(KDEPriorSaving, TensorDictModuleBase):
         if include_anchor:
             children = torch.cat([anchor[..., None, :], children], dim=-2)
         child_task = None if task is None else torch.as_tensor(task, device=self.device)[..., None]
-        return children, self.log_prob(children, child_task)
+        return children, self.expansion_log_prob(children, child_task)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         anchor = tensordict.get(self.anchor_key)

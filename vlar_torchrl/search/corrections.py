@@ -17,7 +17,7 @@ held for H closed-loop steps of the base policy: the world model steps
     actions ``a``; the correction towards ``a`` from the node's action, ``a - a_node``,
     rescaled to the next scale of ``scales``. The k - 1 kept are spread over the sorted
     distances (a mix of near and far Top-k, not only the nearest), and their density
-    gives the visit-count prior of sec. 3.3.
+    (the prior's ``expansion_log_prob``) gives the visit-count prior of sec. 3.3.
 
 All draws are counter-based (:mod:`vlar_torchrl.search.counter_rng`): a root gets the
 same candidates whatever batch it is searched in.
@@ -137,6 +137,9 @@ def kde_corrections(
         chosen = samples[:, :0]
     kids = torch.cat([torch.stack(fixed, 1)[:, :num_children], free_kids], 1)
     fixed_actions = here[:, None].expand(-1, min(len(fixed), num_children), -1)
+    actions = torch.cat([fixed_actions, chosen], 1)
     child_task = None if task is None else task[:, None]
-    log_prior = prior.log_prob(torch.cat([fixed_actions, chosen], 1), child_task)
+    # the density expansions use (KDEPrior's, exact or over a fixed number of points)
+    density = getattr(prior, "expansion_log_prob", prior.log_prob)
+    log_prior = density(actions, child_task)
     return kids, log_prior.to(node)

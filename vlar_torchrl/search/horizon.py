@@ -331,6 +331,8 @@ class HorizonPlanner(RootPlannerBase):
         model_time = value_time = 0.0
         all_rows = torch.arange(batch, device=device)
         root = torch.zeros(batch, dtype=torch.long, device=device)
+        state_leaves = list(tree.states.keys(True, True))
+        repeated = _Repeated(k)
         for e in range(cfg.num_expansions):
             leaf = phases.descend(
                 tree, root, cfg.exploration, active, cfg.max_depth, cfg.q_normalization
@@ -350,10 +352,10 @@ class HorizonPlanner(RootPlannerBase):
             leaf_rows = leaf[rows]
             corrections, log_prior = self._candidates(tree, rows, leaf_rows, proposal, rng, e, task)
             r = rows.numel()
-            starts = tree.states[rows, leaf_rows].unsqueeze(1).expand(r, k).reshape(r * k)
-            starts = starts.clone()
+            # every root's start state k times, in one pass over the state's entries
+            starts = tree.states.apply(_starts(rows, leaf_rows, k), batch_size=[r * k])
             for key, values in non_tensor.items():
-                starts.set(key, _repeat(values, rows, k))
+                starts.set(key, repeated(key, values, rows))
             out = imagine(
                 self.world_model,
                 self.rollout_policy,
@@ -363,7 +365,7 @@ class HorizonPlanner(RootPlannerBase):
                 correction=corrections.reshape(r * k, -1),
                 correction_steps=cfg.horizon,
                 record_at=cfg.horizon,
-                state_keys=list(tree.states.keys(True, True)),
+                state_keys=state_leaves,
                 context_keys=self.context_keys,
                 value_key=self.value_key,
                 leaf_score=cfg.leaf_score,
@@ -373,30 +375,37 @@ class HorizonPlanner(RootPlannerBase):
             model_time += out.model_time_s
             value_time += out.value_time_s
             score = out.score.reshape(r, k)
+            wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
+            terminal = out.recorded_done.reshape(r, k)
+            recorded = [out.recorded.get(key) for key in state_leaves]
+            recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
             ok = torch.isfinite(score).all(-1)
             if not bool(ok.all()):
                 bad = rows[~ok]
                 fallback[bad] = True
                 active[bad] = False
-            wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
-            keep = ok.nonzero().squeeze(1)
-            if keep.numel() == 0:
-                continue
-            recorded = out.recorded.reshape(r, k)[keep]
+                keep = ok.nonzero().squeeze(1)
+                if keep.numel() == 0:
+                    continue
+                rows, leaf_rows, corrections = rows[keep], leaf_rows[keep], corrections[keep]
+                log_prior, score, terminal = log_prior[keep], score[keep], terminal[keep]
+                recorded = [x[keep] for x in recorded]
+            slot = 1 + e * k
             phases.write_children(
                 tree,
-                leaf_rows[keep],
-                1 + e * k,
-                action=corrections[keep],
-                log_prior=log_prior[keep],
-                value=score[keep],
-                terminal=out.recorded_done.reshape(r, k)[keep],
-                states=recorded.select(*tree.states.keys(True, True)),
-                rows=rows[keep],
+                leaf_rows,
+                slot,
+                action=corrections,
+                log_prior=log_prior,
+                value=score,
+                terminal=terminal,
+                rows=rows,
                 visit_prior=cfg.visit_prior,
             )
-            phases.backup(tree, leaf_rows[keep], rows[keep])
-            expansions[rows[keep]] += 1
+            for key, x in zip(state_leaves, recorded):
+                tree.states.get(key)[rows, slot : slot + k] = x
+            phases.backup(tree, leaf_rows, rows)
+            expansions[rows] += 1
         searched = tree.is_expanded(root)
         fallback = fallback | ~searched
         kids = tree.children(root)
@@ -481,8 +490,28 @@ def _tuple(key) -> tuple:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
-def _repeat(values: list, rows: torch.Tensor, k: int):
-    from tensordict import NonTensorData, NonTensorStack
+def _starts(rows: torch.Tensor, nodes: torch.Tensor, k: int):
+    """``x [B, M, ...] -> [R * k, ...]``: the state of node ``nodes[i]`` of tree ``rows[i]``,
+    ``k`` times each (what ``x[rows, nodes].unsqueeze(1).expand(R, k).reshape(R * k)``
+    gives, in one copy)."""
+    return lambda x: x[rows, nodes].repeat_interleave(k, 0)
 
-    picked = [values[i] for i in rows.tolist() for _ in range(k)]
-    return NonTensorStack(*[NonTensorData(v) for v in picked])
+
+class _Repeated:
+    """Each chosen root's non-tensor value ``k`` times (a ``NonTensorStack``), built once
+    per decision for each key and set of rows (expansions mostly expand every root)."""
+
+    def __init__(self, k: int):
+        self.k = k
+        self._cache: dict = {}
+
+    def __call__(self, key, values: list, rows: torch.Tensor):
+        from tensordict import NonTensorData, NonTensorStack
+
+        index = tuple(rows.tolist())
+        cached = self._cache.get((key, index))
+        if cached is None:
+            picked = [values[i] for i in index for _ in range(self.k)]
+            cached = NonTensorStack(*[NonTensorData(v) for v in picked])
+            self._cache[(key, index)] = cached
+        return cached

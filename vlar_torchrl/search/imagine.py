@@ -32,6 +32,7 @@ Examples:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
@@ -110,9 +111,11 @@ def imagine(
         correction: ``[N, A]`` added to the policy's action during the first
             ``correction_steps`` steps, or None.
         record_at: also return the state after this many steps (0 <= record_at <= steps).
-        state_keys: the entries carried from one step to the next (default: every entry of
-            ``start`` that is a tensor).
-        context_keys: entries of ``start`` copied into every imagined state.
+        state_keys: the entries carried from one step to the next, where the world model
+            predicts them (default: every tensor entry of ``start``); the others keep
+            their start values.
+        context_keys: entries of ``start`` copied into every imagined state (whatever the
+            world model predicts for them).
         step_key: a step counter the policy may read: advanced by one per step where the
             world model does not predict it.
         leaf_score: ``"max"`` or ``"last"``.
@@ -124,34 +127,41 @@ def imagine(
         raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {leaf_score!r}")
     if record_at is not None and not 0 <= record_at <= steps:
         raise ValueError(f"record_at must be in [0, {steps}], got {record_at}")
-    import time
-
     n = start.batch_size[0]
     device = start.device if start.device is not None else torch.device("cpu")
-    current = start.clone(recurse=True)
-    keys = current.keys(True, True)
-    context = {key: current.get(key) for key in context_keys if key in keys}
-    best = torch.zeros(n, device=device)
-    last = torch.zeros(n, device=device)
+    # ``live`` holds the rows still running, compacted: ``rows`` maps them to [0, n)
+    # (None while every row runs). Rows leave it only when they end, so indexing happens
+    # once per step at which some row ends, not at every step. Its entries are replaced,
+    # never written in place, so it shares them with ``start`` without changing it.
+    live = start.clone(recurse=False)
+    leaves = [key for key, val in live.items(True, True) if isinstance(val, torch.Tensor)]
+    names = {_unravel(key) for key in leaves}
+    context = {_unravel(key) for key in context_keys} & names
+    has_step = _unravel(step_key) in names
+    # While every row runs (``rows`` None), the per-row results are plain references to
+    # each step's outputs (``taken`` is a count); they become tensors written row-wise
+    # at the first step some row ends.
+    best = last = done = None
     success = torch.zeros(n, dtype=torch.bool, device=device)
-    done = torch.zeros(n, dtype=torch.bool, device=device)
-    taken = torch.zeros(n, dtype=torch.long, device=device)
-    recorded = current.clone() if record_at == 0 else None
+    taken = 0
+    recorded = live.clone() if record_at == 0 else None
     recorded_done = torch.zeros(n, dtype=torch.bool, device=device)
     model_time = value_time = 0.0
-    has_step = step_key in keys
+    rows = None
+    finals = None  # [n] the last states of the rows that ended before record_at
+    carried = None  # the leaves the world model predicts (context entries stay as given)
+    bounds = held = None
     for t in range(steps):
-        rows = (~done).nonzero().squeeze(1)
-        if rows.numel() == 0:
-            break
-        full = rows.numel() == n
-        sub = current.clone(recurse=False) if full else current[rows]
-        sub = policy(sub)
+        sub = policy(live.clone(recurse=False))
         action = sub.get(action_key)
         if correction is not None and t < correction_steps:
-            action = action + correction[rows].to(action.dtype).reshape(action.shape)
+            if held is None:
+                held = correction.to(action.dtype)
+            action = action + (held if rows is None else held[rows]).reshape(action.shape)
         if low is not None:
-            action = torch.maximum(torch.minimum(action, high.to(action)), low.to(action))
+            if bounds is None:
+                bounds = (low.to(action), high.to(action))
+            action = torch.maximum(torch.minimum(action, bounds[1]), bounds[0])
         sub.set(action_key, action)
         t0 = time.perf_counter()
         nxt = world_model.step(sub).get("next")
@@ -159,36 +169,67 @@ def imagine(
         nxt = value(nxt)
         value_time += time.perf_counter() - t1
         model_time += t1 - t0
-        v = nxt.get(value_key).reshape(-1).to(best.dtype)
+        v = nxt.get(value_key).reshape(-1).to(device=device, dtype=torch.get_default_dtype())
+        ended = nxt.get("done").reshape(-1).to(device=device, dtype=torch.bool)
         hit = nxt.get(success_key, None)
-        hit = (
-            torch.zeros_like(v, dtype=torch.bool)
-            if hit is None
-            else hit.reshape(-1).to(device=device, dtype=torch.bool)
-        )
-        ended = nxt.get("done").reshape(-1).to(device) | hit
-        v = torch.where(hit, torch.ones_like(v), v)
-        best[rows] = torch.maximum(best[rows], v) if t else v
-        last[rows] = v
-        success[rows] |= hit
-        taken[rows] += 1
-        nxt = nxt.select(*[key for key in current.keys(True, True) if key in nxt.keys(True, True)])
-        if has_step and step_key not in nxt.keys(True, True):
-            nxt.set(step_key, sub.get(step_key) + 1)
-        for key, val in context.items():
-            nxt.set(key, val[rows])
-        if full:
-            current = current.clone(recurse=False).update(nxt)
+        if hit is not None:
+            hit = hit.reshape(-1).to(device=device, dtype=torch.bool)
+            ended = ended | hit
+            v = v.masked_fill(hit, 1.0)
+        if rows is None:
+            best = torch.maximum(best, v) if t else v
+            last = v
+            if hit is not None:
+                success |= hit
+            taken = t + 1
+            done = ended
         else:
-            current[rows] = nxt
-        done[rows] = ended
+            best[rows] = torch.maximum(best[rows], v) if t else v
+            last[rows] = v
+            if hit is not None:
+                success[rows] |= hit
+            taken[rows] += 1
+            done[rows] = ended
+        # the next state: what the model predicts, the step counter, the context as given
+        if carried is None:
+            predicted = {_unravel(key) for key in nxt.keys(True, True)}
+            if state_keys is not None:
+                predicted &= {_unravel(key) for key in state_keys}
+            carried = [
+                key for key in leaves if _unravel(key) in predicted and _unravel(key) not in context
+            ]
+        step = sub.get(step_key) if has_step else None
+        for key in carried:
+            val = nxt.get(key, None)
+            if val is not None:
+                live.set(key, val)
+        if has_step and nxt.get(step_key, None) is None:
+            live.set(step_key, step + 1)
         if record_at is not None and t + 1 == record_at:
-            recorded = current.clone()
+            recorded = _all_rows(live, rows, finals, leaves)
             recorded_done = done.clone()
+        if bool(ended.any()):
+            if record_at is not None and recorded is None:
+                if finals is None:  # the first rows to end: every row is still in live
+                    finals = live.clone()
+                else:
+                    gone = rows[ended]
+                    for key in leaves:
+                        finals.get(key)[gone] = live.get(key)[ended]
+            keep = (~ended).nonzero().squeeze(1)
+            if rows is None:  # from now on the results are written row by row
+                best, last, done = best.clone(), last.clone(), done.clone()
+                taken = torch.full((n,), taken, dtype=torch.long, device=device)
+            if keep.numel() == 0:
+                break
+            live = live[keep]
+            rows = keep if rows is None else rows[keep]
     if record_at is not None and recorded is None:
         # every row ended before record_at: its last state is the recorded one
-        recorded = current.clone()
+        recorded = finals.clone()
         recorded_done = done.clone()
+    if isinstance(taken, int):
+        taken = torch.full((n,), taken, dtype=torch.long, device=device)
     score = best if leaf_score == "max" else last
     score = torch.where(success, torch.ones_like(score), score)
     return ImaginedRollout(
@@ -201,3 +242,17 @@ def imagine(
         model_time_s=model_time,
         value_time_s=value_time,
     )
+
+
+def _unravel(key) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _all_rows(live: TensorDictBase, rows, finals, leaves: list) -> TensorDictBase:
+    """The ``[n]`` states: the running rows' from ``live``, the ended rows' from ``finals``."""
+    if rows is None:
+        return live.clone()
+    out = finals.clone()
+    for key in leaves:
+        out.get(key)[rows] = live.get(key)
+    return out

@@ -112,6 +112,7 @@ class SimulatorTransition(TensorDictModuleBase):
         ]
         self.in_keys = [state_key, action_key]
         self.out_keys = list(self._tensor_obs_keys) + ["reward", "done", "terminated", "truncated"]
+        self._row_keys = list(self.out_keys)  # what _step_row returns, in order
 
     def env_for(self, state: torch.Tensor) -> EnvBase:
         """The env of the pool to restore ``state`` into (see the class docstring)."""
@@ -154,10 +155,19 @@ class SimulatorTransition(TensorDictModuleBase):
             if was_done is None
             else was_done.reshape(states.shape[0], -1).any(-1).cpu()
         )
-        rows = []
-        for row in range(states.shape[0]):
-            rows.append(self._step_row(states[row], actions[row], bool(was_done[row])))
-        out = torch.stack(rows).reshape(batch)
+        # one list of tensors per row (in the order of self._row_keys), stacked per key
+        rows = [
+            self._step_row(states[row], actions[row], done)
+            for row, done in enumerate(was_done.tolist())
+        ]
+        out = TensorDict(
+            {
+                key: torch.stack(column).reshape(*batch, *column[0].shape)
+                for key, column in zip(self._row_keys, zip(*rows))
+            },
+            batch_size=batch,
+            device=torch.device("cpu"),
+        )
         for key in self._non_tensor_obs_keys:
             value = tensordict.get(key, None)
             if value is not None:
@@ -170,18 +180,19 @@ class SimulatorTransition(TensorDictModuleBase):
         env = self.env_for(state)
         return env.reset(TensorDict({self.state_key: state}, batch_size=[], device=env.device))
 
-    def _step_row(self, state: torch.Tensor, actions: torch.Tensor, done: bool) -> TensorDict:
-        reward = torch.zeros(1, dtype=torch.float32)
-        flags = {k: torch.zeros(1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
+    def _step_row(self, state: torch.Tensor, actions: torch.Tensor, done: bool) -> list:
+        """Step one row: its tensors in the order of ``self._row_keys`` (the observation,
+        then ``reward`` and the done flags)."""
+        reward = _ZERO
+        flags = (_FALSE, _FALSE, _FALSE)  # done, terminated, truncated
         if done:
             obs = self.observe(state)
-            flags["done"][:] = True
-            flags["terminated"][:] = True
+            flags = (_TRUE, _TRUE, _FALSE)
         else:
             env = self.env_for(state)
             if hasattr(env, "restore_state"):  # skips computing an observation
                 env.restore_state(state)
-                obs = TensorDict({}, batch_size=[], device=env.device)
+                obs = None
             else:
                 obs = env.reset(
                     TensorDict({self.state_key: state}, batch_size=[], device=env.device)
@@ -190,18 +201,24 @@ class SimulatorTransition(TensorDictModuleBase):
                 # EnvBase._step: the env's own transition, without step()'s per-call
                 # wrapping (key checks, the "next" sub-TensorDict), which cost as much as
                 # the physics here; the done flags are checked below
-                obs = env._step(obs.set("action", action.to(env.device)))
-                step_reward = obs["reward"].reshape(1).float().cpu()
+                action = action.to(env.device)
+                if obs is None:
+                    obs = TensorDict({"action": action}, batch_size=[], device=env.device)
+                obs = env._step(obs.set("action", action))
+                step_reward = obs.get("reward").reshape(1).float().cpu()
                 reward = reward + step_reward if self.reward_reduction == "sum" else step_reward
-                if bool(obs["done"].any()):
-                    for key in flags:
-                        flags[key] = obs[key].reshape(1).cpu()
+                if bool(obs.get("done").any()):
+                    flags = tuple(obs.get(key).reshape(1).cpu() for key in _FLAGS)
                     break
-        out = obs.select(*self._tensor_obs_keys).cpu()
-        out.set("reward", reward)
-        for key, value in flags.items():
-            out.set(key, value)
-        return out
+        return [obs.get(key).cpu() for key in self._tensor_obs_keys] + [reward, *flags]
+
+
+# a row's reward before its first step and its done flags: constants, since every row's
+# tensors are copied when the rows are stacked
+_ZERO = torch.zeros(1, dtype=torch.float32)
+_FALSE = torch.zeros(1, dtype=torch.bool)
+_TRUE = torch.ones(1, dtype=torch.bool)
+_FLAGS = ("done", "terminated", "truncated")
 
 
 class SimulatorWorldModel(ModelBasedEnvBase):
@@ -248,7 +265,7 @@ class SimulatorWorldModel(ModelBasedEnvBase):
         if chunk_size is not None:
             if chunk_size < 1:
                 raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-            single = env.action_spec
+            single = transition.env.action_spec
             self.action_spec = single.expand(chunk_size, *single.shape).clone().to(self.device)
         self.chunk_size = chunk_size
         self.state_key = state_key
