@@ -181,6 +181,9 @@ class HorizonPlanner(RootPlannerBase):
     """
 
     acts_by = "correction"
+    #: eq. 1's alpha for a reasoner that gives none: the corrections' norms already set
+    #: how far from the base the executed action goes
+    default_alpha = 0.0
 
     def __init__(
         self,
