@@ -340,9 +340,7 @@ class VLAReasoner(TensorDictModuleBase):
             decision[rows] += 1
         low, high = self._low.to(device), self._high.to(device)
         # eq. 1: a = alpha a_VLA + (1 - alpha) (a_VLA + c)
-        action = torch.maximum(
-            torch.minimum(a_vla + (1.0 - self.alpha) * correction, high), low
-        )
+        action = torch.maximum(torch.minimum(a_vla + (1.0 - self.alpha) * correction, high), low)
         out = td.empty()
         out.set(self.action_key, action)
         out.set(("reasoner", "proposal"), a_vla)
