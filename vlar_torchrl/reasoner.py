@@ -25,7 +25,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -34,6 +33,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from .search import MCTSConfig, MCTSPlanner
+from .search.bounds import action_bounds
 from .search.counter_rng import stream_key
 
 __all__ = ["ReasonerConfig", "VLAReasoner"]
@@ -170,7 +170,7 @@ class VLAReasoner(TensorDictModuleBase):
                 )
             self.step_shape = wm_shape[1:]
         spec = action_spec if action_spec is not None else world_model.action_spec
-        low, high = _bounds(spec)
+        low, high = action_bounds(spec)
         self.register_buffer("_low", low.reshape(-1, *self.step_shape)[0])
         self.register_buffer("_high", high.reshape(-1, *self.step_shape)[0])
         self.action_key = action_key
@@ -359,14 +359,3 @@ class VLAReasoner(TensorDictModuleBase):
         else:
             episode = torch.zeros(n, dtype=torch.long, device=decision.device)
         return stream_key(episode.to(decision.device), decision)
-
-
-def _bounds(spec) -> tuple[torch.Tensor, torch.Tensor]:
-    space = getattr(spec, "space", None)
-    low = getattr(space, "low", None)
-    high = getattr(space, "high", None)
-    if low is None or high is None:
-        shape = tuple(spec.shape)
-        inf = torch.full(shape, math.inf)
-        return -inf, inf
-    return low.detach().cpu().float(), high.detach().cpu().float()

@@ -55,6 +55,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
+from .bounds import action_bounds
 from .corrections import CORRECTION_SOURCES, direction_corrections, kde_corrections
 from .imagine import LEAF_SCORES, imagine
 from .planner import RootPlannerBase, _strings, empty_search_stats, world_model_keys
@@ -126,17 +127,7 @@ class HorizonConfig:
             raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
         if self.leaf_score not in LEAF_SCORES:
             raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {self.leaf_score!r}")
-        if not (self.exploration >= 0 and math.isfinite(self.exploration)):
-            raise ValueError(f"exploration must be a finite number >= 0, got {self.exploration}")
-        if self.q_normalization not in phases.Q_NORMALIZATIONS:
-            raise ValueError(
-                f"q_normalization must be one of {phases.Q_NORMALIZATIONS}, got "
-                f"{self.q_normalization!r}"
-            )
-        if self.visit_prior not in phases.VISIT_PRIORS:
-            raise ValueError(
-                f"visit_prior must be one of {phases.VISIT_PRIORS}, got {self.visit_prior!r}"
-            )
+        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
         if self.visit_prior == "kde" and self.source != "kde":
             raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
         if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
@@ -246,12 +237,9 @@ class HorizonPlanner(RootPlannerBase):
                     "single actions (chunk_size 1)"
                 )
         spec = action_spec if action_spec is not None else world_model.action_spec
-        space = getattr(spec, "space", None)
-        low = getattr(space, "low", None)
-        high = getattr(space, "high", None)
-        inf = torch.full(self.action_shape, math.inf)
-        self.register_buffer("_low", (-inf if low is None else low.detach().cpu().float()))
-        self.register_buffer("_high", (inf if high is None else high.detach().cpu().float()))
+        low, high = action_bounds(spec)
+        self.register_buffer("_low", low)
+        self.register_buffer("_high", high)
         self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
         provided = {_tuple(k) for k in self.state_keys + self.non_tensor_keys}
         provided |= {_tuple(k) for k in context_keys} | {("step_count",)}  # imagine() counts

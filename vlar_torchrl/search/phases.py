@@ -20,6 +20,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 
@@ -34,6 +36,7 @@ __all__ = [
     "prior_counts",
     "root_choice",
     "select_child",
+    "validate_selection",
     "ucb_scores",
     "write_children",
 ]
@@ -41,6 +44,19 @@ __all__ = [
 VISIT_PRIORS = ("kde", "uniform")
 ROOT_RULES = ("q", "visits")
 Q_NORMALIZATIONS = ("none", "minmax")
+
+
+def validate_selection(exploration: float, q_normalization: str, visit_prior: str) -> None:
+    """The checks every tree search's options share: eq. 5's ``c``, the Q normalisation
+    and the visit-count prior; a ``ValueError`` naming the option."""
+    if not (exploration >= 0 and math.isfinite(exploration)):
+        raise ValueError(f"exploration must be a finite number >= 0, got {exploration}")
+    if q_normalization not in Q_NORMALIZATIONS:
+        raise ValueError(
+            f"q_normalization must be one of {Q_NORMALIZATIONS}, got {q_normalization!r}"
+        )
+    if visit_prior not in VISIT_PRIORS:
+        raise ValueError(f"visit_prior must be one of {VISIT_PRIORS}, got {visit_prior!r}")
 
 
 def prior_counts(log_prior: torch.Tensor, visit_prior: str = "kde") -> torch.Tensor:

@@ -106,17 +106,7 @@ class MCTSConfig:
             )
         if self.num_simulations is not None and self.num_simulations < 1:
             raise ValueError(f"num_simulations must be >= 1, got {self.num_simulations}")
-        if not (self.exploration >= 0 and math.isfinite(self.exploration)):
-            raise ValueError(f"exploration must be a finite number >= 0, got {self.exploration}")
-        if self.q_normalization not in phases.Q_NORMALIZATIONS:
-            raise ValueError(
-                f"q_normalization must be one of {phases.Q_NORMALIZATIONS}, got "
-                f"{self.q_normalization!r}"
-            )
-        if self.visit_prior not in phases.VISIT_PRIORS:
-            raise ValueError(
-                f"visit_prior must be one of {phases.VISIT_PRIORS}, got {self.visit_prior!r}"
-            )
+        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
         if self.root_selection not in phases.ROOT_RULES:
             raise ValueError(
                 f"root_selection must be one of {phases.ROOT_RULES}, got {self.root_selection!r}"
