@@ -241,10 +241,14 @@ class VLAReasoner(TensorDictModuleBase):
         stats = self.planner.empty_stats(n).to(device)
         searched = torch.zeros(n, dtype=torch.bool, device=device)
         low, high = self._low.to(device), self._high.to(device)
+        base_state = None
         if bool(need.any()):
             rows = need.nonzero().squeeze(1)
-            sub = td if bool(need.all()) else td[rows]
+            whole = bool(need.all())
+            before = self._snapshot(td)
+            sub = td if whole else td[rows]
             sub = self.base_policy(sub)
+            base_state = self._base_state(td, sub, before, None if whole else rows)
             key = self.action_key if self.config.chunk_size is None else self.chunk_key
             new = sub.get(key)
             if tuple(new.shape[1:]) != tuple(wm_shape):
@@ -277,7 +281,7 @@ class VLAReasoner(TensorDictModuleBase):
         index = chunk_step.clamp(max=H - 1)
         action = chunk[torch.arange(n, device=device), index]
         chunk_step = chunk_step + 1
-        out = td.empty()
+        out = td.empty() if base_state is None else base_state
         out.set(self.action_key, action)
         out.set(("reasoner", "proposal"), proposal)
         out.set(("reasoner", "chunk"), chunk)
@@ -309,7 +313,9 @@ class VLAReasoner(TensorDictModuleBase):
         decision[start] = 0
         since[start] = H
         correction[start] = 0.0
+        before = self._snapshot(td)
         base = self.base_policy(td.clone(recurse=False))
+        base_state = self._base_state(td, base, before, None)
         a_vla = base.get(self.action_key)
         if tuple(a_vla.shape[1:]) != tuple(dim):
             raise ValueError(
@@ -341,7 +347,7 @@ class VLAReasoner(TensorDictModuleBase):
         low, high = self._low.to(device), self._high.to(device)
         # eq. 1: a = alpha a_VLA + (1 - alpha) (a_VLA + c)
         action = torch.maximum(torch.minimum(a_vla + (1.0 - self.alpha) * correction, high), low)
-        out = td.empty()
+        out = base_state
         out.set(self.action_key, action)
         out.set(("reasoner", "proposal"), a_vla)
         out.set(("reasoner", "chunk"), action.unsqueeze(1))
@@ -350,6 +356,53 @@ class VLAReasoner(TensorDictModuleBase):
         out.set(("reasoner", "decision"), decision)
         out.set(("reasoner", "searched"), searched)
         out.set(("reasoner", "search"), stats)
+        return out
+
+    @staticmethod
+    def _snapshot(td: TensorDictBase) -> dict:
+        """The tensors of ``td`` by key (references, no copy), before the base policy runs."""
+        return {key: td.get(key) for key in td.keys(True, True)}
+
+    def _base_state(
+        self,
+        td: TensorDictBase,
+        called: TensorDictBase,
+        before: dict,
+        rows: torch.Tensor | None,
+    ) -> TensorDictBase:
+        """What the base policy wrote, as a tensordict of ``td``'s batch size: its state
+        (LeRobot's action queue, a ``MultiStepActorWrapper``'s cache and counter) must
+        reach the caller's tensordict, or a stateful base restarts at every step.
+
+        ``called`` is the tensordict the base ran on (``td`` itself, a shallow copy, or
+        the rows ``rows`` of ``td``); the entries kept are those it created, those it
+        declares in its ``out_keys``, and (on all rows) those whose tensor it replaced;
+        the reasoner's own outputs are left out (it writes them). On some rows, the other
+        rows keep their former values (zeros for an entry they do not have)."""
+        declared = set()
+        for key in getattr(self.base_policy, "out_keys", ()):
+            declared.add(key if isinstance(key, str) or len(key) > 1 else key[0])
+        own = set(self.out_keys)
+        out = td.empty()
+        for key in called.keys(True, True):
+            if key in own or (not isinstance(key, str) and key[0] == "reasoner"):
+                continue
+            value = called.get(key)
+            old = before.get(key)
+            if rows is not None and not isinstance(value, torch.Tensor):
+                continue  # a string the base copied through: nothing to scatter
+            if old is not None and key not in declared and (rows is not None or value is old):
+                continue
+            if rows is not None:
+                if old is not None and old.shape[1:] == value.shape[1:]:
+                    full = old.clone()
+                else:
+                    full = torch.zeros(
+                        td.batch_size[0], *value.shape[1:], dtype=value.dtype, device=value.device
+                    )
+                full[rows] = value
+                value = full
+            out.set(key, value)
         return out
 
     def _rng_key(self, roots: TensorDictBase, decision: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,91 @@
+"""The reasoner and its tools as TorchRL and LeRobot citizens, under misuse (issue 18):
+a stateful base policy on an unbatched env, a value with NaN weights, damaged datasets,
+`vlar collect --append` with another camera, a policy factory of the wrong signature,
+`DoubleToFloat` on the env, saving a whole reasoner, and a device the machine lacks."""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import InitTracker, TransformedEnv
+from vlar_torchrl.envs import make_env
+
+from vlar_torchrl.prior import KDEPrior
+from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
+from vlar_torchrl.search import MCTSConfig
+from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.world_models import SimulatorWorldModel
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+TINY = dict(num_samples=32, num_children=4, max_depth=1)
+
+
+def _mw_env():
+    return TransformedEnv(make_env("reach", render=False, return_sim_state=True), InitTracker())
+
+
+class ChunkReplayer(TensorDictModuleBase):
+    """A deterministic stateful base, like LeRobot's ACT: it predicts a chunk of ``steps``
+    actions, then replays it one action per step; its chunk and counter live in the
+    tensordict (``"base_chunk"``, ``"base_counter"``), as TorchRL's
+    ``MultiStepActorWrapper`` keeps them, and ``predictions`` counts its chunks."""
+
+    def __init__(self, steps=3):
+        super().__init__()
+        self.steps = steps
+        self.weight = torch.linspace(-0.05, 0.05, 39 * 4 * steps).reshape(39, 4 * steps)
+        self.predictions = 0
+        self.in_keys = [("observation", "state"), "is_init"]
+        self.out_keys = ["action", "base_chunk", "base_counter"]
+
+    def forward(self, td):
+        fresh = torch.tanh(td.get(("observation", "state")) @ self.weight)
+        fresh = fresh.unflatten(-1, (self.steps, 4))
+        counter = td.get("base_counter", None)
+        replan = td.get("is_init").clone()
+        if counter is None:
+            replan[:] = True
+            counter = torch.zeros_like(replan, dtype=torch.long)
+        replan = replan | (counter >= self.steps)
+        chunk = torch.where(replan.unsqueeze(-1), fresh, td.get("base_chunk", fresh))
+        counter = torch.where(replan, torch.zeros_like(counter), counter)
+        self.predictions += int(replan.sum())
+        index = counter.unsqueeze(-1).expand(*counter.shape[:-1], 1, 4)
+        td.set("action", chunk.gather(-2, index).squeeze(-2))
+        td.set("base_chunk", chunk)
+        td.set("base_counter", counter + 1)
+        return td
+
+
+def _mw_reasoner(base, alpha=1.0, value=None, **search):
+    points = torch.rand(400, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    return VLAReasoner(
+        base,
+        KDEPrior(points),
+        SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True)),
+        value or OracleRewardValue(),
+        ReasonerConfig(alpha=alpha, search=MCTSConfig(**{**TINY, **search})),
+    )
+
+
+def _seeded(env, policy, steps, seed=3):
+    td = env.reset(TensorDict({"episode_seed": torch.tensor([seed])}, []))
+    return env.rollout(steps, policy, tensordict=td, auto_reset=False)
+
+
+# ------------------------------------------------------------------ 1. a stateful base
+def test_a_stateful_base_keeps_its_state_inside_the_reasoner_on_an_unbatched_env():
+    base = ChunkReplayer()
+    alone = _seeded(_mw_env(), base, 7)
+    assert base.predictions == 3  # a chunk at steps 0, 3 and 6
+    inner = ChunkReplayer()
+    reasoned = _seeded(_mw_env(), _mw_reasoner(inner), 7)
+    assert reasoned.batch_size == torch.Size([7])
+    assert inner.predictions == 3  # not one per step
+    assert torch.equal(reasoned["base_counter"], alone["base_counter"])
+    assert reasoned["reasoner", "searched"].all()
+    # alpha = 1: the reasoner executes exactly the base policy's actions
+    assert torch.equal(reasoned["action"], alone["action"])
