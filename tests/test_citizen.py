@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import os
 
+import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.envs import InitTracker, TransformedEnv
 from vlar_torchrl.envs import make_env
 
@@ -77,15 +78,33 @@ def _seeded(env, policy, steps, seed=3):
 
 
 # ------------------------------------------------------------------ 1. a stateful base
-def test_a_stateful_base_keeps_its_state_inside_the_reasoner_on_an_unbatched_env():
+def _horizon_reasoner(base):
+    from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+
+    model = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True))
+    config = HorizonConfig(horizon=3, continuation=2, num_children=3, num_expansions=1, max_depth=1)
+    weight = ChunkReplayer().weight[:, :4]
+    rollout = TensorDictModule(  # the closed-loop policy of the imagined steps: stateless
+        lambda state: torch.tanh(state @ weight),
+        in_keys=[("observation", "state")],
+        out_keys=["action"],
+    )
+    planner = HorizonPlanner(model, rollout, OracleRewardValue(), config)
+    return VLAReasoner(base, config=ReasonerConfig(alpha=1.0), planner=planner)
+
+
+@pytest.mark.parametrize("planner", ["mcts", "horizon"])
+def test_a_stateful_base_keeps_its_state_inside_the_reasoner_on_an_unbatched_env(planner):
     base = ChunkReplayer()
     alone = _seeded(_mw_env(), base, 7)
     assert base.predictions == 3  # a chunk at steps 0, 3 and 6
     inner = ChunkReplayer()
-    reasoned = _seeded(_mw_env(), _mw_reasoner(inner), 7)
+    make = _mw_reasoner if planner == "mcts" else _horizon_reasoner
+    reasoned = _seeded(_mw_env(), make(inner), 7)
     assert reasoned.batch_size == torch.Size([7])
     assert inner.predictions == 3  # not one per step
     assert torch.equal(reasoned["base_counter"], alone["base_counter"])
-    assert reasoned["reasoner", "searched"].all()
+    searched = [True] * 7 if planner == "mcts" else [True, False, False] * 2 + [True]
+    assert reasoned["reasoner", "searched"].tolist() == searched
     # alpha = 1: the reasoner executes exactly the base policy's actions
     assert torch.equal(reasoned["action"], alone["action"])
