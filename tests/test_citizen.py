@@ -6,6 +6,7 @@ a stateful base policy on an unbatched env, a value with NaN weights, damaged da
 from __future__ import annotations
 
 import os
+import warnings
 
 import pytest
 import torch
@@ -108,3 +109,25 @@ def test_a_stateful_base_keeps_its_state_inside_the_reasoner_on_an_unbatched_env
     assert reasoned["reasoner", "searched"].tolist() == searched
     # alpha = 1: the reasoner executes exactly the base policy's actions
     assert torch.equal(reasoned["action"], alone["action"])
+
+
+# ------------------------------------------------------------------ 2. a value with NaN weights
+def test_a_value_with_nan_weights_warns_once_and_executes_the_exact_base_action():
+    from vlar_torchrl.policies import ScriptedExpert
+
+    linear = torch.nn.Linear(39, 1)
+    with torch.no_grad():
+        linear.weight.fill_(float("nan"))
+    value = TensorDictModule(linear, in_keys=[("observation", "state")], out_keys=["state_value"])
+    reasoner = _mw_reasoner(ScriptedExpert("reach", noise_std=0.3, seed=1), 0.6, value)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        td = _seeded(_mw_env(), reasoner, 6)
+    alarms = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert len(alarms) == 1, alarms  # once, not at every step
+    assert "value TensorDictModule(Linear) has non-finite weights (module.weight)" in alarms[0]
+    assert "vlar train value" in alarms[0]
+    assert td["reasoner", "search", "fallback"].all()
+    assert (reasoner.searches, reasoner.fallbacks) == (6, 6)
+    # the base action itself, not 0.6 a + 0.4 a (one float32 ulp off)
+    assert torch.equal(td["action"], td["reasoner", "proposal"].clamp(-1, 1))

@@ -25,6 +25,7 @@ Examples:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -97,6 +98,11 @@ class VLAReasoner(TensorDictModuleBase):
     The search falls back to the proposal (``("reasoner", "search", "fallback")``) when the
     world model or the value returns non-finite numbers, or when ``time_budget_s`` ran out
     before the root was expanded; with a budget it returns the best action found so far.
+    A fallback executes the proposal exactly (clipped), whatever alpha. The first fallback
+    not caused by the time budget warns once (``RuntimeWarning``), naming the cause and
+    the fix (a value with NaN weights, say, makes every search fall back: the reasoner then
+    acts as the base policy alone); :attr:`searches` and :attr:`fallbacks` count the
+    searched roots and their fallbacks.
 
     Search randomness is keyed by ``(seed, episode_key value, decision)`` per root, so the
     same seed gives the same actions, whatever the batch an episode runs in.
@@ -181,6 +187,10 @@ class VLAReasoner(TensorDictModuleBase):
         keys = ["proposal", "chunk", "chunk_step", "decision", "searched", "search"]
         if self.acts_by == "correction":
             keys.append("correction")
+        #: searches run and searches that fell back to the proposal (see ``_fallback``)
+        self.searches = 0
+        self.fallbacks = 0
+        self._warned_fallback = False
         self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
         self.out_keys = [action_key] + [("reasoner", key) for key in keys]
 
@@ -271,6 +281,11 @@ class VLAReasoner(TensorDictModuleBase):
                 alpha = self.alpha
                 # eq. 1: a = alpha a_VLA + (1 - alpha) a_Reasoner
                 injected = alpha * a_vla + (1.0 - alpha) * action.to(device).reshape(a_vla.shape)
+                fallback = self._fallback(roots, sub_stats, device)
+                if fallback is not None:
+                    # a fallback executes the proposal itself, not alpha a + (1 - alpha) a
+                    keep = fallback.reshape(-1, *[1] * (injected.dim() - 1))
+                    injected = torch.where(keep, a_vla, injected)
                 refined[srow] = injected
                 stats[rows[srow]] = sub_stats.to(device)
                 searched[rows[srow]] = True
@@ -338,6 +353,7 @@ class VLAReasoner(TensorDictModuleBase):
                 roots.set(("reasoner", "correction"), correction[srow])
                 roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[srow]))
                 found, sub_stats = self.planner.search(roots)
+                self._fallback(roots, sub_stats, device)  # its correction is zero
                 chosen[do_search] = found.to(device=device, dtype=correction.dtype)
                 stats[srow] = sub_stats.to(device)
                 searched[srow] = True
@@ -357,6 +373,77 @@ class VLAReasoner(TensorDictModuleBase):
         out.set(("reasoner", "searched"), searched)
         out.set(("reasoner", "search"), stats)
         return out
+
+    def _fallback(
+        self, roots: TensorDictBase, stats: TensorDictBase, device
+    ) -> torch.Tensor | None:
+        """The planner's ``fallback`` flags ``[R]`` (None if it writes none), counted in
+        :attr:`fallbacks`; the first fallback whose cause is not the time budget raises a
+        warning naming it (a value with NaN weights makes every search fall back, and the
+        reasoner then acts as the base policy alone)."""
+        fallback = stats.get("fallback", None)
+        self.searches += roots.batch_size[0]
+        if fallback is None:
+            return None
+        fallback = fallback.to(device).reshape(-1).bool()
+        count = int(fallback.sum())
+        self.fallbacks += count
+        if count and not self._warned_fallback:
+            cause = self._fallback_cause(roots[fallback.to(roots.device)], stats)
+            if cause is not None:
+                self._warned_fallback = True
+                warnings.warn(cause, RuntimeWarning, stacklevel=4)
+        return fallback
+
+    def _fallback_cause(self, roots: TensorDictBase, stats: TensorDictBase) -> str | None:
+        """Why the search fell back at ``roots`` (a message with the fix), or None for a
+        time budget that ran out before the root was expanded."""
+        value = getattr(self.planner, "value", None)
+        world_model = getattr(self.planner, "world_model", None)
+        then = (
+            "so the search falls back to the base policy's action and the reasoner acts as "
+            "the base policy alone"
+        )
+        if isinstance(value, torch.nn.Module):
+            bad = [
+                name
+                for name, t in (*value.named_parameters(), *value.named_buffers())
+                if t.is_floating_point() and not bool(torch.isfinite(t).all())
+            ]
+            if bad:
+                more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+                return (
+                    f"the reasoner's value {_describe(value)} has non-finite weights "
+                    f"({', '.join(bad[:3])}{more}): its state values are NaN, {then}; load "
+                    "a valid value (its saved folder, or train it again with `vlar train "
+                    "value`) or use the oracle value"
+                )
+        proposal = roots.get(("reasoner", "proposal"), None)
+        if proposal is not None and not bool(torch.isfinite(proposal).all()):
+            return (
+                f"the base policy {_describe(self.base_policy)} proposed non-finite "
+                f"actions, {then}; check the base policy's weights and inputs"
+            )
+        budget = getattr(getattr(self.planner, "config", None), "time_budget_s", None)
+        if budget is not None:
+            return None  # a deadline (documented): the best action found so far
+        if isinstance(value, TensorDictModuleBase):
+            try:
+                keys = [k for k in value.in_keys if k in roots.keys(True, True)]
+                scored = value(roots.select(*keys).clone()).get("state_value", None)
+            except Exception:  # noqa: BLE001 - a diagnosis only; the warning below holds
+                scored = None
+            if scored is not None and not bool(torch.isfinite(scored).all()):
+                return (
+                    f"the reasoner's value {_describe(value)} returns non-finite state "
+                    f"values, {then}; check the value's weights and inputs, or use the "
+                    "oracle value"
+                )
+        return (
+            f"the reasoner's world model {_describe(world_model)} or value "
+            f"{_describe(value)} returned non-finite numbers, {then}; check their weights "
+            "and inputs"
+        )
 
     @staticmethod
     def _snapshot(td: TensorDictBase) -> dict:
@@ -412,3 +499,12 @@ class VLAReasoner(TensorDictModuleBase):
         else:
             episode = torch.zeros(n, dtype=torch.long, device=decision.device)
         return stream_key(episode.to(decision.device), decision)
+
+
+def _describe(module) -> str:
+    """A module's class, and the class it wraps (``TensorDictModule(Linear)``)."""
+    if module is None:
+        return "(none)"
+    inner = getattr(module, "module", None)
+    name = type(module).__name__
+    return f"{name}({type(inner).__name__})" if isinstance(inner, torch.nn.Module) else name
