@@ -131,3 +131,81 @@ def test_a_value_with_nan_weights_warns_once_and_executes_the_exact_base_action(
     assert (reasoner.searches, reasoner.fallbacks) == (6, 6)
     # the base action itself, not 0.6 a + 0.4 a (one float32 ulp off)
     assert torch.equal(td["action"], td["reasoner", "proposal"].clamp(-1, 1))
+
+
+# ------------------------------------------------------------------ 3. damaged datasets
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """One episode of reach, collected by `vlar collect`'s code with 32 px frames."""
+    from vlar_torchrl.envs import MetaWorldConfig
+    from vlar_torchrl.trainers.collect import CollectConfig, collect
+
+    out = tmp_path_factory.mktemp("citizen") / "demos"
+    env = MetaWorldConfig(image_size=32, max_steps=200, steps_after_success=2)
+    collect(
+        CollectConfig(suite="reach", episodes_per_task=1, out=out, num_envs=1, env=env),
+        progress=False,
+    )
+    return out
+
+
+def _damaged_copy(demos, tmp_path, how):
+    import shutil
+
+    root = tmp_path / f"demos-{how}"
+    shutil.copytree(demos, root)
+    data = root / "data" / "chunk-000" / "file-000.parquet"
+    if how == "deleted":
+        data.unlink()
+    else:
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    return root, data
+
+
+@pytest.mark.parametrize("how", ["deleted", "truncated"])
+def test_a_damaged_dataset_is_refused_naming_the_file_and_the_fix(demos, tmp_path, capsys, how):
+    from vlar_torchrl.cli import main
+    from vlar_torchrl.data import DamagedDatasetError, read_columns
+
+    root, data = _damaged_copy(demos, tmp_path, how)
+    with pytest.raises(DamagedDatasetError, match="missing" if how == "deleted" else "truncated"):
+        read_columns(root, ["action"])
+    commands = {
+        "fit-prior": ["fit-prior", "--dataset", str(root), "--out", str(tmp_path / "prior")],
+        "train value": ["train", "value", "--data", str(root), "--out", str(tmp_path / "v")],
+    }
+    for name, argv in commands.items():
+        assert main(argv) == 2, name
+        err = capsys.readouterr().err
+        assert f"the dataset {root} is damaged: {data}" in err, (name, err)
+        assert "Collect it again" in err and "huggingface" not in err, (name, err)
+        assert "Traceback" not in err
+
+
+def test_append_to_a_damaged_dataset_names_the_file(demos, tmp_path):
+    from vlar_torchrl.envs import MetaWorldConfig
+    from vlar_torchrl.trainers.collect import CollectConfig, collect
+
+    from vlar_torchrl.data import DamagedDatasetError
+
+    root, data = _damaged_copy(demos, tmp_path, "truncated")
+    env = MetaWorldConfig(image_size=32, max_steps=200, steps_after_success=2)
+    cfg = CollectConfig(suite="reach", episodes_per_task=1, out=root, append=True, env=env)
+    with pytest.raises(DamagedDatasetError, match=f"{data} is not a readable parquet file"):
+        collect(cfg, progress=False)
+
+
+# ------------------------------------------------------------------ 4. append, another camera
+def test_append_with_another_camera_is_refused(demos, tmp_path):
+    import shutil
+
+    from vlar_torchrl.envs import MetaWorldConfig
+    from vlar_torchrl.trainers.collect import CollectConfig, collect
+
+    root = tmp_path / "demos"
+    shutil.copytree(demos, root)
+    env = MetaWorldConfig(image_size=32, camera="topview", max_steps=200, steps_after_success=2)
+    cfg = CollectConfig(suite="reach", episodes_per_task=1, out=root, append=True, env=env)
+    with pytest.raises(ValueError, match="frames are from camera 'corner4'.*from 'topview'"):
+        collect(cfg, progress=False)
+    assert not (tmp_path / "demos.partial").exists()  # refused before collecting anything

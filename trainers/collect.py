@@ -204,6 +204,9 @@ def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
     """Check an existing dataset's features and return the next unused episode seed."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from vlar_torchrl.data import check_dataset_files
+
+    check_dataset_files(out)  # a missing or truncated file: named, not "cannot download"
     dataset = LeRobotDataset(cfg.repo_id, root=out)
     wanted = _comparable(dataset_features(cfg.env, cfg.video, cfg.get_benchmark()))
     have = _comparable(dataset.meta.features)
@@ -215,8 +218,30 @@ def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
             f"{[wanted.get(k) for k in diff]}); collect with the same image size, camera "
             "and video setting, or into a new --out"
         )
+    _check_camera(out, cfg, have)
     seeds = np.asarray(dataset.hf_dataset["episode_seed"]).reshape(-1)
     return max(cfg.seed, int(seeds.max()) + 1) if seeds.size else cfg.seed
+
+
+def _check_camera(out: Path, cfg: CollectConfig, features: dict) -> None:
+    """Refuse to append frames of another camera than the dataset's (its collections'
+    saved configs ``vlar/collect-*.json`` name theirs): the features would match, the
+    frames would not."""
+    camera = getattr(cfg.env, "camera", None)
+    if camera is None or not any(v["dtype"] in ("image", "video") for v in features.values()):
+        return
+    for saved in sorted((out / "vlar").glob("collect-*.json")):
+        try:
+            env = json.loads(saved.read_text())["config"]["env"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not ours to judge: the features matched
+        have = env.get("camera") if isinstance(env, dict) and env.get("render", True) else None
+        if have is not None and have != camera:
+            raise ValueError(
+                f"cannot append to {out}: its frames are from camera {have!r} ({saved}), this "
+                f"collection's from {camera!r}; collect with the same image size, camera "
+                f"and video setting (--env.camera {have}), or into a new --out"
+            )
 
 
 def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar) -> dict:

@@ -2,6 +2,18 @@
 
 from __future__ import annotations
 
-from .lerobot_columns import open_dataset, read_columns, read_images
+from .lerobot_columns import (
+    DamagedDatasetError,
+    check_dataset_files,
+    open_dataset,
+    read_columns,
+    read_images,
+)
 
-__all__ = ["open_dataset", "read_columns", "read_images"]
+__all__ = [
+    "DamagedDatasetError",
+    "check_dataset_files",
+    "open_dataset",
+    "read_columns",
+    "read_images",
+]

@@ -21,21 +21,108 @@ from typing import Sequence
 import torch
 from tqdm.auto import tqdm
 
-__all__ = ["open_dataset", "read_columns", "read_images"]
+__all__ = [
+    "DamagedDatasetError",
+    "check_dataset_files",
+    "open_dataset",
+    "read_columns",
+    "read_images",
+]
 
 _INDEX = ("episode_index", "frame_index", "task_index")
 
 
-def open_dataset(root: str | Path):
-    """The ``LeRobotDataset`` of a local folder, offline, or a clear error."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+class DamagedDatasetError(ValueError):
+    """A LeRobot dataset folder whose files are missing or unreadable."""
+
+
+def _damaged(root: Path, path: Path, what: str) -> DamagedDatasetError:
+    return DamagedDatasetError(
+        f"the dataset {root} is damaged: {path} {what}. Collect it again: delete {root} "
+        f"and run the same `vlar collect --out {root}` (or collect into a new folder; "
+        "`vlar collect --append` adds episodes to an intact dataset only)"
+    )
+
+
+def _parquet_rows(root: Path, path: Path) -> int:
+    """The row count of a parquet file of the dataset, or an error naming the file."""
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise _damaged(root, path, "is missing")
+    try:
+        return pq.read_metadata(path).num_rows
+    except Exception as err:  # ArrowInvalid, OSError: a truncated or overwritten file
+        raise _damaged(root, path, f"is not a readable parquet file, truncated or corrupt ({err})")
+
+
+def check_dataset_files(root: str | Path) -> None:
+    """Check that the files of the LeRobot (v3) dataset folder ``root`` are there and
+    readable before LeRobot opens it: ``meta/info.json``, ``meta/tasks.parquet``, the
+    episode tables ``meta/episodes/``, and every data (and video) file they name, whose
+    row counts must add up to the frames ``info.json`` declares. Without this, LeRobot
+    takes a missing file for a dataset to download and fails with "Cannot reach
+    huggingface.co".
+
+    Raises:
+        FileNotFoundError: no ``meta/info.json``: not a dataset folder.
+        DamagedDatasetError: a file is missing, truncated or corrupt (the error names it).
+    """
+    import json
+
+    import pyarrow.parquet as pq
 
     root = Path(root)
-    if not (root / "meta" / "info.json").is_file():
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
         raise FileNotFoundError(
             f"{root} is not a LeRobot dataset folder (no meta/info.json); pass the folder "
             "that `vlar collect` wrote"
         )
+    try:
+        info = json.loads(info_path.read_text())
+        data_path, frames = info["data_path"], int(info["total_frames"])
+        video_path = info.get("video_path")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise _damaged(root, info_path, f"is not a valid LeRobot info file ({err})")
+    _parquet_rows(root, root / "meta" / "tasks.parquet")
+    tables = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    if not tables:
+        raise _damaged(root, root / "meta" / "episodes", "holds no episode table")
+    files = set()
+    for table in tables:
+        _parquet_rows(root, table)
+        try:
+            episodes = pq.read_table(table).to_pydict()
+        except Exception as err:
+            raise _damaged(root, table, f"is not a readable parquet file ({err})")
+        for chunk, index in zip(episodes["data/chunk_index"], episodes["data/file_index"]):
+            files.add(data_path.format(chunk_index=chunk, file_index=index))
+        for column in episodes:
+            if video_path and column.startswith("videos/") and column.endswith("/chunk_index"):
+                key = column[len("videos/") : -len("/chunk_index")]
+                for chunk, index in zip(episodes[column], episodes[f"videos/{key}/file_index"]):
+                    path = root / video_path.format(
+                        video_key=key, chunk_index=chunk, file_index=index
+                    )
+                    if not path.is_file():
+                        raise _damaged(root, path, "is missing")
+    rows = sum(_parquet_rows(root, root / name) for name in sorted(files))
+    if rows != frames:
+        raise _damaged(
+            root,
+            root / "data",
+            f"holds {rows} frames where meta/info.json declares {frames}",
+        )
+
+
+def open_dataset(root: str | Path):
+    """The ``LeRobotDataset`` of a local folder, offline, or a clear error (see
+    :func:`check_dataset_files`)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    check_dataset_files(root)
     return LeRobotDataset(f"local/{root.name}", root=root)
 
 
