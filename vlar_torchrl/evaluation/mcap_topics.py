@@ -8,6 +8,9 @@ registers each channel as ``_TOPICS`` says, and the readers
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+from vlar_torchrl.search.contract import CHILD_FIELDS, ROOT_FIELDS
 
 __all__ = [
     "CAMERA_TOPIC",
@@ -62,6 +65,10 @@ _EPISODE_SCHEMA = {
 }
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
 _MAYBE_NUMBER = {"type": ["number", "null"]}
+_JSON_TYPES = {torch.bool: "boolean", torch.int64: "integer", torch.float64: "number"}
+# the root and child numbers of a search record, named by SearchStats' fields
+_ROOT = {f.record: {"type": _JSON_TYPES[f.dtype]} for f in ROOT_FIELDS}
+_CHILD = {f.record: _MAYBE_NUMBER for f in CHILD_FIELDS if f.name != "child_action"}
 _SEARCH_SCHEMA = {
     "type": "object",
     "title": "vlar.Search",
@@ -74,28 +81,16 @@ _SEARCH_SCHEMA = {
         "vla_action": _NUMBERS,
         "search_action": _NUMBERS,
         "executed_action": _NUMBERS,
-        "chosen": {"type": "integer"},
+        "chosen": _ROOT["chosen"],
         "chosen_q": _MAYBE_NUMBER,
         "chosen_value": _MAYBE_NUMBER,
-        "fallback": {"type": "boolean"},
-        "expansions": {"type": "integer"},
-        "time_s": {"type": "number"},
-        "model_time_s": {"type": "number"},
-        "value_time_s": {"type": "number"},
+        **{name: kind for name, kind in _ROOT.items() if name != "chosen"},
         "image_shape": {"type": ["array", "null"], "items": {"type": "integer"}},
         "children": {
             "type": "array",
             "items": {
                 "type": "object",
-                "properties": {
-                    "index": {"type": "integer"},
-                    "action": _NUMBERS,
-                    "q": _MAYBE_NUMBER,
-                    "count": _MAYBE_NUMBER,
-                    "visits": _MAYBE_NUMBER,
-                    "value": _MAYBE_NUMBER,
-                    "log_prior": _MAYBE_NUMBER,
-                },
+                "properties": {"index": {"type": "integer"}, "action": _NUMBERS, **_CHILD},
             },
         },
     },

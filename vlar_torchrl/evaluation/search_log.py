@@ -45,7 +45,10 @@ import math
 from functools import lru_cache
 
 import numpy as np
+import torch
 from tensordict import TensorDictBase
+
+from vlar_torchrl.search.contract import CHILD_FIELDS, ROOT_FIELDS, StatField
 
 __all__ = [
     "IMAGINED_WIDTH",
@@ -78,6 +81,8 @@ _NO_IMAGE = (128, 128, 128)
 _SEARCHED = ("reasoner", "searched")
 _PROPOSAL = ("reasoner", "proposal")
 _STATS = ("reasoner", "search")
+# the children's numbers of a record (their action is flattened apart), from SearchStats
+_CHILD_NUMBERS = tuple(f for f in CHILD_FIELDS if f.name != "child_action")
 
 
 def search_records(trajectory: TensorDictBase) -> list[dict]:
@@ -90,9 +95,10 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
     ``index``, ``action``, ``q``, ``count``, ``visits``, ``value``, ``log_prior``; empty
     when the root was never expanded), ``chosen`` (-1 on fallback), ``fallback``,
     ``expansions``, ``time_s``, ``model_time_s``, ``value_time_s`` as Python numbers and
-    lists, and, when the planner recorded frames, ``imagined`` uint8 ``[C, H, W]`` (the
-    chosen child's frame, absent on fallback) and ``children_images`` uint8
-    ``[k, C, H, W]``.
+    lists (the record names of :class:`~vlar_torchrl.search.SearchStats`' fields,
+    :data:`~vlar_torchrl.search.contract.CHILD_FIELDS` and ``ROOT_FIELDS``), and, when
+    the planner recorded frames, ``imagined`` uint8 ``[C, H, W]`` (the chosen child's
+    frame, absent on fallback) and ``children_images`` uint8 ``[k, C, H, W]``.
 
     A trajectory without the reasoner's keys (another policy) gives ``[]``.
     """
@@ -129,11 +135,7 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
                 {
                     "index": j,
                     "action": _floats(child_action[i, j]),
-                    "q": float(col["child_q"][i, j]),
-                    "count": float(col["child_count"][i, j]),
-                    "visits": float(col["child_visits"][i, j]),
-                    "value": float(col["child_value"][i, j]),
-                    "log_prior": float(col["child_log_prior"][i, j]),
+                    **{f.record: float(col[f.name][i, j]) for f in _CHILD_NUMBERS},
                 }
                 for j in range(child_action.shape[1])
             ]
@@ -144,12 +146,7 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
             "search_action": _floats(child_action[i, chosen] if chosen >= 0 else proposal[i]),
             "executed_action": _floats(executed[i]),
             "children": children,
-            "chosen": chosen,
-            "fallback": bool(col["fallback"][i]),
-            "expansions": int(col["expansions"][i]),
-            "time_s": float(col["time_s"][i]),
-            "model_time_s": float(col["model_time_s"][i]),
-            "value_time_s": float(col["value_time_s"][i]),
+            **{f.record: _python(f, col[f.name][i]) for f in ROOT_FIELDS},
         }
         if "chosen_image" in col and chosen >= 0:
             record["imagined"] = np.ascontiguousarray(col["chosen_image"][i], dtype=np.uint8)
@@ -157,6 +154,15 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
             record["children_images"] = np.ascontiguousarray(col["child_image"][i], np.uint8)
         records.append(record)
     return records
+
+
+def _python(field: StatField, value):
+    """A root statistic as the Python number its dtype says (bool, int or float)."""
+    if field.dtype == torch.bool:
+        return bool(value)
+    if field.dtype.is_floating_point:
+        return float(value)
+    return int(value)
 
 
 def _action_dim(stats: TensorDictBase) -> int:

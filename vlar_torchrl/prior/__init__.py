@@ -3,8 +3,8 @@
 * :mod:`.config`: :class:`KDEPriorConfig`, how a prior is fitted;
 * :mod:`.fit`: action windows of episodes, grouping per task, the bandwidth rules and
   kernels (:func:`fit_kde`), reading a LeRobot dataset's actions;
-* :mod:`.kde`: :class:`KDEPrior`, the module: density, sampling, Top-k expansion, task
-  index;
+* :mod:`.kde`: :class:`KDEPrior`, the module: sampling, Top-k expansion, task index;
+* :mod:`.density`: its densities, eq. (6) and the expansions' bounded one;
 * :mod:`.saving`: its ``save_pretrained`` / ``from_pretrained`` hooks.
 """
 

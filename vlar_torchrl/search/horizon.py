@@ -45,7 +45,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -55,88 +54,37 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
+from .base import RepeatedValues, RootPlannerBase, repeat_rows, strings, unravel, world_model_keys
 from .bounds import action_bounds
-from .corrections import CORRECTION_SOURCES, direction_corrections, kde_corrections
-from .imagine import LEAF_SCORES, imagine
-from .planner import RootPlannerBase, _strings, empty_search_stats, world_model_keys
+from .config import HorizonConfig
+from .contract import empty_search_stats, search_stats
+from .corrections import direction_corrections, kde_corrections
+from .imagine import imagine
 from .tree import Tree
 
 __all__ = ["HorizonConfig", "HorizonPlanner"]
 
 
 @dataclass
-class HorizonConfig:
-    """Options of :class:`HorizonPlanner`.
+class _HorizonState:
+    """The state of one decision's search loop over its B roots."""
 
-    Attributes:
-        horizon: H, control steps per tree edge (and between two decisions).
-        continuation: R, steps of the base policy alone after a new child's edge.
-        num_children: k, children per expansion (child 0: no correction).
-        num_expansions: expansions per decision: the first expands the root, each later
-            one descends from the root by eq. 5 to a leaf (at most ``max_depth`` deep)
-            and expands it.
-        max_depth: levels of edges below the root.
-        source: where the corrections come from, ``"directions"`` or ``"kde"`` (see
-            :mod:`vlar_torchrl.search.corrections`).
-        scales: norms of the corrections (in action units), cycled over the children.
-        num_samples: N, prior samples drawn per expansion for ``"kde"``.
-        correction_dims: indices of the action dims that get corrected (``None``: all).
-        keep_previous: child 1 is the node's own correction (at the root, the one the
-            previous decision executed).
-        leaf_score: ``"max"`` or ``"last"`` value along edge and continuation.
-        exploration: c of eq. 5.
-        q_normalization: ``"minmax"`` or ``"none"`` (see :class:`MCTSConfig`).
-        visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
-        min_improvement: the root child with the highest Q replaces the base policy's
-            (child 0) only if its Q is higher by more than this.
-        seed: seed of the search's random draws.
-    """
-
-    horizon: int = 8
-    continuation: int = 24
-    num_children: int = 8
-    num_expansions: int = 2
-    max_depth: int = 2
-    source: str = "directions"
-    scales: tuple[float, ...] = (0.5,)
-    num_samples: int = 64
-    correction_dims: tuple[int, ...] | None = (0, 1, 2)
-    keep_previous: bool = True
-    leaf_score: str = "max"
-    exploration: float = 1.0 / math.sqrt(2.0)
-    q_normalization: str = "minmax"
-    visit_prior: str = "uniform"
-    min_improvement: float = 0.0
-    seed: int = 0
-
-    def validate(self) -> None:
-        for name in ("horizon", "num_children", "num_expansions", "max_depth", "num_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if (
-            isinstance(self.continuation, bool)
-            or not isinstance(self.continuation, int)
-            or self.continuation < 0
-        ):
-            raise ValueError(f"continuation must be an integer >= 0, got {self.continuation!r}")
-        if self.source not in CORRECTION_SOURCES:
-            raise ValueError(f"source must be one of {CORRECTION_SOURCES}, got {self.source!r}")
-        scales = tuple(self.scales)
-        if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
-            raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
-        if self.leaf_score not in LEAF_SCORES:
-            raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {self.leaf_score!r}")
-        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
-        if self.visit_prior == "kde" and self.source != "kde":
-            raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
-        if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
-            raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
-
-    @property
-    def world_model_steps_per_decision(self) -> int:
-        """Most world-model steps of one decision: ``num_expansions * k * (H + R)``."""
-        return self.num_expansions * self.num_children * (self.horizon + self.continuation)
+    tree: Tree
+    proposal: torch.Tensor  # [B, A] the base policy's action at the root
+    task: torch.Tensor | None
+    rng: torch.Tensor
+    non_tensor: dict
+    active: torch.Tensor
+    fallback: torch.Tensor
+    expansions: torch.Tensor
+    wm_steps: torch.Tensor  # [B] world-model steps made
+    all_rows: torch.Tensor
+    root: torch.Tensor  # [B] zeros: every selection starts at the root
+    state_leaves: list  # the tree's state entries, as imagine() records them
+    repeated: RepeatedValues
+    start: float
+    model_time: float = 0.0
+    value_time: float = 0.0
 
 
 class HorizonPlanner(RootPlannerBase):
@@ -241,9 +189,9 @@ class HorizonPlanner(RootPlannerBase):
         self.register_buffer("_low", low)
         self.register_buffer("_high", high)
         self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
-        provided = {_tuple(k) for k in self.state_keys + self.non_tensor_keys}
-        provided |= {_tuple(k) for k in context_keys} | {("step_count",)}  # imagine() counts
-        missing = [k for k in rollout_policy.in_keys if _tuple(k) not in provided]
+        provided = {unravel(k) for k in self.state_keys + self.non_tensor_keys}
+        provided |= {unravel(k) for k in context_keys} | {("step_count",)}  # imagine() counts
+        missing = [k for k in rollout_policy.in_keys if unravel(k) not in provided]
         if missing:
             raise ValueError(
                 f"the rollout policy reads {missing}, which the world model "
@@ -275,9 +223,26 @@ class HorizonPlanner(RootPlannerBase):
     # ------------------------------------------------------------------- search
     @torch.no_grad()
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
-        """Search from the ``[B]`` roots; returns the correction ``[B, A]`` and the statistics."""
-        cfg = self.config
+        """Search from the ``[B]`` roots; returns the correction ``[B, A]`` and the statistics.
+
+        Each expansion is :meth:`_simulate` (selection from the root, eq. 5), then
+        :meth:`_expand` (the k corrections, one batched closed-loop rollout of ``H + R``
+        steps) and :meth:`_backward` (the children written, eq. 4's backup).
+        """
         start = time.perf_counter()
+        state = self._init_search(roots, start)
+        for e in range(self.config.num_expansions):
+            rows, leaf_rows = self._simulate(state)
+            if rows.numel() == 0:
+                continue
+            expanded = self._expand(state, rows, leaf_rows, e)
+            if expanded is not None:
+                self._backward(state, e, *expanded)
+        return self._summarize(state)
+
+    def _init_search(self, roots: TensorDictBase, start: float) -> _HorizonState:
+        """The roots' tree (the previous correction at the root), task, streams, masks."""
+        cfg = self.config
         batch = roots.batch_size[0]
         device = self._dims.device
         keys = roots.keys(True, True)
@@ -313,92 +278,137 @@ class HorizonPlanner(RootPlannerBase):
         )
         rng = counter_rng.stream_key(rng, cfg.seed)
         non_tensor = {
-            key: _strings(roots.get(key), batch) for key in self.non_tensor_keys if key in keys
+            key: strings(roots.get(key), batch) for key in self.non_tensor_keys if key in keys
         }
         active = torch.isfinite(proposal).all(-1) & torch.isfinite(previous).all(-1)
-        fallback = ~active
-        expansions = torch.zeros(batch, dtype=torch.long, device=device)
-        wm_steps = torch.zeros(batch, dtype=torch.long, device=device)
-        model_time = value_time = 0.0
-        all_rows = torch.arange(batch, device=device)
-        root = torch.zeros(batch, dtype=torch.long, device=device)
-        state_leaves = list(tree.states.keys(True, True))
-        repeated = _Repeated(k)
-        for e in range(cfg.num_expansions):
-            leaf = phases.descend(
-                tree, root, cfg.exploration, active, cfg.max_depth, cfg.q_normalization
-            )
-            expandable = (
-                active
-                & ~tree.terminal[all_rows, leaf]
-                & ~tree.is_expanded(leaf)
-                & (tree.depth[all_rows, leaf] < cfg.max_depth)
-            )
-            stuck = active & ~expandable
-            if bool(stuck.any()):
-                phases.backup(tree, leaf[stuck], all_rows[stuck])
-            rows = all_rows[expandable]
-            if rows.numel() == 0:
-                continue
-            leaf_rows = leaf[rows]
-            corrections, log_prior = self._candidates(tree, rows, leaf_rows, proposal, rng, e, task)
-            r = rows.numel()
-            # every root's start state k times, in one pass over the state's entries
-            starts = tree.states.apply(_starts(rows, leaf_rows, k), batch_size=[r * k])
-            for key, values in non_tensor.items():
-                starts.set(key, repeated(key, values, rows))
-            out = imagine(
-                self.world_model,
-                self.rollout_policy,
-                self.value,
-                starts,
-                cfg.horizon + cfg.continuation,
-                correction=corrections.reshape(r * k, -1),
-                correction_steps=cfg.horizon,
-                record_at=cfg.horizon,
-                state_keys=state_leaves,
-                context_keys=self.context_keys,
-                value_key=self.value_key,
-                leaf_score=cfg.leaf_score,
-                low=self._low,
-                high=self._high,
-            )
-            model_time += out.model_time_s
-            value_time += out.value_time_s
-            score = out.score.reshape(r, k)
-            wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
-            terminal = out.recorded_done.reshape(r, k)
-            recorded = [out.recorded.get(key) for key in state_leaves]
-            recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
-            ok = torch.isfinite(score).all(-1)
-            if not bool(ok.all()):
-                bad = rows[~ok]
-                fallback[bad] = True
-                active[bad] = False
-                keep = ok.nonzero().squeeze(1)
-                if keep.numel() == 0:
-                    continue
-                rows, leaf_rows, corrections = rows[keep], leaf_rows[keep], corrections[keep]
-                log_prior, score, terminal = log_prior[keep], score[keep], terminal[keep]
-                recorded = [x[keep] for x in recorded]
-            slot = 1 + e * k
-            phases.write_children(
-                tree,
-                leaf_rows,
-                slot,
-                action=corrections,
-                log_prior=log_prior,
-                value=score,
-                terminal=terminal,
-                rows=rows,
-                visit_prior=cfg.visit_prior,
-            )
-            for key, x in zip(state_leaves, recorded):
-                tree.states.get(key)[rows, slot : slot + k] = x
-            phases.backup(tree, leaf_rows, rows)
-            expansions[rows] += 1
+        return _HorizonState(
+            tree=tree,
+            proposal=proposal,
+            task=task,
+            rng=rng,
+            non_tensor=non_tensor,
+            active=active,
+            fallback=~active,
+            expansions=torch.zeros(batch, dtype=torch.long, device=device),
+            wm_steps=torch.zeros(batch, dtype=torch.long, device=device),
+            all_rows=torch.arange(batch, device=device),
+            root=torch.zeros(batch, dtype=torch.long, device=device),
+            state_leaves=list(tree.states.keys(True, True)),
+            repeated=RepeatedValues(k),
+            start=start,
+        )
+
+    def _simulate(self, state: _HorizonState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Selection (eq. 5) from the root: ``(rows, leaf_rows)`` of the roots to expand; a
+        simulation that ends on a terminal or deepest leaf backs its value up again."""
+        cfg, tree, all_rows = self.config, state.tree, state.all_rows
+        leaf = phases.descend(
+            tree, state.root, cfg.exploration, state.active, cfg.max_depth, cfg.q_normalization
+        )
+        expandable = (
+            state.active
+            & ~tree.terminal[all_rows, leaf]
+            & ~tree.is_expanded(leaf)
+            & (tree.depth[all_rows, leaf] < cfg.max_depth)
+        )
+        stuck = state.active & ~expandable
+        if bool(stuck.any()):
+            phases.backup(tree, leaf[stuck], all_rows[stuck])
+        rows = all_rows[expandable]
+        return rows, leaf[rows]
+
+    def _expand(self, state: _HorizonState, rows, leaf_rows, e: int):
+        """The k corrections of each leaf (:meth:`_candidates`), held H steps and continued
+        R steps by the base in one batched rollout (:func:`~.imagine.imagine`), scored.
+
+        Roots whose score is non-finite stop searching (fallback); returns ``(rows,
+        leaf_rows, corrections, log_prior, score, terminal, recorded)`` of the others
+        (``recorded``: the children's states after their edge), or ``None``.
+        """
+        cfg, tree = self.config, state.tree
+        k = cfg.num_children
+        corrections, log_prior = self._candidates(
+            tree, rows, leaf_rows, state.proposal, state.rng, e, state.task
+        )
+        r = rows.numel()
+        # every root's start state k times, in one pass over the state's entries
+        starts = tree.states.apply(repeat_rows(rows, leaf_rows, k), batch_size=[r * k])
+        for key, values in state.non_tensor.items():
+            starts.set(key, state.repeated(key, values, rows))
+        out = imagine(
+            self.world_model,
+            self.rollout_policy,
+            self.value,
+            starts,
+            cfg.horizon + cfg.continuation,
+            correction=corrections.reshape(r * k, -1),
+            correction_steps=cfg.horizon,
+            record_at=cfg.horizon,
+            state_keys=state.state_leaves,
+            context_keys=self.context_keys,
+            value_key=self.value_key,
+            leaf_score=cfg.leaf_score,
+            low=self._low,
+            high=self._high,
+        )
+        state.model_time += out.model_time_s
+        state.value_time += out.value_time_s
+        score = out.score.reshape(r, k)
+        state.wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
+        terminal = out.recorded_done.reshape(r, k)
+        recorded = [out.recorded.get(key) for key in state.state_leaves]
+        recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
+        ok = torch.isfinite(score).all(-1)
+        if not bool(ok.all()):
+            bad = rows[~ok]
+            state.fallback[bad] = True
+            state.active[bad] = False
+            keep = ok.nonzero().squeeze(1)
+            if keep.numel() == 0:
+                return None
+            rows, leaf_rows, corrections = rows[keep], leaf_rows[keep], corrections[keep]
+            log_prior, score, terminal = log_prior[keep], score[keep], terminal[keep]
+            recorded = [x[keep] for x in recorded]
+        return rows, leaf_rows, corrections, log_prior, score, terminal, recorded
+
+    def _backward(
+        self,
+        state: _HorizonState,
+        e: int,
+        rows,
+        leaf_rows,
+        corrections,
+        log_prior,
+        score,
+        terminal,
+        recorded,
+    ) -> None:
+        """The new children (and their states) written to the tree, and the backup (eq. 4)."""
+        k = self.config.num_children
+        slot = 1 + e * k
+        phases.write_children(
+            state.tree,
+            leaf_rows,
+            slot,
+            action=corrections,
+            log_prior=log_prior,
+            value=score,
+            terminal=terminal,
+            rows=rows,
+            visit_prior=self.config.visit_prior,
+        )
+        for key, x in zip(state.state_leaves, recorded):
+            state.tree.states.get(key)[rows, slot : slot + k] = x
+        phases.backup(state.tree, leaf_rows, rows)
+        state.expansions[rows] += 1
+
+    def _summarize(self, state: _HorizonState) -> tuple[torch.Tensor, TensorDict]:
+        """The root's choice (child 0, the base's, unless another beats it by
+        ``min_improvement``), the correction (0 on fallback) and the statistics."""
+        cfg, tree, all_rows, root = self.config, state.tree, state.all_rows, state.root
+        batch, device = all_rows.numel(), self._dims.device
         searched = tree.is_expanded(root)
-        fallback = fallback | ~searched
+        fallback = state.fallback | ~searched
         kids = tree.children(root)
         q = tree.q.gather(1, kids)
         chosen = phases.root_choice(tree, "q")
@@ -408,27 +418,25 @@ class HorizonPlanner(RootPlannerBase):
         best = child_correction[all_rows, chosen]
         correction = torch.where(fallback.unsqueeze(-1), torch.zeros_like(best), best)
         low, high = self._low.to(device), self._high.to(device)
-        first = torch.maximum(torch.minimum(proposal[:, None] + child_correction, high), low)
-        elapsed = time.perf_counter() - start
-        stats = TensorDict(
-            {
-                "child_action": first,
-                "child_q": q,
-                "child_count": tree.count().gather(1, kids),
-                "child_visits": tree.visits.gather(1, kids),
-                "child_value": tree.value.gather(1, kids),
-                "child_log_prior": tree.log_prior.gather(1, kids),
-                "chosen": torch.where(fallback, torch.full_like(chosen, -1), chosen),
-                "expansions": expansions,
-                "fallback": fallback,
-                "time_s": torch.full((batch,), elapsed, dtype=torch.float64),
-                "model_time_s": torch.full((batch,), model_time, dtype=torch.float64),
-                "value_time_s": torch.full((batch,), value_time, dtype=torch.float64),
-                "child_correction": child_correction,
-                "world_model_steps": wm_steps,
-            },
-            batch_size=[batch],
-            device=device,
+        first = torch.maximum(torch.minimum(state.proposal[:, None] + child_correction, high), low)
+        elapsed = time.perf_counter() - state.start
+        stats = search_stats(
+            batch,
+            device,
+            child_action=first,
+            child_q=q,
+            child_count=tree.count().gather(1, kids),
+            child_visits=tree.visits.gather(1, kids),
+            child_value=tree.value.gather(1, kids),
+            child_log_prior=tree.log_prior.gather(1, kids),
+            chosen=torch.where(fallback, torch.full_like(chosen, -1), chosen),
+            expansions=state.expansions,
+            fallback=fallback,
+            time_s=torch.full((batch,), elapsed, dtype=torch.float64),
+            model_time_s=torch.full((batch,), state.model_time, dtype=torch.float64),
+            value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
+            child_correction=child_correction,
+            world_model_steps=state.wm_steps,
         )
         return correction, stats
 
@@ -474,35 +482,4 @@ class HorizonPlanner(RootPlannerBase):
                 f"the prior is per task, so the planner needs {self.instruction_key!r} in "
                 "the tensordict"
             )
-        return self.prior.task_index(_strings(roots.get(self.instruction_key), roots.shape[0]))
-
-
-def _tuple(key) -> tuple:
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def _starts(rows: torch.Tensor, nodes: torch.Tensor, k: int):
-    """``x [B, M, ...] -> [R * k, ...]``: the state of node ``nodes[i]`` of tree ``rows[i]``,
-    ``k`` times each (what ``x[rows, nodes].unsqueeze(1).expand(R, k).reshape(R * k)``
-    gives, in one copy)."""
-    return lambda x: x[rows, nodes].repeat_interleave(k, 0)
-
-
-class _Repeated:
-    """Each chosen root's non-tensor value ``k`` times (a ``NonTensorStack``), built once
-    per decision for each key and set of rows (expansions mostly expand every root)."""
-
-    def __init__(self, k: int):
-        self.k = k
-        self._cache: dict = {}
-
-    def __call__(self, key, values: list, rows: torch.Tensor):
-        from tensordict import NonTensorData, NonTensorStack
-
-        index = tuple(rows.tolist())
-        cached = self._cache.get((key, index))
-        if cached is None:
-            picked = [values[i] for i in index for _ in range(self.k)]
-            cached = NonTensorStack(*[NonTensorData(v) for v in picked])
-            self._cache[(key, index)] = cached
-        return cached
+        return self.prior.task_index(strings(roots.get(self.instruction_key), roots.shape[0]))

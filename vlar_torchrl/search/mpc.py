@@ -46,7 +46,8 @@ from torchrl.modules import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
 from . import counter_rng
-from .planner import RootPlannerBase, empty_search_stats, world_model_keys
+from .base import RootPlannerBase, world_model_keys
+from .contract import empty_search_stats
 from .value_delta_env import VALUE, ValueDeltaEnv
 
 __all__ = ["MPC_METHODS", "MPCConfig", "MPCPlanner"]

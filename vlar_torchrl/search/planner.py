@@ -23,159 +23,50 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
-from tensordict import NestedKey, NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from tensordict import NestedKey, NonTensorData, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import NonTensor
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
+from .base import RootPlannerBase, finite_rows, strings, unravel, world_model_keys
+from .config import RECORD_IMAGES, SEARCH_MODES, MCTSConfig
+from .contract import empty_search_stats, search_stats
 from .tree import Tree
 
-__all__ = ["MCTSConfig", "MCTSPlanner", "RECORD_IMAGES", "SEARCH_MODES"]
-
-SEARCH_MODES = ("descent", "standard")
-RECORD_IMAGES = ("none", "chosen", "children")
+__all__ = [
+    "MCTSConfig",
+    "MCTSPlanner",
+    "RECORD_IMAGES",
+    "SEARCH_MODES",
+    # shared by the planners, defined in .base and .contract
+    "RootPlannerBase",
+    "empty_search_stats",
+    "world_model_keys",
+]
 
 
 @dataclass
-class MCTSConfig:
-    """Options of :class:`MCTSPlanner` (the `paper` preset); the defaults are docs/algorithm.md's.
+class _SearchState:
+    """The state of one decision's search loop, over its B roots (mctx's ``Tree`` plus
+    the loop's masks): what :meth:`MCTSPlanner._simulate`, ``_expand`` and ``_backward``
+    read and update."""
 
-    Attributes:
-        num_samples: N, candidates drawn from the prior per expansion (eq. 2).
-        num_children: k, children kept per expansion (Top-k nearest the node's action).
-        max_depth: MaxDepth: levels of expansion below the root.
-        mode: ``"descent"`` is Algorithm 1 as written: one path, each depth expanding the
-            child selected at the previous one (``k * max_depth`` world-model steps).
-            ``"standard"`` runs ``num_simulations`` simulations, each descending from the
-            root by eq. 5 to a leaf (at most ``max_depth`` deep) and expanding it.
-        num_simulations: S, for ``"standard"`` (``None``: ``max_depth``, the same number
-            of world-model steps as ``"descent"``).
-        exploration: c of eq. 5.
-        q_normalization: ``"minmax"`` (Q rescaled by the min and max Q of the tree before
-            eq. 5, as MuZero does, so ``c`` is relative to the spread of the values rather
-            than to their absolute scale) or ``"none"`` (eq. 5 as written, the paper's).
-            The one default that differs from the paper (docs/algorithm.md): with a
-            shaped-reward value a few steps ahead, sibling Q values differ by about
-            1e-3, so eq. 5's bonus (of order c = 0.71) alone picks the path, by prior
-            count; on mw-dev with the simulator and the oracle value, 160 paired
-            episodes, the drifting expert
-            succeeded 50.6%, the reasoner 54.4% with ``"none"`` and 56.9% with
-            ``"minmax"``.
-        visit_prior: ``"kde"`` (sec. 3.3: a child's prior count is ``k p(a) / sum p``
-            over its siblings) or ``"uniform"`` (1 per evaluated child).
-        include_proposal: the base policy's proposal is always one of the root's k
-            children (the search can only add options to the VLA's, never remove it).
-        root_selection: ``"q"`` (highest Q, Algorithm 1) or ``"visits"``.
-        time_budget_s: wall-clock budget per decision; the search stops expanding when it
-            is spent and returns the best action found so far (``None``: no budget).
-        seed: seed of the search's random draws.
-        record_images: which imagined frames go into the statistics when the world model's
-            state holds an image (the planner's ``image_key``): ``"chosen"`` the frame of
-            the returned root child (``chosen_image``), ``"children"`` also those of all
-            root children (``child_image``), ``"none"`` no frames.
-    """
-
-    num_samples: int = 256
-    num_children: int = 8
-    max_depth: int = 3
-    mode: str = "descent"
-    num_simulations: int | None = None
-    exploration: float = 1.0 / math.sqrt(2.0)
-    q_normalization: str = "minmax"
-    visit_prior: str = "kde"
-    include_proposal: bool = True
-    root_selection: str = "q"
-    time_budget_s: float | None = None
-    seed: int = 0
-    record_images: str = "chosen"
-
-    def validate(self) -> None:
-        if self.mode not in SEARCH_MODES:
-            raise ValueError(f"mode must be one of {SEARCH_MODES}, got {self.mode!r}")
-        for name in ("num_samples", "num_children", "max_depth"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.num_children > self.num_samples:
-            raise ValueError(
-                f"num_children={self.num_children} > num_samples={self.num_samples}: "
-                "Top-k keeps k of the N drawn candidates, so k must be at most N"
-            )
-        if self.num_simulations is not None and self.num_simulations < 1:
-            raise ValueError(f"num_simulations must be >= 1, got {self.num_simulations}")
-        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
-        if self.root_selection not in phases.ROOT_RULES:
-            raise ValueError(
-                f"root_selection must be one of {phases.ROOT_RULES}, got {self.root_selection!r}"
-            )
-        if self.time_budget_s is not None and not self.time_budget_s >= 0:
-            raise ValueError(f"time_budget_s must be >= 0 or None, got {self.time_budget_s}")
-        if self.record_images not in RECORD_IMAGES:
-            raise ValueError(
-                f"record_images must be one of {RECORD_IMAGES}, got {self.record_images!r}"
-            )
-
-    @property
-    def num_expansions(self) -> int:
-        if self.mode == "descent":
-            return self.max_depth
-        return self.num_simulations if self.num_simulations is not None else self.max_depth
-
-
-def world_model_keys(world_model: ModelBasedEnvBase) -> tuple[list, list]:
-    """``(state_keys, non_tensor_keys)`` of a world model: its tensor observations and
-    state entries (what a search stores per node), and its non-tensor observations (the
-    instruction, passed through unchanged)."""
-    spec = world_model.full_observation_spec
-    is_text = {key: isinstance(spec[key], NonTensor) for key in spec.keys(True, True)}
-    state_keys = [key for key, text in is_text.items() if not text] + [
-        key for key in world_model.state_spec.keys(True, True) if key != "action"
-    ]
-    return state_keys, [key for key, text in is_text.items() if text]
-
-
-def empty_search_stats(batch: int, num_children: int, action_shape, device) -> TensorDict:
-    """The statistics of ``batch`` roots that were not searched (``chosen`` -1, zeros),
-    with ``num_children`` root children: the keys every planner writes, so searched and
-    unsearched steps stack in a rollout."""
-    zeros = torch.zeros(batch, num_children, device=device)
-    return TensorDict(
-        {
-            "child_action": torch.zeros(batch, num_children, *action_shape, device=device),
-            "child_q": zeros,
-            "child_count": zeros.clone(),
-            "child_visits": zeros.clone(),
-            "child_value": zeros.clone(),
-            "child_log_prior": zeros.clone(),
-            "chosen": torch.full((batch,), -1, dtype=torch.long, device=device),
-            "expansions": torch.zeros(batch, dtype=torch.long, device=device),
-            "fallback": torch.zeros(batch, dtype=torch.bool, device=device),
-            "time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-            "model_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-            "value_time_s": torch.zeros(batch, dtype=torch.float64, device=device),
-        },
-        batch_size=[batch],
-        device=device,
-    )
-
-
-class RootPlannerBase(TensorDictModuleBase):
-    """What the reasoner's planners share: ``forward`` flattens the roots, calls
-    ``search(roots) -> (action, stats)`` and writes ``action_key`` and ``stats_key``."""
-
-    def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
-        action, stats = self.search(flat)
-        tensordict.set(self.action_key, action.reshape(*batch, *self.action_shape))
-        tensordict.set(self.stats_key, stats.reshape(batch))
-        return tensordict
+    tree: Tree
+    proposal: torch.Tensor  # [B, D]
+    task: torch.Tensor | None  # [B] task index of a per-task prior
+    rng: torch.Tensor  # [B] stream keys
+    non_tensor: dict  # key -> B Python values (the instruction)
+    active: torch.Tensor  # [B] still searching
+    fallback: torch.Tensor  # [B] no usable result: the proposal is returned
+    expansions: torch.Tensor  # [B]
+    current: torch.Tensor  # [B] where the next selection starts
+    all_rows: torch.Tensor  # arange(B)
+    start: float  # perf_counter() at the decision's start
+    model_time: float = 0.0
+    value_time: float = 0.0
 
 
 class MCTSPlanner(RootPlannerBase):
@@ -278,8 +169,8 @@ class MCTSPlanner(RootPlannerBase):
         self.image_key = image_key
         # the frame's [C, H, W] when imagined frames are recorded, else None
         self.image_shape = None
-        if config.record_images != "none" and _unravel(image_key) in [
-            _unravel(key) for key in self.state_keys
+        if config.record_images != "none" and unravel(image_key) in [
+            unravel(key) for key in self.state_keys
         ]:
             self.image_shape = tuple(spec[image_key].shape)
         self.in_keys = list(self.state_keys) + [proposal_key]
@@ -290,11 +181,30 @@ class MCTSPlanner(RootPlannerBase):
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
         """Search from the ``[B]`` roots of ``roots``; returns the action and the statistics.
 
-        Runs without autograd: the search only evaluates its models.
+        Runs without autograd: the search only evaluates its models. Each expansion is
+        :meth:`_simulate` (selection down to a leaf, eq. 5), then :meth:`_expand` (the
+        prior's Top-k, one world-model step, the value: eqs. 2 and 3) and
+        :meth:`_backward` (the children written, eq. 4's backup), as in mctx.
         """
         cfg = self.config
         start = time.perf_counter()
-        model_time = value_time = 0.0
+        state = self._init_search(roots, start)
+        for e in range(cfg.num_expansions):
+            if cfg.time_budget_s is not None and time.perf_counter() - start >= cfg.time_budget_s:
+                break
+            if not bool(state.active.any()):
+                break
+            rows, leaf_rows = self._simulate(state)
+            if rows.numel() == 0:
+                continue
+            expanded = self._expand(state, rows, leaf_rows, e)
+            if expanded is not None:
+                self._backward(state, e, *expanded)
+        return self._summarize(state)
+
+    def _init_search(self, roots: TensorDictBase, start: float) -> _SearchState:
+        """The roots' tree (the proposal at the root), task, random streams and masks."""
+        cfg = self.config
         batch = roots.batch_size[0]
         device = self.world_model.device
         if self.proposal_key not in roots.keys(True, True):
@@ -319,11 +229,10 @@ class MCTSPlanner(RootPlannerBase):
                 f"(action shape {self.action_shape}), got "
                 f"{tuple(roots.get(self.proposal_key).shape)}"
             )
-        k = cfg.num_children
         tree = Tree.allocate(
             roots.select(*self.state_keys).to(device),
             proposal,
-            num_children=k,
+            num_children=cfg.num_children,
             num_expansions=cfg.num_expansions,
         )
         task = self._task_index(roots)
@@ -336,130 +245,150 @@ class MCTSPlanner(RootPlannerBase):
         rng = counter_rng.stream_key(rng, cfg.seed)
         # non-tensor observations (the instruction) go to the world model unchanged
         non_tensor = {
-            key: _strings(roots.get(key), batch)
+            key: strings(roots.get(key), batch)
             for key in self.non_tensor_keys
             if key in roots.keys(True, True)
         }
-
         active = torch.isfinite(proposal).all(-1)
-        fallback = ~active
-        expansions = torch.zeros(batch, dtype=torch.long, device=device)
-        current = torch.zeros(batch, dtype=torch.long, device=device)
-        all_rows = torch.arange(batch, device=device)
-        for e in range(cfg.num_expansions):
-            if cfg.time_budget_s is not None and time.perf_counter() - start >= cfg.time_budget_s:
-                break
-            if not bool(active.any()):
-                break
-            # Selection (eq. 5): descent continues from the last expanded node, the
-            # standard form restarts at the root.
-            leaf = phases.descend(
-                tree, current, cfg.exploration, active, cfg.max_depth, cfg.q_normalization
-            )
-            expandable = (
-                active
-                & ~tree.terminal[all_rows, leaf]
-                & ~tree.is_expanded(leaf)
-                & (tree.depth[all_rows, leaf] < cfg.max_depth)
-            )
-            if cfg.mode == "descent":
-                active = expandable
-            else:
-                # a simulation that ends on a terminal or deepest leaf backs its value up
-                # again (its visit already counted) and expands nothing
-                stuck = active & ~expandable
-                if bool(stuck.any()):
-                    phases.backup(tree, leaf[stuck], all_rows[stuck])
-            rows = all_rows[expandable]
-            if rows.numel() == 0:
-                continue
-            leaf_rows = leaf[rows]
-            # Expansion (eq. 2): N candidates from the prior, the k nearest the node's action
-            keys = counter_rng.stream_key(rng[rows], e)
-            uniform = counter_rng.uniform(keys, (cfg.num_samples,))
-            normal = counter_rng.normal(
-                counter_rng.stream_key(keys, 1), (cfg.num_samples, self.action_dim)
-            )
-            children, log_prior = self.prior.expand(
-                tree.action[rows, leaf_rows],
-                cfg.num_samples,
-                k,
-                task=None if task is None else task[rows],
-                noise=(uniform, normal),
-                include_anchor=cfg.include_proposal and e == 0,
-            )
-            # Simulation (eq. 3): one world-model step for all R x k children
-            inputs = tree.states[rows, leaf_rows].unsqueeze(1).expand(rows.numel(), k).clone()
-            inputs.set("action", children.reshape(rows.numel(), k, *self.action_shape))
-            for key, values in non_tensor.items():
-                picked = [values[i] for i in rows.tolist()]
-                inputs.set(key, torch.stack([NonTensorData(v, batch_size=[k]) for v in picked]))
-            t0 = time.perf_counter()
-            nxt = self.world_model.step(inputs).get("next")
-            t1 = time.perf_counter()
-            # Evaluation
-            nxt = self.value(nxt)
-            t2 = time.perf_counter()
-            model_time += t1 - t0
-            value_time += t2 - t1
-            value = nxt.get(self.value_key).reshape(rows.numel(), k)
-            ok = torch.isfinite(value).all(-1) & _finite_rows(
-                nxt.select(*self.state_keys), rows.numel()
-            )
-            if not bool(ok.all()):
-                bad = rows[~ok]
-                fallback[bad] = True
-                active[bad] = False
-                rows, leaf_rows = rows[ok], leaf_rows[ok]
-                children, log_prior, value = children[ok], log_prior[ok], value[ok]
-                nxt = nxt[ok]
-                if rows.numel() == 0:
-                    continue
-            slot = 1 + e * k
-            phases.write_children(
-                tree,
-                leaf_rows,
-                slot,
-                action=children,
-                log_prior=log_prior,
-                value=value,
-                terminal=nxt.get("done").reshape(rows.numel(), k),
-                states=nxt.select(*self.state_keys),
-                rows=rows,
-                visit_prior=cfg.visit_prior,
-            )
-            # Backpropagation (eq. 4)
-            phases.backup(tree, leaf_rows, rows)
-            expansions[rows] += 1
-            if cfg.mode == "descent":
-                current[rows] = leaf_rows
+        return _SearchState(
+            tree=tree,
+            proposal=proposal,
+            task=task,
+            rng=rng,
+            non_tensor=non_tensor,
+            active=active,
+            fallback=~active,
+            expansions=torch.zeros(batch, dtype=torch.long, device=device),
+            current=torch.zeros(batch, dtype=torch.long, device=device),
+            all_rows=torch.arange(batch, device=device),
+            start=start,
+        )
 
+    def _simulate(self, state: _SearchState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Selection (eq. 5): the roots to expand and their leaves ``(rows, leaf_rows)``.
+
+        Descent continues from the last expanded node, the standard form restarts at the
+        root; a standard simulation that ends on a terminal or deepest leaf backs its
+        value up again (its visit already counted) and expands nothing.
+        """
+        cfg, tree, all_rows = self.config, state.tree, state.all_rows
+        leaf = phases.descend(
+            tree, state.current, cfg.exploration, state.active, cfg.max_depth, cfg.q_normalization
+        )
+        expandable = (
+            state.active
+            & ~tree.terminal[all_rows, leaf]
+            & ~tree.is_expanded(leaf)
+            & (tree.depth[all_rows, leaf] < cfg.max_depth)
+        )
+        if cfg.mode == "descent":
+            state.active = expandable
+        else:
+            stuck = state.active & ~expandable
+            if bool(stuck.any()):
+                phases.backup(tree, leaf[stuck], all_rows[stuck])
+        rows = all_rows[expandable]
+        return rows, leaf[rows]
+
+    def _expand(self, state: _SearchState, rows, leaf_rows, e: int):
+        """Expansion (eq. 2: N candidates from the prior, the k nearest the node's action),
+        simulation (eq. 3: one world-model step for all R x k children) and evaluation.
+
+        Roots whose model or value output is non-finite stop searching (fallback);
+        returns ``(rows, leaf_rows, children, log_prior, value, next_states)`` of the
+        others, or ``None`` when none is left.
+        """
+        cfg, tree = self.config, state.tree
+        k = cfg.num_children
+        keys = counter_rng.stream_key(state.rng[rows], e)
+        uniform = counter_rng.uniform(keys, (cfg.num_samples,))
+        normal = counter_rng.normal(
+            counter_rng.stream_key(keys, 1), (cfg.num_samples, self.action_dim)
+        )
+        children, log_prior = self.prior.expand(
+            tree.action[rows, leaf_rows],
+            cfg.num_samples,
+            k,
+            task=None if state.task is None else state.task[rows],
+            noise=(uniform, normal),
+            include_anchor=cfg.include_proposal and e == 0,
+        )
+        inputs = tree.states[rows, leaf_rows].unsqueeze(1).expand(rows.numel(), k).clone()
+        inputs.set("action", children.reshape(rows.numel(), k, *self.action_shape))
+        for key, values in state.non_tensor.items():
+            picked = [values[i] for i in rows.tolist()]
+            inputs.set(key, torch.stack([NonTensorData(v, batch_size=[k]) for v in picked]))
+        t0 = time.perf_counter()
+        nxt = self.world_model.step(inputs).get("next")
+        t1 = time.perf_counter()
+        nxt = self.value(nxt)
+        t2 = time.perf_counter()
+        state.model_time += t1 - t0
+        state.value_time += t2 - t1
+        value = nxt.get(self.value_key).reshape(rows.numel(), k)
+        ok = torch.isfinite(value).all(-1) & finite_rows(nxt.select(*self.state_keys), rows.numel())
+        if not bool(ok.all()):
+            bad = rows[~ok]
+            state.fallback[bad] = True
+            state.active[bad] = False
+            rows, leaf_rows = rows[ok], leaf_rows[ok]
+            children, log_prior, value = children[ok], log_prior[ok], value[ok]
+            nxt = nxt[ok]
+            if rows.numel() == 0:
+                return None
+        return rows, leaf_rows, children, log_prior, value, nxt
+
+    def _backward(
+        self, state: _SearchState, e: int, rows, leaf_rows, children, log_prior, value, nxt
+    ) -> None:
+        """The new children written to the tree, and backpropagation (eq. 4)."""
+        k = self.config.num_children
+        phases.write_children(
+            state.tree,
+            leaf_rows,
+            1 + e * k,
+            action=children,
+            log_prior=log_prior,
+            value=value,
+            terminal=nxt.get("done").reshape(rows.numel(), k),
+            states=nxt.select(*self.state_keys),
+            rows=rows,
+            visit_prior=self.config.visit_prior,
+        )
+        phases.backup(state.tree, leaf_rows, rows)
+        state.expansions[rows] += 1
+        if self.config.mode == "descent":
+            state.current[rows] = leaf_rows
+
+    def _summarize(self, state: _SearchState) -> tuple[torch.Tensor, TensorDict]:
+        """The root's choice, the returned action (the proposal on fallback) and the
+        :class:`~vlar_torchrl.search.contract.SearchStats`."""
+        cfg, tree, all_rows = self.config, state.tree, state.all_rows
+        batch, k, device = all_rows.numel(), cfg.num_children, self.world_model.device
         searched = tree.is_expanded(torch.zeros(batch, dtype=torch.long, device=device))
-        fallback = fallback | ~searched
+        fallback = state.fallback | ~searched
         chosen = phases.root_choice(tree, cfg.root_selection)
         kids = tree.children(torch.zeros(batch, dtype=torch.long, device=device))
         best = tree.action[all_rows, kids[all_rows, chosen]]
-        action = torch.where(fallback.unsqueeze(-1), proposal, best)
-        elapsed = time.perf_counter() - start
-        stats = TensorDict(
-            {
-                "child_action": tree.action.gather(
-                    1, kids.unsqueeze(-1).expand(-1, -1, self.action_dim)
-                ).reshape(batch, k, *self.action_shape),
-                "child_q": tree.q.gather(1, kids),
-                "child_count": tree.count().gather(1, kids),
-                "child_visits": tree.visits.gather(1, kids),
-                "child_value": tree.value.gather(1, kids),
-                "child_log_prior": tree.log_prior.gather(1, kids),
-                "chosen": torch.where(fallback, torch.full_like(chosen, -1), chosen),
-                "expansions": expansions,
-                "fallback": fallback,
-                "time_s": torch.full((batch,), elapsed, dtype=torch.float64),
-                "model_time_s": torch.full((batch,), model_time, dtype=torch.float64),
-                "value_time_s": torch.full((batch,), value_time, dtype=torch.float64),
-            },
-            batch_size=[batch],
-            device=device,
+        action = torch.where(fallback.unsqueeze(-1), state.proposal, best)
+        elapsed = time.perf_counter() - state.start
+        stats = search_stats(
+            batch,
+            device,
+            child_action=tree.action.gather(
+                1, kids.unsqueeze(-1).expand(-1, -1, self.action_dim)
+            ).reshape(batch, k, *self.action_shape),
+            child_q=tree.q.gather(1, kids),
+            child_count=tree.count().gather(1, kids),
+            child_visits=tree.visits.gather(1, kids),
+            child_value=tree.value.gather(1, kids),
+            child_log_prior=tree.log_prior.gather(1, kids),
+            chosen=torch.where(fallback, torch.full_like(chosen, -1), chosen),
+            expansions=state.expansions,
+            fallback=fallback,
+            time_s=torch.full((batch,), elapsed, dtype=torch.float64),
+            model_time_s=torch.full((batch,), state.model_time, dtype=torch.float64),
+            value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
         )
         if self.image_shape is not None:
             frames = tree.states.get(self.image_key)  # [B, M, C, H, W]
@@ -497,31 +426,4 @@ class MCTSPlanner(RootPlannerBase):
                 f"the prior is per task, so the planner needs {self.instruction_key!r} in "
                 "the tensordict"
             )
-        return self.prior.task_index(_strings(roots.get(self.instruction_key), roots.shape[0]))
-
-
-def _unravel(key: NestedKey) -> tuple:
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def _finite_rows(td: TensorDictBase, rows: int) -> torch.Tensor:
-    ok = torch.ones(rows, dtype=torch.bool, device=td.device)
-    for value in td.values(True, True):
-        if torch.is_tensor(value) and value.is_floating_point():
-            ok &= torch.isfinite(value.reshape(rows, -1)).all(-1)
-    return ok
-
-
-def _strings(value, batch: int) -> list:
-    """The B Python values of a non-tensor entry (NonTensorData, NonTensorStack or raw)."""
-    if isinstance(value, NonTensorData):
-        return [value.data] * batch
-    if isinstance(value, NonTensorStack):
-        values = value.tolist()
-    elif isinstance(value, (list, tuple)):
-        values = list(value)
-    else:
-        return [value] * batch
-    if len(values) != batch:
-        raise ValueError(f"expected {batch} non-tensor values, got {len(values)}")
-    return values
+        return self.prior.task_index(strings(roots.get(self.instruction_key), roots.shape[0]))

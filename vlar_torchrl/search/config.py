@@ -1,0 +1,194 @@
+"""The options of the two tree searches, as dataclasses with ``validate()``.
+
+* :class:`MCTSConfig`: :class:`~vlar_torchrl.search.MCTSPlanner` (Algorithm 1, the
+  ``paper`` preset);
+* :class:`HorizonConfig`: :class:`~vlar_torchrl.search.horizon.HorizonPlanner` (the
+  horizon search).
+
+Both are importable from their planner's module as before.
+
+Examples:
+    >>> from vlar_torchrl.search.config import HorizonConfig, MCTSConfig
+    >>> MCTSConfig(max_depth=2).num_expansions
+    2
+    >>> HorizonConfig(horizon=4, continuation=4, num_children=4).world_model_steps_per_decision
+    64
+    >>> MCTSConfig(num_children=9, num_samples=8).validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: num_children=9 > num_samples=8: Top-k keeps k of the N drawn candidates, ...
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from . import phases
+from .corrections import CORRECTION_SOURCES
+from .imagine import LEAF_SCORES
+
+__all__ = ["RECORD_IMAGES", "SEARCH_MODES", "HorizonConfig", "MCTSConfig"]
+
+SEARCH_MODES = ("descent", "standard")
+RECORD_IMAGES = ("none", "chosen", "children")
+
+
+@dataclass
+class MCTSConfig:
+    """Options of :class:`MCTSPlanner` (the `paper` preset); the defaults are docs/algorithm.md's.
+
+    Attributes:
+        num_samples: N, candidates drawn from the prior per expansion (eq. 2).
+        num_children: k, children kept per expansion (Top-k nearest the node's action).
+        max_depth: MaxDepth: levels of expansion below the root.
+        mode: ``"descent"`` is Algorithm 1 as written: one path, each depth expanding the
+            child selected at the previous one (``k * max_depth`` world-model steps).
+            ``"standard"`` runs ``num_simulations`` simulations, each descending from the
+            root by eq. 5 to a leaf (at most ``max_depth`` deep) and expanding it.
+        num_simulations: S, for ``"standard"`` (``None``: ``max_depth``, the same number
+            of world-model steps as ``"descent"``).
+        exploration: c of eq. 5.
+        q_normalization: ``"minmax"`` (Q rescaled by the min and max Q of the tree before
+            eq. 5, as MuZero does, so ``c`` is relative to the spread of the values rather
+            than to their absolute scale) or ``"none"`` (eq. 5 as written, the paper's).
+            The one default that differs from the paper (docs/algorithm.md): with a
+            shaped-reward value a few steps ahead, sibling Q values differ by about
+            1e-3, so eq. 5's bonus (of order c = 0.71) alone picks the path, by prior
+            count; on mw-dev with the simulator and the oracle value, 160 paired
+            episodes, the drifting expert
+            succeeded 50.6%, the reasoner 54.4% with ``"none"`` and 56.9% with
+            ``"minmax"``.
+        visit_prior: ``"kde"`` (sec. 3.3: a child's prior count is ``k p(a) / sum p``
+            over its siblings) or ``"uniform"`` (1 per evaluated child).
+        include_proposal: the base policy's proposal is always one of the root's k
+            children (the search can only add options to the VLA's, never remove it).
+        root_selection: ``"q"`` (highest Q, Algorithm 1) or ``"visits"``.
+        time_budget_s: wall-clock budget per decision; the search stops expanding when it
+            is spent and returns the best action found so far (``None``: no budget).
+        seed: seed of the search's random draws.
+        record_images: which imagined frames go into the statistics when the world model's
+            state holds an image (the planner's ``image_key``): ``"chosen"`` the frame of
+            the returned root child (``chosen_image``), ``"children"`` also those of all
+            root children (``child_image``), ``"none"`` no frames.
+    """
+
+    num_samples: int = 256
+    num_children: int = 8
+    max_depth: int = 3
+    mode: str = "descent"
+    num_simulations: int | None = None
+    exploration: float = 1.0 / math.sqrt(2.0)
+    q_normalization: str = "minmax"
+    visit_prior: str = "kde"
+    include_proposal: bool = True
+    root_selection: str = "q"
+    time_budget_s: float | None = None
+    seed: int = 0
+    record_images: str = "chosen"
+
+    def validate(self) -> None:
+        if self.mode not in SEARCH_MODES:
+            raise ValueError(f"mode must be one of {SEARCH_MODES}, got {self.mode!r}")
+        for name in ("num_samples", "num_children", "max_depth"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_children > self.num_samples:
+            raise ValueError(
+                f"num_children={self.num_children} > num_samples={self.num_samples}: "
+                "Top-k keeps k of the N drawn candidates, so k must be at most N"
+            )
+        if self.num_simulations is not None and self.num_simulations < 1:
+            raise ValueError(f"num_simulations must be >= 1, got {self.num_simulations}")
+        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
+        if self.root_selection not in phases.ROOT_RULES:
+            raise ValueError(
+                f"root_selection must be one of {phases.ROOT_RULES}, got {self.root_selection!r}"
+            )
+        if self.time_budget_s is not None and not self.time_budget_s >= 0:
+            raise ValueError(f"time_budget_s must be >= 0 or None, got {self.time_budget_s}")
+        if self.record_images not in RECORD_IMAGES:
+            raise ValueError(
+                f"record_images must be one of {RECORD_IMAGES}, got {self.record_images!r}"
+            )
+
+    @property
+    def num_expansions(self) -> int:
+        if self.mode == "descent":
+            return self.max_depth
+        return self.num_simulations if self.num_simulations is not None else self.max_depth
+
+
+@dataclass
+class HorizonConfig:
+    """Options of :class:`HorizonPlanner`.
+
+    Attributes:
+        horizon: H, control steps per tree edge (and between two decisions).
+        continuation: R, steps of the base policy alone after a new child's edge.
+        num_children: k, children per expansion (child 0: no correction).
+        num_expansions: expansions per decision: the first expands the root, each later
+            one descends from the root by eq. 5 to a leaf (at most ``max_depth`` deep)
+            and expands it.
+        max_depth: levels of edges below the root.
+        source: where the corrections come from, ``"directions"`` or ``"kde"`` (see
+            :mod:`vlar_torchrl.search.corrections`).
+        scales: norms of the corrections (in action units), cycled over the children.
+        num_samples: N, prior samples drawn per expansion for ``"kde"``.
+        correction_dims: indices of the action dims that get corrected (``None``: all).
+        keep_previous: child 1 is the node's own correction (at the root, the one the
+            previous decision executed).
+        leaf_score: ``"max"`` or ``"last"`` value along edge and continuation.
+        exploration: c of eq. 5.
+        q_normalization: ``"minmax"`` or ``"none"`` (see :class:`MCTSConfig`).
+        visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
+        min_improvement: the root child with the highest Q replaces the base policy's
+            (child 0) only if its Q is higher by more than this.
+        seed: seed of the search's random draws.
+    """
+
+    horizon: int = 8
+    continuation: int = 24
+    num_children: int = 8
+    num_expansions: int = 2
+    max_depth: int = 2
+    source: str = "directions"
+    scales: tuple[float, ...] = (0.5,)
+    num_samples: int = 64
+    correction_dims: tuple[int, ...] | None = (0, 1, 2)
+    keep_previous: bool = True
+    leaf_score: str = "max"
+    exploration: float = 1.0 / math.sqrt(2.0)
+    q_normalization: str = "minmax"
+    visit_prior: str = "uniform"
+    min_improvement: float = 0.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        for name in ("horizon", "num_children", "num_expansions", "max_depth", "num_samples"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if (
+            isinstance(self.continuation, bool)
+            or not isinstance(self.continuation, int)
+            or self.continuation < 0
+        ):
+            raise ValueError(f"continuation must be an integer >= 0, got {self.continuation!r}")
+        if self.source not in CORRECTION_SOURCES:
+            raise ValueError(f"source must be one of {CORRECTION_SOURCES}, got {self.source!r}")
+        scales = tuple(self.scales)
+        if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
+            raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
+        if self.leaf_score not in LEAF_SCORES:
+            raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {self.leaf_score!r}")
+        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
+        if self.visit_prior == "kde" and self.source != "kde":
+            raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
+        if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
+            raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
+
+    @property
+    def world_model_steps_per_decision(self) -> int:
+        """Most world-model steps of one decision: ``num_expansions * k * (H + R)``."""
+        return self.num_expansions * self.num_children * (self.horizon + self.continuation)
