@@ -209,3 +209,20 @@ def test_append_with_another_camera_is_refused(demos, tmp_path):
     with pytest.raises(ValueError, match="frames are from camera 'corner4'.*from 'topview'"):
         collect(cfg, progress=False)
     assert not (tmp_path / "demos.partial").exists()  # refused before collecting anything
+
+
+# ------------------------------------------------------- 5. a factory of the wrong signature
+def test_a_policy_factory_of_the_wrong_signature_is_named(tmp_path, capsys):
+    from vlar_torchrl.cli import main
+    from vlar_torchrl.policies import load_policy_factory
+
+    argv = ["eval", "--policy", "os:getcwd", "--suite", "reach", "--episodes", "1"]
+    argv += ["--env.max-steps", "5", "--env.no-render", "--no-log-images"]
+    assert main([*argv, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "policy factory 'os:getcwd' cannot be called as a policy factory: getcwd()" in err
+    assert "factory(task: str, env: EnvBase, **policy_args)" in err
+    assert "Traceback" not in err
+    # a factory taking (task, env=None, **options) and a policy class taking the task load
+    assert load_policy_factory("vlar_torchrl.policies.expert:ScriptedExpert")
+    assert load_policy_factory("vlar_torchrl.components:make_reasoner_from_spec")

@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 from pathlib import Path
 from typing import Callable
@@ -24,6 +25,7 @@ from typing import Callable
 __all__ = [
     "POLICIES",
     "PolicyFactory",
+    "check_factory_signature",
     "load_policy_factory",
     "parse_json_object",
     "reads_frames",
@@ -175,4 +177,25 @@ def load_policy_factory(spec: str) -> PolicyFactory:
         raise ValueError(f"module {module_name!r} has no attribute {attr!r} (policy {spec!r})")
     if not callable(factory):
         raise ValueError(f"policy factory {spec!r} is not callable")
+    check_factory_signature(factory, spec)
     return factory
+
+
+def check_factory_signature(factory: PolicyFactory, spec: str) -> None:
+    """Raise a ``ValueError`` naming ``spec`` when ``factory`` cannot be called as
+    ``factory(task, env)`` (a builtin or a class whose signature Python cannot read
+    passes: its call then says what is wrong)."""
+    try:
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):
+        return
+    try:
+        signature.bind("task", None)
+    except TypeError as err:
+        name = getattr(factory, "__qualname__", None) or type(factory).__name__
+        raise ValueError(
+            f"policy factory {spec!r} cannot be called as a policy factory: {name}"
+            f"{signature} ({err}); a policy factory is called as "
+            "factory(task: str, env: EnvBase, **policy_args) and returns the policy, "
+            "e.g. def make_policy(task, env=None, **options)"
+        ) from None
