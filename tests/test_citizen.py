@@ -226,3 +226,25 @@ def test_a_policy_factory_of_the_wrong_signature_is_named(tmp_path, capsys):
     # a factory taking (task, env=None, **options) and a policy class taking the task load
     assert load_policy_factory("vlar_torchrl.policies.expert:ScriptedExpert")
     assert load_policy_factory("vlar_torchrl.components:make_reasoner_from_spec")
+
+
+# ------------------------------------------------------------------ 6. DoubleToFloat on the env
+def test_double_to_float_on_the_env_fails_early_naming_sim_state():
+    from torchrl.envs import Compose, DoubleToFloat
+
+    from vlar_torchrl.policies import ScriptedExpert
+
+    env = TransformedEnv(
+        make_env("reach", render=False, return_sim_state=True),
+        Compose(InitTracker(), DoubleToFloat()),
+    )
+    assert env.observation_spec["sim_state"].dtype == torch.float32
+    reasoner = _mw_reasoner(ScriptedExpert("reach"), 0.6)
+    with pytest.raises(ValueError, match="sim_state must stay float64.*DoubleToFloat's in_keys"):
+        env.rollout(2, reasoner)
+    # the world model alone refuses a float32 state too, before stepping anything
+    model = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True))
+    root = env.reset().select("sim_state").unsqueeze(0)
+    root["action"] = torch.zeros(1, 4)
+    with pytest.raises(ValueError, match="'sim_state' as torch.float32.*must stay float64"):
+        model.step(root)

@@ -33,6 +33,7 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from .checks import state_dtype_message
 from .search import MCTSConfig, MCTSPlanner
 from .search.bounds import action_bounds
 from .search.counter_rng import stream_key
@@ -276,6 +277,7 @@ class VLAReasoner(TensorDictModuleBase):
                 roots = roots.clone(recurse=False)
                 roots.set(("reasoner", "proposal"), new[srow])
                 roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[rows][srow]))
+                self._check_state_dtypes(roots)
                 action, sub_stats = self.planner.search(roots)
                 a_vla = new[srow]
                 alpha = self.alpha
@@ -352,6 +354,7 @@ class VLAReasoner(TensorDictModuleBase):
                 roots.set(("reasoner", "proposal"), a_vla[srow])
                 roots.set(("reasoner", "correction"), correction[srow])
                 roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[srow]))
+                self._check_state_dtypes(roots)
                 found, sub_stats = self.planner.search(roots)
                 self._fallback(roots, sub_stats, device)  # its correction is zero
                 chosen[do_search] = found.to(device=device, dtype=correction.dtype)
@@ -373,6 +376,27 @@ class VLAReasoner(TensorDictModuleBase):
         out.set(("reasoner", "searched"), searched)
         out.set(("reasoner", "search"), stats)
         return out
+
+    def _check_state_dtypes(self, roots: TensorDictBase) -> None:
+        """The world-model state the planner starts from must have the dtypes the world
+        model declares: a ``DoubleToFloat`` on the env turns the exact ``sim_state``
+        (float64) into float32, which cannot be restored exactly and breaks the tree."""
+        model = getattr(self.planner, "world_model", None)
+        spec = getattr(model, "observation_spec", None)
+        if spec is None:
+            return
+        declared = spec.keys(True, True)
+        have = roots.keys(True, True)
+        for key in self.planner.state_keys:
+            if key not in declared or key not in have:
+                continue
+            want, got = spec[key].dtype, roots.get(key).dtype
+            if want is None or got == want:
+                continue
+            name = key if isinstance(key, str) else ".".join(key)
+            raise ValueError(
+                state_dtype_message(name, got, want, type(model).__name__, where="the env")
+            )
 
     def _fallback(
         self, roots: TensorDictBase, stats: TensorDictBase, device

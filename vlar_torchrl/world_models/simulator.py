@@ -27,6 +27,8 @@ from torchrl.data import NonTensor
 from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from vlar_torchrl.checks import state_dtype_message
+
 __all__ = ["SimulatorTransition", "SimulatorWorldModel"]
 
 _REDUCTIONS = ("sum", "last")
@@ -146,8 +148,7 @@ class SimulatorTransition(TensorDictModuleBase):
                 f"{self.action_key!r} must have shape [*batch, {shape}] or a chunk "
                 f"[*batch, H, {shape}], got {tuple(action.shape)} for batch {tuple(batch)}"
             )
-        states = tensordict.get(self.state_key)
-        states = states.reshape(-1, states.shape[-1])
+        states = self._exact_states(tensordict.get(self.state_key))
         actions = action.reshape(states.shape[0], -1, *self._action_shape)
         was_done = tensordict.get("done", None)
         was_done = (
@@ -174,6 +175,19 @@ class SimulatorTransition(TensorDictModuleBase):
                 out.set(key, value)
         tensordict.update(out)
         return tensordict
+
+    def _exact_states(self, states: torch.Tensor) -> torch.Tensor:
+        """``states`` as rows ``[n, D]``, refusing another dtype than the env's (a
+        ``DoubleToFloat`` on the env makes the float64 ``sim_state`` float32: no longer
+        exact, and a crash deep in the search)."""
+        want = self.env.observation_spec[self.state_key].dtype
+        if want is not None and states.dtype != want:
+            raise ValueError(
+                state_dtype_message(
+                    self.state_key, states.dtype, want, "SimulatorWorldModel", "the input"
+                )
+            )
+        return states.reshape(-1, states.shape[-1])
 
     def observe(self, state: torch.Tensor) -> TensorDict:
         """Restore ``state`` into an env of the pool and return its observation there."""
@@ -277,12 +291,9 @@ class SimulatorWorldModel(ModelBasedEnvBase):
                 f"{self.state_key!r}; it does not sample initial states"
             )
         transition: SimulatorTransition = self.world_model
-        states = tensordict.get(self.state_key)
+        states = transition._exact_states(tensordict.get(self.state_key))
         batch = tensordict.batch_size
-        rows = [
-            transition.observe(s).select(*transition._tensor_obs_keys)
-            for s in states.reshape(-1, states.shape[-1])
-        ]
+        rows = [transition.observe(s).select(*transition._tensor_obs_keys) for s in states]
         out = torch.stack(rows).reshape(batch).to(self.device)
         for key in transition._non_tensor_obs_keys:
             if key in tensordict.keys(True):
