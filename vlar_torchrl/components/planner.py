@@ -37,9 +37,11 @@ __all__ = [
 
 @dataclass
 class PlannerSpec(ComponentSpec):
-    """A planner with the contract :class:`~vlar_torchrl.reasoner.VLAReasoner` takes
-    (``search(roots)``, ``empty_stats``, ``state_keys``, ``action_shape``,
-    ``world_model``): ``build(world_model, value, base_policy, prior, chunk_size=)``."""
+    """A planner of :class:`~vlar_torchrl.reasoner.VLAReasoner`: ``build(world_model,
+    value, base_policy, prior, chunk_size=)`` returns a
+    :class:`~vlar_torchrl.search.Planner` (``search(roots)``, ``empty_stats``,
+    ``state_keys``, ``action_shape``, ``world_model``, ``acts_by``, ``default_alpha``)
+    writing :class:`~vlar_torchrl.search.SearchStats`; docs/extending.md adds one."""
 
     kind = "planner"
 
