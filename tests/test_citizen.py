@@ -248,3 +248,48 @@ def test_double_to_float_on_the_env_fails_early_naming_sim_state():
     root["action"] = torch.zeros(1, 4)
     with pytest.raises(ValueError, match="'sim_state' as torch.float32.*must stay float64"):
         model.step(root)
+
+
+# ------------------------------------------------------------------ 7. saving a whole reasoner
+def test_a_whole_reasoner_saves_and_loads_to_the_same_actions(tmp_path):
+    import shutil
+
+    from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
+
+    from vlar_torchrl.reasoner_io import SpecReasoner
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+    from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+
+    torch.manual_seed(0)  # untrained weights: what matters is that they come back
+    parts = tmp_path / "parts"
+    StateEnsembleWorldModel(StateEnsembleConfig(members=2, hidden=16)).save_pretrained(parts / "wm")
+    ProgressValue(ProgressValueConfig(input="state", hidden=16)).save_pretrained(parts / "v")
+    KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(parts / "prior")
+    spec = {
+        "base": {"policy": "drifting-expert", "args": {"seed": 3}},
+        "world_model": {"type": "state-ensemble", "path": str(parts / "wm")},
+        "value": {"type": "progress", "path": str(parts / "v")},
+        "prior": {"path": str(parts / "prior")},
+        "planner": {"type": "paper", "search": {**TINY, "seed": 7}},
+        "alpha": 0.5,
+    }
+
+    def actions(reasoner):
+        env = make_batched_env("reach", 1, MetaWorldConfig(render=False, max_steps=20))
+        td = env.reset(TensorDict({"episode_seed": torch.tensor([[4]])}, [1]))
+        return env.rollout(5, reasoner, tensordict=td, auto_reset=False)["action"]
+
+    reasoner = SpecReasoner.from_spec(spec, "reach")
+    expected = actions(reasoner)
+    folder = tmp_path / "saved"
+    reasoner.save_pretrained(folder)
+    shutil.rmtree(parts)  # the saved folder is self-contained
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "prior", "value", "world_model"]
+    again = SpecReasoner.from_pretrained(folder)
+    assert again.task == "reach" and again.spec.planner.type == "paper"
+    assert torch.equal(actions(again), expected)
+    again.save_pretrained(folder)  # a loaded reasoner saves again, over its own folder
+    assert torch.equal(actions(SpecReasoner.from_pretrained(folder)), expected)
+    # a component's folder is not a reasoner's, and says how to load it
+    with pytest.raises(ValueError, match="format 'vlar_torchrl.StateEnsembleWorldModel'"):
+        SpecReasoner.from_pretrained(folder / "world_model")
