@@ -36,13 +36,15 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Optional, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, tensorclass
 
 __all__ = [
     "CHILD_FIELDS",
+    "FIELD",
+    "FIELDS",
     "OPTIONAL_FIELDS",
     "ROOT_FIELDS",
     "CorrectionPlanner",
@@ -109,12 +111,10 @@ class SearchStats:
     time_s: torch.Tensor = _stat((), torch.float64, "time_s")
     model_time_s: torch.Tensor = _stat((), torch.float64, "model_time_s")
     value_time_s: torch.Tensor = _stat((), torch.float64, "value_time_s")
-    child_correction: Optional[torch.Tensor] = _stat(  # noqa: UP007 (tensorclass reads it)
-        ("k", "action"), torch.float32, optional=True
-    )
-    world_model_steps: Optional[torch.Tensor] = _stat((), torch.int64, optional=True)  # noqa: UP007
-    chosen_image: Optional[torch.Tensor] = _stat(("frame",), torch.uint8, optional=True)  # noqa: UP007
-    child_image: Optional[torch.Tensor] = _stat(("k", "frame"), torch.uint8, optional=True)  # noqa: UP007
+    child_correction: torch.Tensor | None = _stat(("k", "action"), torch.float32, optional=True)
+    world_model_steps: torch.Tensor | None = _stat((), torch.int64, optional=True)
+    chosen_image: torch.Tensor | None = _stat(("frame",), torch.uint8, optional=True)
+    child_image: torch.Tensor | None = _stat(("k", "frame"), torch.uint8, optional=True)
 
 
 class StatField(NamedTuple):
@@ -132,6 +132,7 @@ class StatField(NamedTuple):
 FIELDS: tuple[StatField, ...] = tuple(
     StatField(f.name, **f.metadata) for f in dataclasses.fields(SearchStats)
 )
+#: the fields by name
 FIELD = {f.name: f for f in FIELDS}
 #: the per-child fields of the search records (``[*B, k, ...]``), in record order
 CHILD_FIELDS = tuple(f for f in FIELDS if f.record and f.dims[:1] == ("k",))
