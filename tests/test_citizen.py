@@ -284,7 +284,12 @@ def test_a_whole_reasoner_saves_and_loads_to_the_same_actions(tmp_path):
     folder = tmp_path / "saved"
     reasoner.save_pretrained(folder)
     shutil.rmtree(parts)  # the saved folder is self-contained
-    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "prior", "value", "world_model"]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "config.json",
+        "prior",
+        "value",
+        "world_model",
+    ]
     again = SpecReasoner.from_pretrained(folder)
     assert again.task == "reach" and again.spec.planner.type == "paper"
     assert torch.equal(actions(again), expected)
@@ -293,3 +298,33 @@ def test_a_whole_reasoner_saves_and_loads_to_the_same_actions(tmp_path):
     # a component's folder is not a reasoner's, and says how to load it
     with pytest.raises(ValueError, match="format 'vlar_torchrl.StateEnsembleWorldModel'"):
         SpecReasoner.from_pretrained(folder / "world_model")
+
+
+# ------------------------------------------------------------------ 8. a device the machine lacks
+def test_a_device_the_machine_lacks_is_named_with_the_fix(tmp_path, monkeypatch):
+    from vlar_torchrl.checks import check_device
+    from vlar_torchrl.policies.lerobot_policy import LeRobotPolicy
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+    from vlar_torchrl.world_models import StateEnsembleWorldModel
+
+    ProgressValue(ProgressValueConfig(input="state", hidden=8)).save_pretrained(tmp_path / "v")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU machine
+    no_gpu = "device 'cuda', but this machine has no usable CUDA GPU.*device='cpu'"
+    sim = make_env("reach", render=False, return_sim_state=True)
+    value_folder, act_folder = tmp_path / "v", tmp_path / "act"
+    for build, what in [
+        (lambda: check_device("cuda", "the model"), "the model"),
+        (lambda: StateEnsembleWorldModel(device="cuda"), "StateEnsembleWorldModel"),
+        (lambda: SimulatorWorldModel(sim, device="cuda"), "SimulatorWorldModel"),
+        (lambda: ProgressValue.from_pretrained(value_folder, device="cuda"), "ProgressValue"),
+        (lambda: LeRobotPolicy.from_pretrained(act_folder, device="cuda"), "the LeRobot policy"),
+    ]:
+        with pytest.raises(ValueError, match=f"{what}.* was given {no_gpu}"):
+            build()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=r"'cuda:3', but this machine has 1 CUDA GPU\(s\)"):
+        check_device("cuda:3")
+    with pytest.raises(ValueError, match="'gpu' is not a device name"):
+        check_device("gpu")
+    assert check_device("cpu") == torch.device("cpu") and check_device(None) is None

@@ -32,12 +32,15 @@ def state_dtype_message(key: str, got, want, model: str, where: str = "the env")
     return f"{text}; exclude {key!r} from the transform's in_keys"
 
 
-def check_device(device, what: str = "the model") -> torch.device:
+def check_device(device, what: str = "the model") -> torch.device | None:
     """``torch.device(device)``, or a ``ValueError`` naming ``what`` asked for it, the
     device, and the fix, where ``device`` is not a device name or this machine lacks it
     (``"cuda"`` without a usable GPU, ``"cuda:3"`` on a machine with 1, ``"mps"`` off a
     Mac): torch's own errors come later, deep inside, and do not say which option set it.
+    ``None`` (the caller's default) is returned as is.
     """
+    if device is None:
+        return None
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError) as err:

@@ -60,6 +60,8 @@ from typing import Any, ClassVar, TypeVar
 import torch
 from torch import nn
 
+from vlar_torchrl.checks import check_device
+
 __all__ = [
     "CONFIG_FILE",
     "PRETRAINED_FORMATS",
@@ -282,6 +284,7 @@ class PretrainedMixin:
         from safetensors.torch import load_file
 
         name, hint = cls.pretrained_name, cls.pretrained_hint
+        device = check_device(device, f"{cls.__name__}.from_pretrained({str(directory)!r})")
         directory = _folder(directory, name, hint)
         config_path, weights_path = directory / CONFIG_FILE, directory / cls.weights_file
         for path in (config_path, weights_path):

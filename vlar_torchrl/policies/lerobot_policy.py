@@ -64,6 +64,7 @@ from torchrl.data.vla import (
     STATE_KEY,
 )
 
+from vlar_torchrl.checks import check_device
 from vlar_torchrl.search.counter_rng import normal, stream_key
 
 from .lerobot_folder import (
@@ -254,6 +255,7 @@ class LeRobotPolicy(TensorDictModuleBase):
         """
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+        device = check_device(device, f"the LeRobot policy {str(path)!r}")
         folder = resolve_pretrained_folder(path)
         for name in (WEIGHTS_NAME, PREPROCESSOR_NAME, POSTPROCESSOR_NAME):
             if not (folder / name).is_file():

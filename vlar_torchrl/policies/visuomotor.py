@@ -41,6 +41,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.vla import VLAWrapperBase
 
+from vlar_torchrl.checks import check_device
 from vlar_torchrl.encoders import conv_encoder
 from vlar_torchrl.pretrained import PretrainedMixin
 
@@ -165,6 +166,7 @@ class VisuomotorPolicy(PretrainedMixin, VLAWrapperBase):
     config_class = VisuomotorConfig
 
     def __init__(self, config: VisuomotorConfig | None = None, *, device=None):
+        device = check_device(device, "VisuomotorPolicy")
         config = config or VisuomotorConfig()
         config.validate()
         super().__init__(

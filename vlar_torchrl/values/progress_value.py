@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data.vla import IMAGE_KEY, STATE_KEY
 
+from vlar_torchrl.checks import check_device
 from vlar_torchrl.encoders import conv_encoder
 from vlar_torchrl.pretrained import PretrainedMixin
 
@@ -125,6 +126,7 @@ class ProgressValue(PretrainedMixin, TensorDictModuleBase):
     config_class = ProgressValueConfig
 
     def __init__(self, config: ProgressValueConfig | None = None, *, device=None):
+        device = check_device(device, "ProgressValue")
         super().__init__()
         config = config or ProgressValueConfig()
         config.validate()

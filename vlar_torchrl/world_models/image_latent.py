@@ -76,6 +76,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules.models.model_based import ObsDecoder, ObsEncoder
 
+from vlar_torchrl.checks import check_device
 from vlar_torchrl.pretrained import PretrainedMixin
 
 __all__ = ["ImageLatentModel", "ImageWorldModel", "ImageWorldModelConfig"]
@@ -382,6 +383,7 @@ class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
     config_class = ImageWorldModelConfig
 
     def __init__(self, config: ImageWorldModelConfig | None = None, *, device="cpu"):
+        device = check_device(device, "ImageWorldModel")
         config = config or ImageWorldModelConfig()
         nets = ImageLatentModel(config)
         super().__init__(_Transition(nets), device=device, batch_size=torch.Size([]))

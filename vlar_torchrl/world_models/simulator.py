@@ -27,7 +27,7 @@ from torchrl.data import NonTensor
 from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from vlar_torchrl.checks import state_dtype_message
+from vlar_torchrl.checks import check_device, state_dtype_message
 
 __all__ = ["SimulatorTransition", "SimulatorWorldModel"]
 
@@ -271,6 +271,7 @@ class SimulatorWorldModel(ModelBasedEnvBase):
         pool_size: int = 32,
         device: torch.device | str = "cpu",
     ):
+        device = check_device(device, "SimulatorWorldModel")
         transition = SimulatorTransition(
             env, state_key=state_key, reward_reduction=reward_reduction, pool_size=pool_size
         )

@@ -30,6 +30,7 @@ from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from vlar_torchrl.checks import check_device
 from vlar_torchrl.pretrained import PretrainedMixin
 
 __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
@@ -173,6 +174,7 @@ class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
     config_class = StateEnsembleConfig
 
     def __init__(self, config: StateEnsembleConfig | None = None, *, device="cpu"):
+        device = check_device(device, "StateEnsembleWorldModel")
         config = config or StateEnsembleConfig()
         ensemble = StateEnsemble(config)
         super().__init__(_Transition(ensemble), device=device, batch_size=torch.Size([]))
