@@ -328,3 +328,20 @@ def test_a_device_the_machine_lacks_is_named_with_the_fix(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="'gpu' is not a device name"):
         check_device("gpu")
     assert check_device("cpu") == torch.device("cpu") and check_device(None) is None
+
+
+def test_a_lerobot_policy_keeps_its_action_queue_inside_the_reasoner(tmp_path):
+    from test_lerobot_policy import SIZE, _diffusion_folder
+
+    from vlar_torchrl.policies.lerobot_policy import LeRobotPolicy
+
+    folder = _diffusion_folder(tmp_path / "ddpm")
+
+    def rollout(policy):
+        env = make_env("reach", image_size=SIZE, return_sim_state=True)
+        return _seeded(env, policy, 6)
+
+    alone = rollout(LeRobotPolicy.from_pretrained(folder))
+    reasoned = rollout(_mw_reasoner(LeRobotPolicy.from_pretrained(folder), num_samples=8))
+    assert reasoned["reasoner", "searched"].all()
+    assert torch.equal(reasoned["action"], alone["action"])  # alpha = 1: the base's actions
