@@ -192,6 +192,7 @@ class VLAReasoner(TensorDictModuleBase):
         self.searches = 0
         self.fallbacks = 0
         self._warned_fallback = False
+        self._weights_checked = False
         self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
         self.out_keys = [action_key] + [("reasoner", key) for key in keys]
 
@@ -416,7 +417,7 @@ class VLAReasoner(TensorDictModuleBase):
             cause = self._fallback_cause(roots[fallback.to(roots.device)], stats)
             if cause is not None:
                 self._warned_fallback = True
-                warnings.warn(cause, RuntimeWarning, stacklevel=4)
+                warnings.warn(cause, RuntimeWarning, stacklevel=2)
         return fallback
 
     def _fallback_cause(self, roots: TensorDictBase, stats: TensorDictBase) -> str | None:
@@ -428,7 +429,8 @@ class VLAReasoner(TensorDictModuleBase):
             "so the search falls back to the base policy's action and the reasoner acts as "
             "the base policy alone"
         )
-        if isinstance(value, torch.nn.Module):
+        if isinstance(value, torch.nn.Module) and not self._weights_checked:
+            self._weights_checked = True  # once: a large value's scan costs milliseconds
             bad = [
                 name
                 for name, t in (*value.named_parameters(), *value.named_buffers())
