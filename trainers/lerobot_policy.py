@@ -40,6 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from vlar_torchrl.data import check_dataset_files
+
 from .run_dir import RunDir
 
 __all__ = ["TrainLeRobotConfig", "lerobot_train_args", "resume_args", "train_lerobot"]
@@ -372,6 +374,7 @@ def train_lerobot(cfg: TrainLeRobotConfig, *, progress: bool = True) -> dict:
             f"{data} is not a LeRobot dataset folder (no meta/info.json); make one with "
             "`vlar collect --out DIR`"
         )
+    check_dataset_files(data)  # a missing or truncated file: named, not "cannot download"
     run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
     model_dir, metrics_path = run.partial / "pretrained_model", run.partial / METRICS
     if not (metrics_path.is_file() and model_dir.is_dir()):  # else: done, killed at the end
