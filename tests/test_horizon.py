@@ -231,6 +231,7 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
         ({"scales": (0.0,)}, "scales must be finite numbers > 0"),
         ({"source": "grid"}, "source must be one of"),
         ({"leaf_score": "mean"}, "leaf_score must be one of"),
+        ({"continue_with": "expert"}, "continue_with must be"),
         ({"correction_dims": (5,)}, "correction_dims"),
     ],
 )
@@ -325,8 +326,10 @@ def _row_by_row_imagine(world_model, policy, value, start, steps, **kw):
     )
 
 
-@pytest.mark.parametrize("source", ["directions", "kde"])
-def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source):
+@pytest.mark.parametrize(
+    "source, continue_with", [("directions", "base"), ("kde", "base"), ("directions", "correction")]
+)
+def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source, continue_with):
     """Seeded: the batched search (rollouts of all roots and children at once, rows leaving
     the batch as they end) chooses the same correction, with the same child Q, bit for bit,
     as the same search whose rollouts are computed one row at a time by a plain loop."""
@@ -334,7 +337,9 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source):
 
     torch.manual_seed(0)
     world = PointMassWorld(done_within=0.15)  # corrections towards the goal end rollouts
-    options = dict(num_expansions=4, max_depth=2, scales=(0.15, 0.3), seed=7)
+    options = dict(
+        num_expansions=4, max_depth=2, scales=(0.15, 0.3), seed=7, continue_with=continue_with
+    )
     if source == "kde":
         options.update(source="kde", visit_prior="kde", num_samples=24)
     config = HorizonConfig(
@@ -355,3 +360,30 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source):
     full = config.num_expansions * config.num_children * (config.horizon + config.continuation)
     assert bool((stats["world_model_steps"] < full).any())
     assert bool((stats["chosen"] > 0).any())
+
+
+@pytest.mark.parametrize("continue_with, held", [("base", 3), ("correction", 3 + 4)])
+def test_continue_with_sets_how_long_the_correction_is_held(monkeypatch, continue_with, held):
+    """``continue_with="correction"`` keeps each child's correction on during its R
+    continuation steps; ``"base"`` lets the base act alone after the H-step edge. Holding
+    it moves the children's scores (the biased base drifts back without it)."""
+    import vlar_torchrl.search.horizon as horizon
+
+    seen = []
+
+    def recording(*args, **kw):
+        seen.append(kw["correction_steps"])
+        return imagine(*args, **kw)
+
+    monkeypatch.setattr(horizon, "imagine", recording)
+    planner, _ = _toy_planner(num_expansions=1, max_depth=1, continue_with=continue_with)
+    q = planner.search(_toy_roots([[0.0, 0.0]]))[1]["child_q"]
+    assert seen == [held]
+    other, _ = _toy_planner(
+        num_expansions=1,
+        max_depth=1,
+        continue_with="base" if continue_with == "correction" else "correction",
+    )
+    q_other = other.search(_toy_roots([[0.0, 0.0]]))[1]["child_q"]
+    assert torch.equal(q[:, 0], q_other[:, 0])  # child 0 has no correction to hold
+    assert not torch.equal(q[:, 1:], q_other[:, 1:])

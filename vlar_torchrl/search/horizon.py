@@ -84,6 +84,9 @@ class HorizonConfig:
         keep_previous: child 1 is the node's own correction (at the root, the one the
             previous decision executed).
         leaf_score: ``"max"`` or ``"last"`` value along edge and continuation.
+        continue_with: what acts during the R continuation steps: ``"base"`` (the base
+            policy alone) or ``"correction"`` (the base with the child's correction still
+            held, the commitment the next decision's child 1 keeps on the table).
         exploration: c of eq. 5.
         q_normalization: ``"minmax"`` or ``"none"`` (see :class:`MCTSConfig`).
         visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
@@ -103,6 +106,7 @@ class HorizonConfig:
     correction_dims: tuple[int, ...] | None = (0, 1, 2)
     keep_previous: bool = True
     leaf_score: str = "max"
+    continue_with: str = "base"
     exploration: float = 1.0 / math.sqrt(2.0)
     q_normalization: str = "minmax"
     visit_prior: str = "uniform"
@@ -127,6 +131,10 @@ class HorizonConfig:
             raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
         if self.leaf_score not in LEAF_SCORES:
             raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {self.leaf_score!r}")
+        if self.continue_with not in ("base", "correction"):
+            raise ValueError(
+                f'continue_with must be "base" or "correction", got {self.continue_with!r}'
+            )
         phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
         if self.visit_prior == "kde" and self.source != "kde":
             raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
@@ -354,7 +362,8 @@ class HorizonPlanner(RootPlannerBase):
                 starts,
                 cfg.horizon + cfg.continuation,
                 correction=corrections.reshape(r * k, -1),
-                correction_steps=cfg.horizon,
+                correction_steps=cfg.horizon
+                + (cfg.continuation if cfg.continue_with == "correction" else 0),
                 record_at=cfg.horizon,
                 state_keys=state_leaves,
                 context_keys=self.context_keys,
