@@ -342,7 +342,8 @@ class HorizonPlanner(RootPlannerBase):
             starts,
             cfg.horizon + cfg.continuation,
             correction=corrections.reshape(r * k, -1),
-            correction_steps=cfg.horizon,
+            correction_steps=cfg.horizon
+            + (cfg.continuation if cfg.continue_with == "correction" else 0),
             record_at=cfg.horizon,
             state_keys=state.state_leaves,
             context_keys=self.context_keys,
