@@ -238,7 +238,7 @@ def test_the_reasoner_runs_each_planner_through_the_contract():
 
 
 #: modules over the limit whose split is another change's (remove them once split)
-PENDING_SPLITS = {"vlar_torchrl/reasoner.py"}
+PENDING_SPLITS: set[str] = set()
 
 
 def module_lines() -> dict[str, int]:

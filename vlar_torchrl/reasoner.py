@@ -25,7 +25,6 @@ Examples:
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -34,6 +33,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from .checks import state_dtype_message
+from .reasoner_fallback import record_fallback
+from .reasoner_state import base_state as handed_back
+from .reasoner_state import snapshot
 from .search import MCTSConfig, MCTSPlanner
 from .search.bounds import action_bounds
 from .search.counter_rng import stream_key
@@ -188,7 +190,7 @@ class VLAReasoner(TensorDictModuleBase):
         keys = ["proposal", "chunk", "chunk_step", "decision", "searched", "search"]
         if self.acts_by == "correction":
             keys.append("correction")
-        #: searches run and searches that fell back to the proposal (see ``_fallback``)
+        #: searches run and searches that fell back (see :mod:`.reasoner_fallback`)
         self.searches = 0
         self.fallbacks = 0
         self._warned_fallback = False
@@ -257,7 +259,7 @@ class VLAReasoner(TensorDictModuleBase):
         if bool(need.any()):
             rows = need.nonzero().squeeze(1)
             whole = bool(need.all())
-            before = self._snapshot(td)
+            before = snapshot(td)
             sub = td if whole else td[rows]
             sub = self.base_policy(sub)
             base_state = self._base_state(td, sub, before, None if whole else rows)
@@ -284,7 +286,7 @@ class VLAReasoner(TensorDictModuleBase):
                 alpha = self.alpha
                 # eq. 1: a = alpha a_VLA + (1 - alpha) a_Reasoner
                 injected = alpha * a_vla + (1.0 - alpha) * action.to(device).reshape(a_vla.shape)
-                fallback = self._fallback(roots, sub_stats, device)
+                fallback = record_fallback(self, roots, sub_stats, device)
                 if fallback is not None:
                     # a fallback executes the proposal itself, not alpha a + (1 - alpha) a
                     keep = fallback.reshape(-1, *[1] * (injected.dim() - 1))
@@ -331,7 +333,7 @@ class VLAReasoner(TensorDictModuleBase):
         decision[start] = 0
         since[start] = H
         correction[start] = 0.0
-        before = self._snapshot(td)
+        before = snapshot(td)
         base = self.base_policy(td.clone(recurse=False))
         base_state = self._base_state(td, base, before, None)
         a_vla = base.get(self.action_key)
@@ -357,7 +359,7 @@ class VLAReasoner(TensorDictModuleBase):
                 roots.set(("reasoner", "rng_key"), self._rng_key(roots, decision[srow]))
                 self._check_state_dtypes(roots)
                 found, sub_stats = self.planner.search(roots)
-                self._fallback(roots, sub_stats, device)  # its correction is zero
+                record_fallback(self, roots, sub_stats, device)  # its correction is zero
                 chosen[do_search] = found.to(device=device, dtype=correction.dtype)
                 stats[srow] = sub_stats.to(device)
                 searched[srow] = True
@@ -399,83 +401,6 @@ class VLAReasoner(TensorDictModuleBase):
                 state_dtype_message(name, got, want, type(model).__name__, where="the env")
             )
 
-    def _fallback(
-        self, roots: TensorDictBase, stats: TensorDictBase, device
-    ) -> torch.Tensor | None:
-        """The planner's ``fallback`` flags ``[R]`` (None if it writes none), counted in
-        :attr:`fallbacks`; the first fallback whose cause is not the time budget raises a
-        warning naming it (a value with NaN weights makes every search fall back, and the
-        reasoner then acts as the base policy alone)."""
-        fallback = stats.get("fallback", None)
-        self.searches += roots.batch_size[0]
-        if fallback is None:
-            return None
-        fallback = fallback.to(device).reshape(-1).bool()
-        count = int(fallback.sum())
-        self.fallbacks += count
-        if count and not self._warned_fallback:
-            cause = self._fallback_cause(roots[fallback.to(roots.device)], stats)
-            if cause is not None:
-                self._warned_fallback = True
-                warnings.warn(cause, RuntimeWarning, stacklevel=2)
-        return fallback
-
-    def _fallback_cause(self, roots: TensorDictBase, stats: TensorDictBase) -> str | None:
-        """Why the search fell back at ``roots`` (a message with the fix), or None for a
-        time budget that ran out before the root was expanded."""
-        value = getattr(self.planner, "value", None)
-        world_model = getattr(self.planner, "world_model", None)
-        then = (
-            "so the search falls back to the base policy's action and the reasoner acts as "
-            "the base policy alone"
-        )
-        if isinstance(value, torch.nn.Module) and not self._weights_checked:
-            self._weights_checked = True  # once: a large value's scan costs milliseconds
-            bad = [
-                name
-                for name, t in (*value.named_parameters(), *value.named_buffers())
-                if t.is_floating_point() and not bool(torch.isfinite(t).all())
-            ]
-            if bad:
-                more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
-                return (
-                    f"the reasoner's value {_describe(value)} has non-finite weights "
-                    f"({', '.join(bad[:3])}{more}): its state values are NaN, {then}; load "
-                    "a valid value (its saved folder, or train it again with `vlar train "
-                    "value`) or use the oracle value"
-                )
-        proposal = roots.get(("reasoner", "proposal"), None)
-        if proposal is not None and not bool(torch.isfinite(proposal).all()):
-            return (
-                f"the base policy {_describe(self.base_policy)} proposed non-finite "
-                f"actions, {then}; check the base policy's weights and inputs"
-            )
-        budget = getattr(getattr(self.planner, "config", None), "time_budget_s", None)
-        if budget is not None:
-            return None  # a deadline (documented): the best action found so far
-        if isinstance(value, TensorDictModuleBase):
-            try:
-                keys = [k for k in value.in_keys if k in roots.keys(True, True)]
-                scored = value(roots.select(*keys).clone()).get("state_value", None)
-            except Exception:  # noqa: BLE001 - a diagnosis only; the warning below holds
-                scored = None
-            if scored is not None and not bool(torch.isfinite(scored).all()):
-                return (
-                    f"the reasoner's value {_describe(value)} returns non-finite state "
-                    f"values, {then}; check the value's weights and inputs, or use the "
-                    "oracle value"
-                )
-        return (
-            f"the reasoner's world model {_describe(world_model)} or value "
-            f"{_describe(value)} returned non-finite numbers, {then}; check their weights "
-            "and inputs"
-        )
-
-    @staticmethod
-    def _snapshot(td: TensorDictBase) -> dict:
-        """The tensors of ``td`` by key (references, no copy), before the base policy runs."""
-        return {key: td.get(key) for key in td.keys(True, True)}
-
     def _base_state(
         self,
         td: TensorDictBase,
@@ -483,40 +408,10 @@ class VLAReasoner(TensorDictModuleBase):
         before: dict,
         rows: torch.Tensor | None,
     ) -> TensorDictBase:
-        """What the base policy wrote, as a tensordict of ``td``'s batch size: its state
-        (LeRobot's action queue, a ``MultiStepActorWrapper``'s cache and counter) must
-        reach the caller's tensordict, or a stateful base restarts at every step.
-
-        ``called`` is the tensordict the base ran on (``td`` itself, a shallow copy, or
-        the rows ``rows`` of ``td``); the entries kept are those it created, those it
-        declares in its ``out_keys``, and (on all rows) those whose tensor it replaced;
-        the reasoner's own outputs are left out (it writes them). On some rows, the other
-        rows keep their former values (zeros for an entry they do not have)."""
-        declared = set()
-        for key in getattr(self.base_policy, "out_keys", ()):
-            declared.add(key if isinstance(key, str) or len(key) > 1 else key[0])
-        own = set(self.out_keys)
-        out = td.empty()
-        for key in called.keys(True, True):
-            if key in own or (not isinstance(key, str) and key[0] == "reasoner"):
-                continue
-            value = called.get(key)
-            old = before.get(key)
-            if rows is not None and not isinstance(value, torch.Tensor):
-                continue  # a string the base copied through: nothing to scatter
-            if old is not None and key not in declared and (rows is not None or value is old):
-                continue
-            if rows is not None:
-                if old is not None and old.shape[1:] == value.shape[1:]:
-                    full = old.clone()
-                else:
-                    full = torch.zeros(
-                        td.batch_size[0], *value.shape[1:], dtype=value.dtype, device=value.device
-                    )
-                full[rows] = value
-                value = full
-            out.set(key, value)
-        return out
+        """What the base policy wrote, on ``td``'s batch size, so that its state reaches
+        the caller (see :func:`~vlar_torchrl.reasoner_state.base_state`)."""
+        declared = getattr(self.base_policy, "out_keys", ())
+        return handed_back(td, called, before, rows, declared=declared, own=self.out_keys)
 
     def _rng_key(self, roots: TensorDictBase, decision: torch.Tensor) -> torch.Tensor:
         n = roots.batch_size[0]
@@ -525,12 +420,3 @@ class VLAReasoner(TensorDictModuleBase):
         else:
             episode = torch.zeros(n, dtype=torch.long, device=decision.device)
         return stream_key(episode.to(decision.device), decision)
-
-
-def _describe(module) -> str:
-    """A module's class, and the class it wraps (``TensorDictModule(Linear)``)."""
-    if module is None:
-        return "(none)"
-    inner = getattr(module, "module", None)
-    name = type(module).__name__
-    return f"{name}({type(inner).__name__})" if isinstance(inner, torch.nn.Module) else name
