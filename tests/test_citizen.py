@@ -133,6 +133,56 @@ def test_a_value_with_nan_weights_warns_once_and_executes_the_exact_base_action(
     assert torch.equal(td["action"], td["reasoner", "proposal"].clamp(-1, 1))
 
 
+def test_vlar_eval_counts_the_fallbacks_of_a_value_with_nan_weights(tmp_path, capsys):
+    """Through the real runner: results.json and the table count the searched decisions
+    and their fallbacks per task, one warning line says most searches fell back, a
+    resumed run reads the counts back from its log, and a sound value shows 0."""
+    import json
+
+    from vlar_torchrl.envs import MetaWorldConfig
+
+    from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+
+    broken = ProgressValue(ProgressValueConfig(input="state", hidden=8))
+    with torch.no_grad():
+        broken.head[0].weight.fill_(float("nan"))
+    broken.save_pretrained(tmp_path / "nan-value")
+
+    def run(value, name):
+        args = {"value": value, "planner": "paper", "proposal": "gaussian", "search": TINY}
+        cfg = EvalConfig(
+            policy="reasoner",
+            policy_args=json.dumps(args),
+            suite="reach",
+            episodes=1,
+            num_envs=1,
+            log_images=False,
+            env=MetaWorldConfig(render=False, max_steps=6),
+            out=tmp_path / name,
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the reasoner's own warning
+            result = evaluate(cfg, progress=False)
+        return result, json.loads((cfg.out / "results.json").read_text()), capsys.readouterr()
+
+    result, saved, printed = run(str(tmp_path / "nan-value"), "nan")
+    for block in (saved["tasks"]["reach-v3"], saved["overall"], result["overall"]):
+        assert (block["searches"], block["fallbacks"]) == (6, 6)
+    table = format_table(result).splitlines()
+    assert table[0].split()[-2:] == ["searches", "fallbacks"]
+    assert table[2].split()[-2:] == ["6", "6"] and table[-1].split()[-2:] == ["6", "6"]
+    alarms = [line for line in printed.err.splitlines() if line.startswith("vlar: warning")]
+    assert len(alarms) == 1 and "6 of 6 searches (reach-v3: 6/6)" in alarms[0], printed.err
+    again, _, printed = run(str(tmp_path / "nan-value"), "nan")  # resumed: nothing to run
+    assert again["tasks"] == result["tasks"] and "6 of 6" in printed.err
+
+    result, saved, printed = run("oracle", "oracle")
+    assert (saved["overall"]["searches"], saved["overall"]["fallbacks"]) == (6, 0)
+    assert format_table(result).splitlines()[-1].split()[-2:] == ["6", "0"]
+    assert "vlar: warning" not in printed.err
+
+
 # ------------------------------------------------------------------ 3. damaged datasets
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):

@@ -13,10 +13,12 @@ batches). A run writes into its output folder:
 * ``eval.mcap`` - every episode (camera, state, action, reward, success per step, and a
   summary per episode), see :mod:`vlar_torchrl.evaluation.mcap_log`;
 * ``results.json`` - success per task and overall with 95% Wilson intervals, mean episode
-  length and steps per second, written once the run finished. It is strict JSON: a number
-  that is not finite (the success rate of a task without episodes, the mean length and
-  speed of a run whose episodes all failed) is written as ``null``; :func:`evaluate`
-  returns it as NaN;
+  length and steps per second, and the reasoner's searches and their fallbacks to the
+  base policy's action (see :mod:`~vlar_torchrl.evaluation.summary`; more than half
+  fallen back in a task prints one warning line), written once the run finished. It is
+  strict JSON: a number that is not finite (the success rate of a task without episodes,
+  the mean length and speed of a run whose episodes all failed) is written as ``null``;
+  :func:`evaluate` returns it as NaN;
 * ``.lock`` - held (``fcntl.flock``) while a run writes the folder, so a second run on the
   same folder is refused at once (naming the first run's process id) instead of losing
   episodes; the OS releases it when the run ends, however it ends.
@@ -71,8 +73,7 @@ from .mcap_log import (
     recorded_episodes,
 )
 from .policy_env import policy_env_config
-from .stats import wilson_interval
-from .tables import text_table
+from .summary import fallback_warning, format_table, search_counts, summarise
 
 __all__ = [
     "EvalConfig",
@@ -334,51 +335,6 @@ def _check_out_dir(cfg: EvalConfig) -> tuple[bool, list[dict]]:
     return False, finished
 
 
-def summarise(episodes: list[dict], tasks: list[str]) -> dict:
-    """Per-task and overall success (95% Wilson interval), length and speed."""
-
-    def block(eps: list[dict]) -> dict:
-        n = len(eps)
-        wins = sum(e["success"] for e in eps)
-        lo, hi = wilson_interval(wins, n)
-        ran = [e for e in eps if not e.get("error")]  # a failed job ran no steps
-        steps = sum(e["length"] for e in ran)
-        seconds = sum(e["wall_time_s"] for e in ran)
-        return {
-            "episodes": n,
-            "successes": wins,
-            "success_rate": wins / n if n else float("nan"),
-            "ci95": [lo, hi],
-            "errors": sum(1 for e in eps if e.get("error")),
-            "mean_length": steps / len(ran) if ran else float("nan"),
-            "steps_per_second": steps / seconds if seconds else float("nan"),
-        }
-
-    per_task = {t: block([e for e in episodes if e["task"] == t]) for t in tasks}
-    return {"tasks": per_task, "overall": block(episodes)}
-
-
-def format_table(result: dict) -> str:
-    errors = bool(result["overall"].get("errors"))  # the column only when a job failed
-    rows = [("task", "episodes", "success", "95% CI", "mean length", "steps/s")]
-    rows[0] += ("errors",) * errors
-    items = list(result["tasks"].items()) + [("overall", result["overall"])]
-    for name, r in items:
-        lo, hi = r["ci95"]
-        rows.append(
-            (
-                name,
-                str(r["episodes"]),
-                f"{100 * r['success_rate']:.1f}%",
-                f"[{100 * lo:.1f}, {100 * hi:.1f}]",
-                f"{r['mean_length']:.1f}",
-                f"{r['steps_per_second']:.0f}",
-            )
-            + (str(r.get("errors", 0)),) * errors
-        )
-    return text_table(rows[0], rows[1:], total=True)
-
-
 def evaluate(cfg: EvalConfig, *, progress: bool = True) -> dict:
     """Run (or resume) the evaluation ``cfg`` and return its results (also in results.json).
 
@@ -431,6 +387,9 @@ def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
     result["config"] = cfg.to_json()
     result["env_used"] = dataclasses.asdict(env_cfg)  # with the policy's requirements
     _write_json(out / "results.json", result)
+    warning = fallback_warning(result)
+    if warning is not None:
+        print(warning, file=sys.stderr)
     return result
 
 
@@ -465,5 +424,6 @@ def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome
             f"expected {summary['episode_seed']}"
         )
     summary.update(payload)
+    summary.update(search_counts(arrays["search"]))  # the reasoner's; 0 for other policies
     log.write_episode(summary, **arrays)
     return summary
