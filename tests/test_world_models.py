@@ -87,8 +87,8 @@ def test_done_rows_are_not_stepped_and_reset_restores():
     assert out["done"][0, 0].item() and not out["done"][0, 1].item()
     back = model.reset(roots.select("sim_state"))
     assert torch.equal(back["observation", "state"], roots["observation", "state"])
-    with pytest.raises(KeyError, match="sim_state"):
-        model.reset(TensorDict({}, [1]))
+    # no states given: new episodes of the env (tests/test_world_model_envs.py)
+    assert model.reset(TensorDict({}, [1]))["sim_state"].shape == (1, 512)
 
 
 def test_bad_input():

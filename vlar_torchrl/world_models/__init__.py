@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .image_latent import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
+from .initial_states import InitialStates
 from .pretrained import WORLD_MODEL_FORMATS, load_world_model
 from .simulator import SimulatorTransition, SimulatorWorldModel
 from .state_ensemble import StateEnsemble, StateEnsembleConfig, StateEnsembleWorldModel
@@ -11,6 +12,7 @@ __all__ = [
     "ImageLatentModel",
     "ImageWorldModel",
     "ImageWorldModelConfig",
+    "InitialStates",
     "SimulatorTransition",
     "SimulatorWorldModel",
     "StateEnsemble",

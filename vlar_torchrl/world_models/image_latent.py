@@ -79,6 +79,8 @@ from torchrl.modules.models.model_based import ObsDecoder, ObsEncoder
 from vlar_torchrl.checks import check_device
 from vlar_torchrl.pretrained import PretrainedMixin
 
+from .initial_states import SampledReset
+
 __all__ = ["ImageLatentModel", "ImageWorldModel", "ImageWorldModelConfig"]
 
 IMAGE = ("observation", "image")
@@ -367,7 +369,7 @@ class _Transition(TensorDictModuleBase):
         return td
 
 
-class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
+class ImageWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` imagining frames (eq. 3 on visual states).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
@@ -375,6 +377,11 @@ class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
     ``success_threshold``. Train it with ``vlar train image-world-model``; load it with
     :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the networks'
     weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
+
+    ``reset(td)`` encodes the frames of ``td``; ``reset()`` without them draws them from
+    ``initial_states`` (a TensorDict ``[N]`` of ``("observation", "image")``, with
+    ``("observation", "state")`` for a model that predicts the state; also
+    :meth:`set_initial_states` on a loaded model), seeded by ``set_seed``.
     """
 
     pretrained_format = "vlar_torchrl.ImageWorldModel"
@@ -382,7 +389,9 @@ class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
     pretrained_hint = "train one with `vlar train image-world-model`"
     config_class = ImageWorldModelConfig
 
-    def __init__(self, config: ImageWorldModelConfig | None = None, *, device="cpu"):
+    def __init__(
+        self, config: ImageWorldModelConfig | None = None, *, device="cpu", initial_states=None
+    ):
         device = check_device(device, "ImageWorldModel")
         config = config or ImageWorldModelConfig()
         nets = ImageLatentModel(config)
@@ -405,6 +414,7 @@ class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
         self.reward_spec = Unbounded(shape=(1,))
         flag = Categorical(2, shape=(1,), dtype=torch.bool)
         self.full_done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
+        self.set_initial_states(initial_states)
 
     @property
     def networks(self) -> ImageLatentModel:
@@ -414,11 +424,9 @@ class ImageWorldModel(PretrainedMixin, ModelBasedEnvBase):
         return self.networks
 
     def _reset(self, tensordict=None, **kwargs):
-        if tensordict is None or IMAGE not in tensordict.keys(True, True):
-            raise KeyError(
-                "ImageWorldModel.reset encodes the frames to start from, under "
-                "('observation', 'image'); it does not sample initial states"
-            )
+        tensordict = self._roots(
+            tensordict, IMAGE, "the frames to start from under ('observation', 'image')"
+        )
         cfg = self.config
         batch = tensordict.batch_size
         image = tensordict.get(IMAGE)

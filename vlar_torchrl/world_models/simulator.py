@@ -17,6 +17,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from typing import Callable
 
@@ -28,6 +29,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from vlar_torchrl.checks import check_device, state_dtype_message
+
+from .initial_states import SampledReset
 
 __all__ = ["SimulatorTransition", "SimulatorWorldModel"]
 
@@ -235,16 +238,20 @@ _TRUE = torch.ones(1, dtype=torch.bool)
 _FLAGS = ("done", "terminated", "truncated")
 
 
-class SimulatorWorldModel(ModelBasedEnvBase):
+class SimulatorWorldModel(SampledReset, ModelBasedEnvBase):
     """A TorchRL ``ModelBasedEnvBase`` whose dynamics are the real simulator.
 
     Given ``[B, k]`` candidate actions (or ``[B, k, H, A]`` chunks) from ``[B, k]`` exact
     states under ``"sim_state"``, ``step`` returns the ``[B, k]`` next observations (every
     observation key of ``env``, images included when ``env`` renders them), ``"reward"``,
     ``"success"`` and the done flags. ``reset(td)`` restores the states of ``td`` and
-    returns their observations. Its batch size is ``()``, so it accepts any leading shape,
-    which is what TorchRL's planners (``CEMPlanner``, ``MPPIPlanner``) and the MCTS planner
-    of :mod:`vlar_torchrl.search` pass it.
+    returns their observations; ``reset()`` without states starts new episodes of the env
+    (its own reset: ``"episode_seed"`` in ``td`` picks their layouts, else the env's
+    generator, which ``set_seed`` seeds) or draws them from ``initial_states``, so that
+    ``check_env_specs`` and ``rollout`` work as on any TorchRL env. Its batch size is
+    ``()``, so it accepts any leading shape, which is what TorchRL's planners
+    (``CEMPlanner``, ``MPPIPlanner``) and the MCTS planner of :mod:`vlar_torchrl.search`
+    pass it.
 
     It is the planner's test bed and the upper bound of learned world models: its
     predictions are exact.
@@ -259,6 +266,10 @@ class SimulatorWorldModel(ModelBasedEnvBase):
         reward_reduction: see :class:`SimulatorTransition`.
         pool_size: most envs kept when ``env`` is a factory.
         device: device of the outputs.
+        initial_states: where ``reset()`` without states draws them from: a TensorDict
+            ``[N]`` of ``"sim_state"`` (or an
+            :class:`~vlar_torchrl.world_models.initial_states.InitialStates`); ``None``:
+            the env's own reset.
     """
 
     def __init__(
@@ -270,6 +281,7 @@ class SimulatorWorldModel(ModelBasedEnvBase):
         state_key: str = "sim_state",
         pool_size: int = 32,
         device: torch.device | str = "cpu",
+        initial_states=None,
     ):
         device = check_device(device, "SimulatorWorldModel")
         transition = SimulatorTransition(
@@ -284,14 +296,16 @@ class SimulatorWorldModel(ModelBasedEnvBase):
             self.action_spec = single.expand(chunk_size, *single.shape).clone().to(self.device)
         self.chunk_size = chunk_size
         self.state_key = state_key
+        self.set_initial_states(initial_states)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if tensordict is None or self.state_key not in tensordict.keys():
-            raise KeyError(
-                f"SimulatorWorldModel.reset needs the states to start from under "
-                f"{self.state_key!r}; it does not sample initial states"
-            )
         transition: SimulatorTransition = self.world_model
+        given = tensordict is not None and self.state_key in tensordict.keys()
+        if not given and self.initial_states is None:
+            tensordict = self._new_episodes(tensordict)
+        tensordict = self._roots(
+            tensordict, self.state_key, f"the states to start from under {self.state_key!r}"
+        )
         states = transition._exact_states(tensordict.get(self.state_key))
         batch = tensordict.batch_size
         rows = [transition.observe(s).select(*transition._tensor_obs_keys) for s in states]
@@ -299,5 +313,30 @@ class SimulatorWorldModel(ModelBasedEnvBase):
         for key in transition._non_tensor_obs_keys:
             if key in tensordict.keys(True):
                 out.set(key, tensordict.get(key))
+            elif not given:  # drawn roots: the task's instruction (the same in every state)
+                out.set(key, self.observation_spec[key].zero(batch))
         out.update(self.full_done_spec.zero(batch))
         return out
+
+    def _new_episodes(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        """The first states of new episodes of the env, one per row of ``tensordict``
+        (the model's batch size for None), of the layouts its ``"episode_seed"`` names."""
+        env = self.world_model.env
+        batch = self.batch_size if tensordict is None else tensordict.batch_size
+        seeds = None
+        if tensordict is not None and "episode_seed" in tensordict.keys():
+            seeds = tensordict.get("episode_seed").reshape(-1, 1)
+        rows = []
+        for row in range(math.prod(batch)):
+            given = TensorDict({}, batch_size=[], device=env.device)
+            if seeds is not None:
+                given.set("episode_seed", seeds[row].to(env.device))
+            rows.append(env.reset(given).get(self.state_key))
+        states = torch.stack(rows).reshape(*batch, -1)
+        if tensordict is None:
+            return TensorDict({self.state_key: states}, batch_size=batch)
+        return tensordict.clone(recurse=False).set(self.state_key, states)
+
+    def _set_seed(self, seed: int | None) -> None:
+        super()._set_seed(seed)  # the initial states' generator, when given
+        self.world_model.env.set_seed(seed)

@@ -33,6 +33,8 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from vlar_torchrl.checks import check_device
 from vlar_torchrl.pretrained import PretrainedMixin
 
+from .initial_states import SampledReset
+
 __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
 STATE = ("observation", "state")
@@ -158,7 +160,7 @@ class _Transition(TensorDictModuleBase):
         return td
 
 
-class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
+class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` on ``("observation", "state")`` (eq. 3).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
@@ -166,6 +168,12 @@ class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
     ``success_threshold``. Train it with ``vlar train world-model``; load it with
     :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the ensemble's
     weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
+
+    ``reset(td)`` starts from the states of ``td``; ``reset()`` without them draws them
+    from ``initial_states`` (a TensorDict ``[N]`` of ``("observation", "state")``, or an
+    :class:`~vlar_torchrl.world_models.initial_states.InitialStates`; also
+    :meth:`set_initial_states` on a loaded model), seeded by ``set_seed``, so that
+    ``check_env_specs`` and ``rollout`` work as on any TorchRL env.
     """
 
     pretrained_format = "vlar_torchrl.StateEnsembleWorldModel"
@@ -173,7 +181,9 @@ class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
     pretrained_hint = "train one with `vlar train world-model`"
     config_class = StateEnsembleConfig
 
-    def __init__(self, config: StateEnsembleConfig | None = None, *, device="cpu"):
+    def __init__(
+        self, config: StateEnsembleConfig | None = None, *, device="cpu", initial_states=None
+    ):
         device = check_device(device, "StateEnsembleWorldModel")
         config = config or StateEnsembleConfig()
         ensemble = StateEnsemble(config)
@@ -196,6 +206,7 @@ class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=shape)
         self.reward_spec = Unbounded(shape=(1,))
+        self.set_initial_states(initial_states)
 
     @property
     def ensemble(self) -> StateEnsemble:
@@ -205,11 +216,7 @@ class StateEnsembleWorldModel(PretrainedMixin, ModelBasedEnvBase):
         return self.ensemble
 
     def _reset(self, tensordict=None, **kwargs):
-        if tensordict is None or STATE not in tensordict.keys(True, True):
-            raise KeyError(
-                "StateEnsembleWorldModel.reset needs the states to start from under "
-                "('observation', 'state'); it does not sample initial states"
-            )
+        tensordict = self._roots(tensordict, STATE, "the states to start from under " + str(STATE))
         out = tensordict.select(STATE).clone()
         out.set(STATE_STD, torch.zeros_like(out.get(STATE)))
         out.set("success", torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool))
