@@ -42,6 +42,7 @@ from vlar_torchrl.envs import MetaWorldConfig  # noqa: E402
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes  # noqa: E402
 from vlar_torchrl.evaluation.inspect_run import inspect_mcap  # noqa: E402
+from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
 PLANNERS = ("horizon", "mcts", "best-of-n", "cem", "mppi")
 #: the horizon search at B world-model steps per executed control step: (expansions, k,
@@ -57,8 +58,18 @@ def planner_options(planner: str, budget: int, noise: float) -> dict:
         if budget not in HORIZON_SHAPES:
             raise ValueError(f"horizon budgets are {sorted(HORIZON_SHAPES)}, got {budget}")
         expansions, k, h, r = HORIZON_SHAPES[budget]
-        search = {"num_expansions": expansions, "max_depth": expansions, "num_children": k}
-        return {"planner": "horizon", "horizon": {**search, "horizon": h, "continuation": r}}
+        shape = {
+            "num_expansions": expansions,
+            "max_depth": expansions,
+            "num_children": k,
+            "horizon": h,
+            "continuation": r,
+        }
+        # only what differs from the defaults: at its default budget the run is the
+        # reasoner's default search, the same run as bench/search_table.py's default row
+        defaults = HorizonConfig()
+        shape = {key: v for key, v in shape.items() if getattr(defaults, key) != v}
+        return {"planner": "horizon", **({"horizon": shape} if shape else {})}
     if planner == "mcts":
         if budget % 8:
             raise ValueError(f"mcts runs k = 8 children per level: budget {budget} is no multiple")

@@ -184,3 +184,16 @@ def test_killed_run_is_readable_and_resumes(tmp_path):
     assert results["overall"]["episodes"] == 12
     with open(out / "eval.mcap", "rb") as f:  # the resumed file is complete, with an index
         assert make_reader(f).get_summary().statistics.channel_message_counts
+
+
+def test_resume_compares_policy_options_as_json_not_text(tmp_out):
+    """The same policy options in another key order are the same run (a benchmark script
+    and the CLI may write them in different orders); another value is not."""
+    from vlar_torchrl.evaluation.runner import _difference
+
+    cfg = _small(tmp_out, log_images=False)
+    cfg.policy_args = json.dumps({"alpha": 0.0, "planner": "horizon"})
+    saved = {**cfg.to_json(), "policy_args": json.dumps({"planner": "horizon", "alpha": 0.0})}
+    assert _difference(saved, cfg) == ([], False)
+    saved["policy_args"] = json.dumps({"planner": "horizon", "alpha": 0.5})
+    assert _difference(saved, cfg)[0] == ["policy_args"]

@@ -280,8 +280,21 @@ def _difference(saved: dict, cfg: EvalConfig) -> tuple[list[str], bool]:
         grown = False
     if grown:
         saved["episodes"] = mine["episodes"]
+    # the policy's options are JSON: the order of their keys does not change results
+    for options in (saved, mine):
+        options["policy_args"] = _parsed_options(options.get("policy_args"))
     diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
     return diff, grown
+
+
+def _parsed_options(text):
+    """``policy_args`` as the object it encodes (key order aside), else unchanged."""
+    if not isinstance(text, str):
+        return text
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def _check_out_dir(cfg: EvalConfig) -> tuple[bool, list[dict]]:
