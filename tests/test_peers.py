@@ -215,3 +215,30 @@ def test_mpc_plans_that_end_early_are_scored_where_they_ended(method):
     roots["observation", "state"] = torch.full((3, 2), 0.3)  # many plans end at step 1
     action = planner(roots)["reasoner", "action"]
     assert action.shape == (3, 2) and bool(torch.isfinite(action).all())
+
+
+@pytest.mark.parametrize("method", ["cem", "mppi"])
+def test_mpc_with_a_value_that_scores_nothing_falls_back_to_the_proposal(method):
+    """A value whose every score is NaN (say, NaN weights) leaves no finite plan: the
+    search is a fallback, and the reasoner executes the base action exactly; a value with
+    one finite score per root is no fallback."""
+    nan_value = TensorDictModule(
+        lambda s: torch.full((*s.shape[:-1], 1), float("nan")),
+        in_keys=[("observation", "state")],
+        out_keys=["state_value"],
+    )
+    config = MPCConfig(method=method, num_candidates=4, top_k=2, optim_steps=2)
+    planner = MPCPlanner(PointMassWorld(), nan_value, config)
+    action, stats = planner.search(_roots())
+    assert stats["fallback"].all() and torch.equal(action, torch.full((3, 2), 0.1))
+    policy = TensorDictModule(
+        lambda s: torch.full((*s.shape[:-1], 2), 0.1),
+        in_keys=[("observation", "state")],
+        out_keys=["action"],
+    )
+    reasoner = VLAReasoner(policy, config=ReasonerConfig(alpha=0.3), planner=planner)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        td = reasoner(_roots().exclude("reasoner"))
+    assert torch.equal(td["action"], torch.full((3, 2), 0.1))
+    fine = MPCPlanner(PointMassWorld(), distance_value(), config)
+    assert not fine.search(_roots())[1]["fallback"].any()

@@ -200,7 +200,11 @@ class MPCPlanner(RootPlannerBase):
             torch.manual_seed(seed)
             offset = self.optimizer.planning(start_state)
         action = self.env.action_of(offset, start_state.get(("planner", "anchor")))
+        # no finite plan (an action that is not finite, or a value that scored no state
+        # of any plan, e.g. NaN weights): the reasoner falls back to the proposal
         fallback = ~torch.isfinite(action.reshape(batch, -1)).all(-1)
+        if self.env.scored.numel() == batch:
+            fallback |= ~self.env.scored.to(fallback.device)
         keep = fallback.reshape(batch, *[1] * len(self.action_shape))
         action = torch.where(keep, proposal, action)
         stats = self.empty_stats(batch)

@@ -112,6 +112,8 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         # ``("planner", "ended")``; a done would make TorchRL's rollouts reset it
         self.model_time_s = 0.0
         self.value_time_s = 0.0
+        #: ``[B]`` whether any plan from each root (the reset's batch) got a finite value
+        self.scored = torch.zeros(0, dtype=torch.bool)
 
     def action_of(self, offset: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         """The real action of offset ``u``: ``clip(anchor + action_scale * u)``."""
@@ -136,6 +138,8 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         out.set(VALUE, torch.zeros(*out.batch_size, 1, device=self.device))
         out.set(ENDED, torch.zeros(*out.batch_size, 1, dtype=torch.bool, device=self.device))
         out.update(self.full_done_spec.zero(out.batch_size))
+        rows = out.batch_size[0] if out.batch_dims else 1
+        self.scored = torch.zeros(rows, dtype=torch.bool, device=self.device)
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -148,6 +152,8 @@ class ValueDeltaEnv(ModelBasedEnvBase):
         value = self._score(nxt)
         before, ended = tensordict.get(VALUE), tensordict.get(ENDED)
         finite = torch.isfinite(value)
+        if self.scored.numel():  # the planners expand the roots' batch [B] to [B, plans]
+            self.scored |= finite.reshape(self.scored.numel(), -1).any(-1)
         # a non-finite prediction is no progress (the plan through it is not chosen); a
         # plan that ended earns nothing more and keeps its value
         reward = torch.where(finite, value - before, -torch.ones_like(value))
