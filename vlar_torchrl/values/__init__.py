@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from .latent_progress import LatentProgressValue
 from .oracle import OracleRewardValue
+from .outcome_labels import episode_outcomes, outcome_labels
 from .progress_labels import dense_progress_labels, keyframes, progress_labels
 from .progress_value import ProgressValue, ProgressValueConfig
 
@@ -13,6 +14,8 @@ __all__ = [
     "ProgressValue",
     "ProgressValueConfig",
     "dense_progress_labels",
+    "episode_outcomes",
     "keyframes",
+    "outcome_labels",
     "progress_labels",
 ]
