@@ -1,17 +1,31 @@
-"""Train the progress value network (sec. 3.4) on a LeRobot demonstration dataset.
+"""Train the value network (sec. 3.4) on LeRobot datasets, to one of two targets.
 
-Each demonstration is reduced to its keyframes (frames with visible change, see
-:mod:`vlar_torchrl.values.progress_labels`), kept frame t of T is labelled t / (T - 1),
-and a :class:`~vlar_torchrl.values.ProgressValue` is fitted with an MSE loss (eq. 7) on a
-split by episode. The run writes into ``<out>.partial`` (its config, periodic checkpoints)
-and renames it to ``out`` when finished, with ``model.safetensors``, ``config.json``
-(architecture and held-out metrics) and ``train_value_config.json``; the same command
+* ``target="progress"`` (the paper's, the default): each demonstration is reduced to its
+  keyframes (frames with visible change, see :mod:`vlar_torchrl.values.progress_labels`),
+  kept frame t of T is labelled t / (T - 1), and a
+  :class:`~vlar_torchrl.values.ProgressValue` is fitted with an MSE loss (eq. 7).
+* ``target="outcome"``: every frame of the demonstrations *and* of the base policy's own
+  rollouts (``rollouts``: successes and failures) is labelled with its discounted
+  Monte-Carlo return of success (:mod:`vlar_torchrl.values.outcome_labels`: ``gamma **
+  (T_s - t)`` before the first success at ``T_s``, 1 after it, 0 in a failed episode), and
+  the same network is fitted with a binary cross-entropy on its logit.
+
+Both split train and held-out data by episode. With ``rollouts``, the report gives the
+AUROC of the final outcome read from the value of the state at 0%, 25%, 50% and 75% of
+each (held-out) rollout episode, and at its last state. The run writes into
+``<out>.partial`` (its config, periodic checkpoints) and renames it to ``out`` when
+finished, with ``model.safetensors``, ``config.json`` (architecture and held-out
+metrics) and ``train_value_config.json``; the same command
 resumes an interrupted run from its last checkpoint.
 
 Examples:
     >>> from vlar_torchrl.trainers.value import TrainValueConfig
-    >>> TrainValueConfig().value.input
-    'state'
+    >>> TrainValueConfig().value.input, TrainValueConfig().target
+    ('state', 'progress')
+    >>> TrainValueConfig(target="outcome").validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: target "outcome" learns from the base policy's successes and failures: ...
 """
 
 from __future__ import annotations
@@ -20,17 +34,40 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 
 from vlar_torchrl.data import read_columns, read_images
-from vlar_torchrl.values import ProgressValue, ProgressValueConfig, progress_labels
+from vlar_torchrl.values import (
+    ProgressValue,
+    ProgressValueConfig,
+    episode_outcomes,
+    outcome_labels,
+    progress_labels,
+)
+from vlar_torchrl.values.outcome_labels import DEFAULT_GAMMA
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
-__all__ = ["TrainValueConfig", "auroc", "final_state_auroc", "spearman", "train_value"]
+__all__ = [
+    "FRACTIONS",
+    "TrainValueConfig",
+    "auroc",
+    "final_state_auroc",
+    "outcome_aurocs",
+    "spearman",
+    "train_value",
+]
 
 RUN_CONFIG = "train_value_config.json"
+TARGETS = ("progress", "outcome")
+#: where in each rollout episode the report reads the value (share of its frames)
+FRACTIONS = (0.0, 0.25, 0.5, 0.75)
+NEEDS_ROLLOUTS = (
+    'target "outcome" learns from the base policy\'s successes and failures: collect its '
+    "episodes with `vlar collect --policy P --keep all --out DIR` and pass --rollouts DIR"
+)
 
 
 @dataclass
@@ -42,10 +79,17 @@ class TrainValueConfig(TrainingOptions):
         out: the folder of the trained value (must not exist, unless resuming).
         value: the architecture (state or image input, encoder).
         min_change: visible change between kept frames (mean absolute difference; images
-            in [0, 1]); ``None``: 0.01 for images, 0.002 for states.
+            in [0, 1]); ``None``: 0.01 for images, 0.002 for states. ``progress`` only.
         rollouts: LeRobot datasets of the base policy's own episodes, successes and
             failures (``vlar collect --policy P --keep all``); when given, the report adds
-            the AUROC of the value of their final states for telling the two apart.
+            the AUROC of the value for telling the two apart, read at their final states
+            and at :data:`FRACTIONS` of each episode. ``outcome`` trains on them too.
+        target: the label: ``"progress"`` (sec. 3.4's t / (T - 1) on the demonstrations'
+            keyframes, MSE) or ``"outcome"`` (the discounted return of success on every
+            frame of ``data`` and ``rollouts``, binary cross-entropy; it needs rollouts
+            with failures).
+        gamma: the discount of ``outcome`` (see
+            :data:`~vlar_torchrl.values.outcome_labels.DEFAULT_GAMMA` for the choice).
     """
 
     data: Path = Path("data/mw-dev")
@@ -53,10 +97,26 @@ class TrainValueConfig(TrainingOptions):
     value: ProgressValueConfig = field(default_factory=ProgressValueConfig)
     min_change: float | None = None
     rollouts: tuple[Path, ...] = ()
+    target: Literal["progress", "outcome"] = "progress"
+    gamma: float = DEFAULT_GAMMA
 
     def validate(self) -> None:
         self.value.validate()
         self.validate_training()
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.target == "outcome" and not self.rollouts:
+            raise ValueError(NEEDS_ROLLOUTS)
+
+    def to_json(self) -> dict:
+        """The options as JSON; a ``progress`` run leaves out ``target`` and ``gamma``, so
+        its saved options are those of the runs before them (and resume across)."""
+        out = super().to_json()
+        if self.target == "progress" and self.gamma == DEFAULT_GAMMA:
+            del out["target"], out["gamma"]
+        return out
 
 
 def _ranks(x: torch.Tensor) -> torch.Tensor:
@@ -89,60 +149,130 @@ def auroc(scores: torch.Tensor, labels: torch.Tensor) -> float:
     return float((ranks[labels].sum() - pos * (pos + 1) / 2) / (pos * neg))
 
 
-def final_state_auroc(value: ProgressValue, roots) -> dict:
-    """How well ``value`` tells an episode's outcome from its last frame: the AUROC of the
-    value of each episode's final state (image or state, what the value reads), the
-    positives being the episodes that succeeded (``next.success`` at any frame).
+def outcome_aurocs(
+    value: ProgressValue,
+    frames: torch.Tensor,
+    episode: torch.Tensor,
+    success: torch.Tensor,
+    fractions: tuple[float, ...] = FRACTIONS,
+) -> dict:
+    """How well ``value`` tells an episode's outcome from one of its states.
 
-    ``roots``: LeRobot dataset folders of a policy's own rollouts (``vlar collect
-    --policy P --keep all``)."""
-    if value.config.input == "image":
-        cols = read_images(roots, extra=["next.success"])
-        frames = cols["observation.image"]
-    else:
-        cols = read_columns(roots, ["observation.state", "next.success"])
-        frames = cols["observation.state"]
-    episode = cols["episode_index"]
-    success = cols["next.success"].reshape(-1) > 0.5
-    ids, inverse = torch.unique(episode, return_inverse=True)
+    For each episode (rows of ``frames`` contiguous per episode, in time order), the
+    value is read at its frame ``floor(f * n)`` of ``n`` for each ``f`` of ``fractions``
+    and at its last frame; the positives are the episodes that succeed (``success`` at
+    any frame). Returns ``auroc`` (last frame), ``auroc_at`` (``{"0%": ..., "25%": ...}``),
+    the counts, and the mean last-frame value of successes and of failures.
 
-    def per_episode_max(x: torch.Tensor) -> torch.Tensor:
-        out = torch.zeros(ids.numel(), dtype=torch.long)
-        return out.scatter_reduce(0, inverse, x, reduce="amax", include_self=False)
-
-    last = per_episode_max(torch.arange(episode.numel()))
-    won = per_episode_max(success.long()).bool()
+    Example:
+        >>> import torch
+        >>> from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+        >>> value = ProgressValue(ProgressValueConfig(state_dim=1))
+        >>> frames = torch.tensor([[0.0], [1.0], [0.0], [-1.0]])
+        >>> report = outcome_aurocs(value, frames, torch.tensor([0, 0, 1, 1]),
+        ...                         torch.tensor([0, 1, 0, 0]), fractions=(0.0,))
+        >>> report["auroc_at"]["0%"], report["episodes"], report["successes"]
+        (0.5, 2, 1)
+    """
+    episode = torch.as_tensor(episode).reshape(-1)
+    won = episode_outcomes(success, episode)
+    ids, counts = torch.unique_consecutive(episode, return_counts=True)
+    first = torch.cumsum(counts, 0) - counts
+    won = won[first]
+    picks = {f"{round(100 * f)}%": first + (f * counts).floor().long() for f in fractions}
+    picks["last"] = first + counts - 1
+    rows = torch.cat(list(picks.values()))
     value.eval()
     with torch.no_grad():
-        scores = torch.sigmoid(value.logits(frames[last])).reshape(-1)
+        scores = torch.cat([torch.sigmoid(value.logits(frames[c])) for c in rows.split(1024)])
+    scores = scores.reshape(len(picks), ids.numel())
+    at = {name: auroc(scores[i], won) for i, name in enumerate(picks) if name != "last"}
+    last = scores[-1]
     return {
-        "auroc": auroc(scores, won),
+        "auroc": auroc(last, won),
+        "auroc_at": at,
         "episodes": int(ids.numel()),
         "successes": int(won.sum()),
-        "mean_value_success": float(scores[won].mean()) if won.any() else float("nan"),
-        "mean_value_failure": float(scores[~won].mean()) if (~won).any() else float("nan"),
+        "mean_value_success": float(last[won].mean()) if won.any() else float("nan"),
+        "mean_value_failure": float(last[~won].mean()) if (~won).any() else float("nan"),
     }
 
 
-def _frames(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    if cfg.value.input == "state":
-        cols = read_columns(cfg.data, ["observation.state"])
-        return cols["observation.state"], cols["episode_index"]
-    cols = read_images(cfg.data)
-    return cols["observation.image"], cols["episode_index"]
+def _read(value: ProgressValueConfig, roots, success: bool = False) -> dict:
+    """The frames the value reads (under ``"frames"``), the index columns and, with
+    ``success``, ``next.success``."""
+    extra = ["next.success"] if success else []
+    if value.input == "image":
+        cols = read_images(roots, extra=extra)
+        cols["frames"] = cols["observation.image"]
+    else:
+        cols = read_columns(roots, ["observation.state", *extra])
+        cols["frames"] = cols["observation.state"]
+    return cols
 
 
-def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
-    """Train (or resume) a progress value; returns metrics, times and the output folder."""
-    cfg.validate()
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
-    t0 = time.perf_counter()
-    frames, episode = _frames(cfg)
+def final_state_auroc(value: ProgressValue, roots, fractions: tuple[float, ...] = FRACTIONS):
+    """:func:`outcome_aurocs` of every episode of ``roots``: LeRobot dataset folders of a
+    policy's own rollouts (``vlar collect --policy P --keep all``)."""
+    cols = _read(value.config, roots, success=True)
+    return outcome_aurocs(
+        value, cols["frames"], cols["episode_index"], cols["next.success"], fractions
+    )
+
+
+def _check_failures(cfg: TrainValueConfig) -> None:
+    """``outcome`` needs a failed rollout episode: there is nothing to tell successes from
+    otherwise (read from the ``next.success`` column alone, before the run starts)."""
+    cols = read_columns(list(cfg.rollouts), ["next.success"])
+    won = episode_outcomes(cols["next.success"].reshape(-1) > 0.5, cols["episode_index"])
+    if bool(won.all()):
+        raise ValueError(
+            f"the rollouts {', '.join(str(r) for r in cfg.rollouts)} hold no failed episode; "
+            + NEEDS_ROLLOUTS
+            + " (the default --keep successes drops every failure)"
+        )
+
+
+def _outcome_data(cfg: TrainValueConfig) -> dict:
+    """Every frame of ``data`` and ``rollouts`` (``"frames"``) with its outcome label
+    (``"label"``), its episode and whether it is a rollout's (``"rollout"``)."""
+    cols = _read(cfg.value, [cfg.data, *cfg.rollouts], success=True)
+    cols["success"] = cols["next.success"].reshape(-1) > 0.5
+    cols["label"] = outcome_labels(cols["success"], cols["episode_index"], cfg.gamma)
+    cols["rollout"] = cols["dataset_index"] > 0
+    return cols
+
+
+def _progress_data(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """The demonstrations' keyframes, their progress labels and episodes (sec. 3.4)."""
+    cols = _read(cfg.value, cfg.data)
+    frames, episode = cols["frames"], cols["episode_index"]
     min_change = cfg.min_change
     if min_change is None:
         min_change = 0.01 if cfg.value.input == "image" else 0.002
     index, label = progress_labels(frames, episode, min_change)
-    x, y, ep = frames[index], label, episode[index]
+    ep = episode[index]
+    info = {
+        "keyframes_per_episode": float(index.numel() / torch.unique(ep).numel()),
+        "min_change": min_change,
+    }
+    return frames[index], label, ep, info
+
+
+def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
+    """Train (or resume) a value to ``cfg.target``; returns metrics, times and the folder."""
+    cfg.validate()
+    outcome = cfg.target == "outcome"
+    if outcome:
+        _check_failures(cfg)
+    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
+    t0 = time.perf_counter()
+    if outcome:
+        cols = _outcome_data(cfg)
+        x, y, ep = cols["frames"], cols["label"], cols["episode_index"]
+        info = {"target": "outcome", "gamma": cfg.gamma}
+    else:
+        x, y, ep, info = _progress_data(cfg)
     held = held_out_episodes(ep, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     val = torch.isin(ep, held)
     x_train, y_train, x_val, y_val = x[~val], y[~val], x[val], y[val]
@@ -155,8 +285,12 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
 
     def loss_fn():
         batch = torch.randint(0, x_train.shape[0], (cfg.batch_size,), generator=g)
-        pred = torch.sigmoid(model.logits(x_train[batch])).squeeze(-1)
-        return torch.nn.functional.mse_loss(pred, y_train[batch])  # eq. 7
+        logits = model.logits(x_train[batch]).squeeze(-1)
+        if outcome:
+            # labels in [0, 1]: the cross-entropy keeps its gradient where a saturated
+            # sigmoid under an MSE would lose it (a confident wrong value on a failure)
+            return torch.nn.functional.binary_cross_entropy_with_logits(logits, y_train[batch])
+        return torch.nn.functional.mse_loss(torch.sigmoid(logits), y_train[batch])  # eq. 7
 
     run.fit(
         model,
@@ -176,11 +310,17 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         "train_frames": int(x_train.shape[0]),
         "val_frames": int(x_val.shape[0]),
         "val_episodes": int(held.numel()),
-        "keyframes_per_episode": float(index.numel() / torch.unique(ep).numel()),
-        "min_change": min_change,
+        **info,
         "seconds": time.perf_counter() - t0,
     }
-    if cfg.rollouts:
-        metrics["rollouts"] = final_state_auroc(model, cfg.rollouts)
+    if outcome:
+        # the held-out rollout episodes only: the others were trained on
+        keep = val & cols["rollout"]
+        metrics["rollouts"] = {
+            "held_out": True,
+            **outcome_aurocs(model, x[keep], ep[keep], cols["success"][keep]),
+        }
+    elif cfg.rollouts:
+        metrics["rollouts"] = {"held_out": True, **final_state_auroc(model, cfg.rollouts)}
     model.save_pretrained(run.partial, extra={"metrics": metrics})
     return {"out": str(run.finish()), **metrics}
