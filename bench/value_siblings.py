@@ -1,0 +1,221 @@
+"""Does the learned value rank the search's own children as the oracle does?
+
+``bench/child_ranking.py`` asks this of the paper's one-step children; this asks it of the
+reasoner's default search: :class:`~vlar_torchrl.search.horizon.HorizonPlanner` with the
+default :class:`~vlar_torchrl.search.horizon.HorizonConfig`, the simulator world model and
+the base policy acting inside it. From states the base policy visits in episodes it
+*fails* (where a search has something to correct), the search runs twice per root, on
+the same children: once scored by the oracle (the simulator's shaped reward), once by
+the learned value. The corrections come from counter-based streams keyed by the root,
+never by the value, so the root's k children are the same in both trees (checked).
+
+Printed per task, means over roots:
+
+* ``q rho``: Spearman between the two rankings of the root's children by their Q after
+  the whole search (what the reasoner chooses by; deeper expansions may differ, since
+  the selection of eq. 5 follows each tree's own values);
+* ``leaf rho``: Spearman between the two leaf scores of the root's children (the very
+  same imagined rollouts, scored two ways);
+* ``same choice``: how often both searches choose the same root child;
+* ``oracle spread`` / ``value spread``: the std of each value's child Q over siblings.
+
+    python bench/value_siblings.py --value runs/main/value-outcome --suite mw-dev \\
+        --episodes 8 --roots 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass, replace
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks  # noqa: E402
+
+from vlar_torchrl.components import (  # noqa: E402
+    BasePolicySpec,
+    OracleValueSpec,
+    ProgressValueSpec,
+    ReasonerSpec,
+    SimulatorWorldModelSpec,
+)
+from vlar_torchrl.components.planner import HorizonPlannerSpec  # noqa: E402
+from vlar_torchrl.policies.registry import reads_frames  # noqa: E402
+from vlar_torchrl.search.counter_rng import stream_key  # noqa: E402
+from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
+
+
+def rank_corr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Spearman's correlation along the last dim, ties at their average rank (rows where
+    either side has no spread give NaN)."""
+
+    def ranks(x):
+        x = x.double()
+        less = (x.unsqueeze(-1) > x.unsqueeze(-2)).sum(-1).double()
+        equal = (x.unsqueeze(-1) == x.unsqueeze(-2)).sum(-1).double()
+        return less + (equal - 1) / 2
+
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(-1, keepdim=True), rb - rb.mean(-1, keepdim=True)
+    return (ra * rb).sum(-1) / ((ra * ra).sum(-1) * (rb * rb).sum(-1)).sqrt()
+
+
+@dataclass
+class SiblingSetup:
+    """What :func:`measure` runs: the base policy and the search of the reasoner.
+
+    Attributes:
+        value: the learned value's folder (``vlar train value``).
+        policy: the base policy (a registered name or ``module:factory``).
+        policy_args: its factory's options.
+        horizon: the search's options (default: the reasoner's).
+        episodes: base-policy episodes run per task to find failed ones (one layout each).
+        roots: states searched per task, drawn among the failed episodes' frames.
+        max_steps: length of those episodes.
+        seed: the episodes' layouts start here; it also draws the roots.
+    """
+
+    value: str
+    policy: str = "drifting-expert"
+    policy_args: dict | None = None
+    horizon: HorizonConfig | None = None
+    episodes: int = 8
+    roots: int = 32
+    max_steps: int = 200
+    seed: int = 40_000
+
+    def specs(self) -> tuple[ReasonerSpec, ReasonerSpec]:
+        """The (oracle, learned) reasoners: the same but for the value."""
+        base = BasePolicySpec(self.policy, dict(self.policy_args or {}))
+        planner = HorizonPlannerSpec(horizon=self.horizon or HorizonConfig())
+        frames = reads_frames(self.value)
+        learned = ReasonerSpec(
+            base=base,
+            world_model=SimulatorWorldModelSpec(imagine_frames=frames),
+            value=ProgressValueSpec(self.value),
+            planner=planner,
+        )
+        return replace(learned, value=OracleValueSpec()), learned
+
+
+def failed_states(task: str, setup: SiblingSetup, spec: ReasonerSpec):
+    """``(env, roots)``: up to ``setup.roots`` states (live, before their episode ends) of the
+    base policy's failed episodes, drawn with ``setup.seed``; ``roots`` is ``None`` when
+    every episode succeeded."""
+    needs = {"render": False, **spec.env_requirements()}  # frames only where read
+    config = MetaWorldConfig(max_steps=setup.max_steps, **needs)
+    env = make_batched_env(task, setup.episodes, config)
+    policy = spec.base.build(task, env)
+    seeds = torch.arange(setup.seed, setup.seed + setup.episodes).reshape(-1, 1)
+    start = env.reset(env.reset().set("episode_seed", seeds))
+    with torch.no_grad():
+        traj = env.rollout(setup.max_steps, policy, tensordict=start, break_when_any_done=False)
+    failed = ~traj.get(("next", "success")).reshape(setup.episodes, -1).any(-1)
+    # a frame is live until its episode's first done (the rollout runs on past it)
+    done = traj.get(("next", "done")).reshape(setup.episodes, -1).long()
+    live = (done.cumsum(-1) - done) == 0
+    index = (live & failed[:, None]).reshape(-1).nonzero().reshape(-1)
+    if index.numel() == 0:
+        return env, None
+    g = torch.Generator().manual_seed(setup.seed)
+    pick = index[torch.randperm(index.numel(), generator=g)[: setup.roots]]
+    return env, traj.reshape(-1)[pick].exclude("next")
+
+
+def sibling_ranking(roots, oracle_reasoner, learned_reasoner) -> dict:
+    """Both searches from the ``[B]`` ``roots``; per-root tensors ``[B]``.
+
+    The base policy's action at each root is the proposal (the reasoner's), the search
+    stream is keyed by ``(episode_seed, step_count)``. Returns ``q_rho``, ``leaf_rho``,
+    ``same_choice``, ``oracle_spread``, ``value_spread`` and ``searched`` (no fallback in
+    either search); raises if the two trees' root children differ.
+    """
+    roots = roots.clone()
+    with torch.no_grad():
+        proposal = oracle_reasoner.base_policy(roots.clone())["action"]
+    roots.set(("reasoner", "proposal"), proposal)
+    n = roots.batch_size[0]
+    step = roots.get("step_count").reshape(n, -1)[:, 0].long()
+    episode = roots.get("episode_seed").reshape(n, -1)[:, 0].long()
+    roots.set(("reasoner", "rng_key"), stream_key(episode, step))
+    _, oracle = oracle_reasoner.planner.search(roots.clone())
+    _, learned = learned_reasoner.planner.search(roots.clone())
+    a, b = oracle.get("child_correction"), learned.get("child_correction")
+    if not torch.equal(a, b):
+        raise RuntimeError("the two searches expanded different root children")
+    q_o, q_l = oracle.get("child_q").float(), learned.get("child_q").float()
+    return {
+        "q_rho": rank_corr(q_l, q_o),
+        "leaf_rho": rank_corr(learned.get("child_value"), oracle.get("child_value")),
+        "same_choice": (oracle.get("chosen") == learned.get("chosen")).double(),
+        "oracle_spread": q_o.std(-1).double(),
+        "value_spread": q_l.std(-1).double(),
+        "searched": ~(oracle.get("fallback") | learned.get("fallback")),
+    }
+
+
+def _nanmean(x: torch.Tensor) -> float:
+    ok = torch.isfinite(x)
+    return float(x[ok].mean()) if ok.any() else float("nan")
+
+
+def measure(task: str, setup: SiblingSetup) -> dict:
+    """The printed row of ``task``: means over its roots (see the module docstring)."""
+    oracle_spec, learned_spec = setup.specs()
+    env, roots = failed_states(task, setup, oracle_spec)
+    if roots is None:
+        env.close()
+        return {"roots": 0}
+    oracle, learned = oracle_spec.build(task, env), learned_spec.build(task, env)
+    out = sibling_ranking(roots, oracle, learned)
+    env.close()
+    ok = out.pop("searched")
+    row = {name: _nanmean(x[ok]) for name, x in out.items()}
+    return {"roots": int(ok.sum()), **row}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--value", required=True, help="the learned value's folder")
+    parser.add_argument("--policy", default="drifting-expert")
+    parser.add_argument("--policy-args", default="{}", help="a JSON object")
+    parser.add_argument("--horizon", default="{}", help="HorizonConfig options, JSON")
+    parser.add_argument("--suite", default="mw-dev")
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--roots", type=int, default=32)
+    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=40_000)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    setup = SiblingSetup(
+        value=args.value,
+        policy=args.policy,
+        policy_args=json.loads(args.policy_args),
+        horizon=HorizonConfig(**json.loads(args.horizon)),
+        episodes=args.episodes,
+        roots=args.roots,
+        max_steps=args.max_steps,
+        seed=args.seed,
+    )
+    rows = {task: measure(task, setup) for task in resolve_tasks(args.suite)}
+    cols = ["roots", "q_rho", "leaf_rho", "same_choice", "oracle_spread", "value_spread"]
+    print(f"{'task':24} " + " ".join(f"{c:>13}" for c in cols))
+    for task, row in rows.items():
+        print(f"{task:24} " + " ".join(f"{row.get(c, float('nan')):13.3g}" for c in cols))
+    weights = {t: r["roots"] for t, r in rows.items() if r["roots"]}
+    if weights:
+
+        def mean(c):
+            ok = {t: w for t, w in weights.items() if rows[t][c] == rows[t][c]}  # not NaN
+            total = sum(ok.values())
+            return sum(rows[t][c] * w for t, w in ok.items()) / total if total else float("nan")
+
+        line = " ".join(f"{mean(c):13.3g}" for c in cols[1:])
+        print(f"{'mean (weighted by roots)':24} {sum(weights.values()):13d} {line}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,198 @@
+"""The outcome-aware value (issue 16): its labels, its trainer, and the sibling bench."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from vlar_torchrl.envs import MetaWorldConfig
+from vlar_torchrl.trainers.collect import CollectConfig, collect
+from vlar_torchrl.trainers.run_dir import held_out_episodes
+from vlar_torchrl.trainers.value import TrainValueConfig, outcome_aurocs, train_value
+
+from vlar_torchrl.data import read_columns
+from vlar_torchrl.search.horizon import HorizonConfig
+from vlar_torchrl.values import ProgressValue, outcome_labels, progress_labels
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_outcome_labels_on_a_hand_made_episode_table():
+    # episode 7: 5 frames, first success at step 3 (next.success of frames 3 and 4);
+    # episode 2: 5 frames, never succeeds
+    success = torch.tensor([0, 0, 0, 1, 1, 0, 0, 0, 0, 0], dtype=torch.bool)
+    episode = torch.tensor([7] * 5 + [2] * 5)
+    g = 0.9
+    labels = outcome_labels(success.reshape(-1, 1), episode, gamma=g)
+    expected = torch.tensor([g**3, g**2, g, 1.0, 1.0, 0, 0, 0, 0, 0], dtype=torch.float32)
+    assert labels.dtype == torch.float32 and torch.equal(labels, expected)
+    assert torch.equal(outcome_labels(success, episode, gamma=1.0)[:5], torch.ones(5))
+    # a success that is lost again later still counts from its first frame
+    again = outcome_labels(torch.tensor([0, 1, 0], dtype=torch.bool), torch.zeros(3), 0.5)
+    assert again.tolist() == [0.5, 1.0, 1.0]
+    with pytest.raises(ValueError, match="gamma"):
+        outcome_labels(success, episode, gamma=0.0)
+    with pytest.raises(ValueError, match="contiguous"):
+        outcome_labels(success, torch.tensor([0, 1] * 5))
+    with pytest.raises(ValueError, match="rows"):
+        outcome_labels(success, episode[:4])
+
+
+def test_auroc_at_fractions_reads_the_right_frames():
+    class Identity(ProgressValue):  # logit = the state itself: the score is its sigmoid
+        def logits(self, obs):
+            return obs.float()
+
+    from vlar_torchrl.values import ProgressValueConfig
+
+    value = Identity(ProgressValueConfig(state_dim=1))
+    # 3 episodes of 4 frames; frame floor(f * 4): 0%, 25%, 50%, 75% -> frames 0, 1, 2, 3
+    frames = torch.tensor(
+        [[1.0], [0.0], [1.0], [1.0], [0.0], [1.0], [0.0], [1.0], [0.0], [0.0], [0.0], [0.0]]
+    )
+    episode = torch.tensor([0] * 4 + [1] * 4 + [2] * 4)
+    success = torch.zeros(12)
+    success[3] = success[7] = 1  # episodes 0 and 1 succeed
+    report = outcome_aurocs(value, frames, episode, success)
+    assert report["auroc_at"] == {"0%": 0.75, "25%": 0.75, "50%": 0.75, "75%": 1.0}
+    assert report["auroc"] == 1.0 and report["episodes"] == 3 and report["successes"] == 2
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("outcome")
+    env = MetaWorldConfig(render=False, max_steps=150, steps_after_success=3)
+    collect(
+        CollectConfig(suite="reach", episodes_per_task=3, out=root / "demos", num_envs=3, env=env),
+        progress=False,
+    )
+    collect(  # the cheapest rollouts with both outcomes (tests/test_policy.py's)
+        CollectConfig(
+            suite="reach",
+            policy="drifting-expert",
+            keep="all",
+            episodes_per_task=6,
+            max_attempts=1,
+            num_envs=3,
+            seed=1,
+            out=root / "rollouts",
+            env=MetaWorldConfig(render=False, max_steps=150),
+        ),
+        progress=False,
+    )
+    return root
+
+
+def _old_train_value(cfg: TrainValueConfig) -> ProgressValue:
+    """The progress trainer before the outcome target (its seeds, split, loss and loop)."""
+    cols = read_columns(cfg.data, ["observation.state"])
+    frames, episode = cols["observation.state"], cols["episode_index"]
+    index, label = progress_labels(frames, episode, 0.002)
+    x, y, ep = frames[index], label, episode[index]
+    held = held_out_episodes(ep, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
+    val = torch.isin(ep, held)
+    x_train, y_train = x[~val], y[~val]
+    torch.manual_seed(cfg.seed)
+    model = ProgressValue(cfg.value)
+    optim = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    model.train()
+    for _ in range(cfg.steps):
+        batch = torch.randint(0, x_train.shape[0], (cfg.batch_size,), generator=g)
+        pred = torch.sigmoid(model.logits(x_train[batch])).squeeze(-1)
+        loss = torch.nn.functional.mse_loss(pred, y_train[batch])
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    return model.eval()
+
+
+def test_progress_training_is_unchanged(datasets, tmp_path):
+    cfg = TrainValueConfig(data=datasets / "demos", out=tmp_path / "v", steps=40, batch_size=32)
+    info = train_value(cfg, progress=False)
+    new = ProgressValue.from_pretrained(tmp_path / "v").state_dict()
+    old = _old_train_value(cfg).state_dict()
+    assert all(torch.equal(new[k], old[k]) for k in old)
+    saved = json.loads((tmp_path / "v" / "train_value_config.json").read_text())
+    assert "target" not in saved and "gamma" not in saved  # the options file of before
+    assert "rollouts" not in info and info["min_change"] == 0.002
+
+
+def test_outcome_training_end_to_end(datasets, tmp_path):
+    cfg = TrainValueConfig(
+        data=datasets / "demos",
+        rollouts=(datasets / "rollouts",),
+        target="outcome",
+        out=tmp_path / "o",
+        steps=60,
+        batch_size=64,
+        val_fraction=0.45,
+    )
+    info = train_value(cfg, progress=False)
+    meta = json.loads((tmp_path / "o" / "config.json").read_text())["metrics"]
+    assert meta["target"] == "outcome" and meta["gamma"] == 0.99
+    report = meta["rollouts"]
+    assert set(report["auroc_at"]) == {"0%", "25%", "50%", "75%"}
+    assert report["held_out"] and 0 < report["episodes"] < 6  # held-out rollouts only
+    for v in [*report["auroc_at"].values(), report["auroc"]]:
+        assert v is None or v != v or 0.0 <= v <= 1.0  # NaN when one outcome is missing
+    assert info["rollouts"]["episodes"] == report["episodes"]
+    saved = json.loads((tmp_path / "o" / "train_value_config.json").read_text())
+    assert saved["target"] == "outcome" and saved["gamma"] == 0.99
+    # every frame of demos and rollouts is used (no keyframes)
+    frames = sum(
+        read_columns(d, ["next.success"])["episode_index"].numel()
+        for d in (datasets / "demos", datasets / "rollouts")
+    )
+    assert info["train_frames"] + info["val_frames"] == frames
+
+
+def test_outcome_needs_rollouts_with_failures(datasets, tmp_path):
+    base = dict(data=datasets / "demos", out=tmp_path / "x", target="outcome", steps=5)
+    with pytest.raises(ValueError, match="--keep all"):
+        train_value(TrainValueConfig(**base), progress=False)
+    # demonstrations as "rollouts": all successes
+    with pytest.raises(ValueError, match="no failed episode.*--keep all"):
+        train_value(TrainValueConfig(**base, rollouts=(datasets / "demos",)), progress=False)
+    assert not (tmp_path / "x.partial").exists()
+    with pytest.raises(ValueError, match="gamma"):
+        TrainValueConfig(gamma=1.5).validate()
+
+
+def _bench():
+    """bench/value_siblings.py as a module (registered, so its dataclass resolves)."""
+    if "value_siblings" not in sys.modules:
+        path = ROOT / "bench" / "value_siblings.py"
+        spec = importlib.util.spec_from_file_location("value_siblings", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["value_siblings"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["value_siblings"]
+
+
+def test_sibling_ranking_runs_on_two_roots(tmp_path):
+    bench = _bench()
+    torch.manual_seed(0)
+    ProgressValue().save_pretrained(tmp_path / "value")  # untrained: any ranking
+    small = HorizonConfig(horizon=2, continuation=2, num_children=3, num_expansions=2)
+    setup = bench.SiblingSetup(
+        value=str(tmp_path / "value"), horizon=small, episodes=2, roots=2, max_steps=15
+    )
+    oracle_spec, learned_spec = setup.specs()
+    env, roots = bench.failed_states("reach", setup, oracle_spec)  # 15 steps: all fail
+    assert roots.batch_size == (2,)
+    oracle, learned = oracle_spec.build("reach", env), learned_spec.build("reach", env)
+    out = bench.sibling_ranking(roots, oracle, learned)
+    assert out["q_rho"].shape == (2,) and out["searched"].all()
+    assert ((out["q_rho"].abs() <= 1 + 1e-9) | out["q_rho"].isnan()).all()
+    # the oracle against itself ranks the same, and chooses the same child
+    twin = bench.sibling_ranking(roots, oracle, oracle_spec.build("reach", env))
+    assert torch.equal(twin["same_choice"], torch.ones(2, dtype=torch.float64))
+    assert torch.allclose(twin["q_rho"][twin["oracle_spread"] > 0], torch.tensor(1.0).double())
+    env.close()
+    row = bench.measure("reach", setup)
+    assert row["roots"] == 2 and set(row) >= {"q_rho", "leaf_rho", "same_choice"}
