@@ -19,7 +19,7 @@ Printed per task, means over roots:
 * ``same choice``: how often both searches choose the same root child;
 * ``oracle spread`` / ``value spread``: the std of each value's child Q over siblings.
 
-    python bench/value_siblings.py --value runs/main/value-outcome --suite mw-dev \\
+    python bench/value_siblings.py --value runs/value runs/value-outcome --suite mw-dev \\
         --episodes 8 --roots 32
 """
 
@@ -68,7 +68,8 @@ class SiblingSetup:
     """What :func:`measure` runs: the base policy and the search of the reasoner.
 
     Attributes:
-        value: the learned value's folder (``vlar train value``).
+        values: the learned values' folders (``vlar train value``), each compared with
+            the oracle on the same roots (the oracle's search runs once).
         policy: the base policy (a registered name or ``module:factory``).
         policy_args: its factory's options.
         horizon: the search's options (default: the reasoner's).
@@ -78,7 +79,7 @@ class SiblingSetup:
         seed: the episodes' layouts start here; it also draws the roots.
     """
 
-    value: str
+    values: tuple[str, ...]
     policy: str = "drifting-expert"
     policy_args: dict | None = None
     horizon: HorizonConfig | None = None
@@ -87,18 +88,20 @@ class SiblingSetup:
     max_steps: int = 200
     seed: int = 40_000
 
-    def specs(self) -> tuple[ReasonerSpec, ReasonerSpec]:
-        """The (oracle, learned) reasoners: the same but for the value."""
+    def specs(self) -> tuple[ReasonerSpec, list[ReasonerSpec]]:
+        """The oracle's reasoner and those of the learned values: the same but the value."""
         base = BasePolicySpec(self.policy, dict(self.policy_args or {}))
         planner = HorizonPlannerSpec(horizon=self.horizon or HorizonConfig())
-        frames = reads_frames(self.value)
-        learned = ReasonerSpec(
-            base=base,
-            world_model=SimulatorWorldModelSpec(imagine_frames=frames),
-            value=ProgressValueSpec(self.value),
-            planner=planner,
-        )
-        return replace(learned, value=OracleValueSpec()), learned
+        oracle = ReasonerSpec(base=base, value=OracleValueSpec(), planner=planner)
+        learned = [
+            replace(
+                oracle,
+                world_model=SimulatorWorldModelSpec(imagine_frames=reads_frames(path)),
+                value=ProgressValueSpec(path),
+            )
+            for path in self.values
+        ]
+        return oracle, learned
 
 
 def failed_states(task: str, setup: SiblingSetup, spec: ReasonerSpec):
@@ -125,26 +128,26 @@ def failed_states(task: str, setup: SiblingSetup, spec: ReasonerSpec):
     return env, traj.reshape(-1)[pick].exclude("next")
 
 
-def sibling_ranking(roots, oracle_reasoner, learned_reasoner) -> dict:
-    """Both searches from the ``[B]`` ``roots``; per-root tensors ``[B]``.
-
-    The base policy's action at each root is the proposal (the reasoner's), the search
-    stream is keyed by ``(episode_seed, step_count)``. Returns ``q_rho``, ``leaf_rho``,
-    ``same_choice``, ``oracle_spread``, ``value_spread`` and ``searched`` (no fallback in
-    either search); raises if the two trees' root children differ.
-    """
+def search(roots, reasoner):
+    """The reasoner's planner from the ``[B]`` ``roots``: its statistics. The proposal is
+    the base policy's action at each root (as the reasoner's), the search stream is keyed
+    by ``(episode_seed, step_count)``, so any two values see the same root children."""
     roots = roots.clone()
     with torch.no_grad():
-        proposal = oracle_reasoner.base_policy(roots.clone())["action"]
+        proposal = reasoner.base_policy(roots.clone())["action"]
     roots.set(("reasoner", "proposal"), proposal)
     n = roots.batch_size[0]
     step = roots.get("step_count").reshape(n, -1)[:, 0].long()
     episode = roots.get("episode_seed").reshape(n, -1)[:, 0].long()
     roots.set(("reasoner", "rng_key"), stream_key(episode, step))
-    _, oracle = oracle_reasoner.planner.search(roots.clone())
-    _, learned = learned_reasoner.planner.search(roots.clone())
-    a, b = oracle.get("child_correction"), learned.get("child_correction")
-    if not torch.equal(a, b):
+    return reasoner.planner.search(roots)[1]
+
+
+def compare(oracle, learned) -> dict:
+    """Per-root tensors ``[B]`` of two searches' statistics: ``q_rho``, ``leaf_rho``,
+    ``same_choice``, ``oracle_spread``, ``value_spread`` and ``searched`` (no fallback in
+    either); raises if the two trees' root children differ."""
+    if not torch.equal(oracle.get("child_correction"), learned.get("child_correction")):
         raise RuntimeError("the two searches expanded different root children")
     q_o, q_l = oracle.get("child_q").float(), learned.get("child_q").float()
     return {
@@ -157,29 +160,57 @@ def sibling_ranking(roots, oracle_reasoner, learned_reasoner) -> dict:
     }
 
 
+def sibling_ranking(roots, oracle_reasoner, learned_reasoner) -> dict:
+    """Both searches from the ``[B]`` ``roots``, compared (:func:`search`, :func:`compare`)."""
+    return compare(search(roots, oracle_reasoner), search(roots, learned_reasoner))
+
+
 def _nanmean(x: torch.Tensor) -> float:
     ok = torch.isfinite(x)
     return float(x[ok].mean()) if ok.any() else float("nan")
 
 
 def measure(task: str, setup: SiblingSetup) -> dict:
-    """The printed row of ``task``: means over its roots (see the module docstring)."""
-    oracle_spec, learned_spec = setup.specs()
+    """``{value folder: row}`` for ``task``: means over its roots (see the module
+    docstring), on the same roots and the same oracle search for every value."""
+    oracle_spec, learned_specs = setup.specs()
     env, roots = failed_states(task, setup, oracle_spec)
     if roots is None:
         env.close()
-        return {"roots": 0}
-    oracle, learned = oracle_spec.build(task, env), learned_spec.build(task, env)
-    out = sibling_ranking(roots, oracle, learned)
+        return {path: {"roots": 0} for path in setup.values}
+    reference = search(roots, oracle_spec.build(task, env))
+    rows = {}
+    for path, spec in zip(setup.values, learned_specs):
+        out = compare(reference, search(roots, spec.build(task, env)))
+        ok = out.pop("searched")
+        rows[path] = {"roots": int(ok.sum()), **{k: _nanmean(x[ok]) for k, x in out.items()}}
     env.close()
-    ok = out.pop("searched")
-    row = {name: _nanmean(x[ok]) for name, x in out.items()}
-    return {"roots": int(ok.sum()), **row}
+    return rows
+
+
+COLUMNS = ["roots", "q_rho", "leaf_rho", "same_choice", "oracle_spread", "value_spread"]
+
+
+def _print_table(rows: dict, first: str) -> None:
+    print(f"{first:28} " + " ".join(f"{c:>13}" for c in COLUMNS))
+    for name, row in rows.items():
+        print(f"{name:28} " + " ".join(f"{row.get(c, float('nan')):13.3g}" for c in COLUMNS))
+
+
+def _mean_row(rows: dict) -> dict:
+    """The means over all roots of the tasks' rows (NaN cells left out)."""
+    weights = {t: r["roots"] for t, r in rows.items() if r["roots"]}
+    out = {"roots": sum(weights.values())}
+    for c in COLUMNS[1:]:
+        ok = {t: w for t, w in weights.items() if rows[t][c] == rows[t][c]}  # not NaN
+        total = sum(ok.values())
+        out[c] = sum(rows[t][c] * w for t, w in ok.items()) / total if total else float("nan")
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--value", required=True, help="the learned value's folder")
+    parser.add_argument("--value", nargs="+", required=True, help="learned values' folders")
     parser.add_argument("--policy", default="drifting-expert")
     parser.add_argument("--policy-args", default="{}", help="a JSON object")
     parser.add_argument("--horizon", default="{}", help="HorizonConfig options, JSON")
@@ -191,7 +222,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     setup = SiblingSetup(
-        value=args.value,
+        values=tuple(args.value),
         policy=args.policy,
         policy_args=json.loads(args.policy_args),
         horizon=HorizonConfig(**json.loads(args.horizon)),
@@ -200,21 +231,15 @@ def main() -> None:
         max_steps=args.max_steps,
         seed=args.seed,
     )
-    rows = {task: measure(task, setup) for task in resolve_tasks(args.suite)}
-    cols = ["roots", "q_rho", "leaf_rho", "same_choice", "oracle_spread", "value_spread"]
-    print(f"{'task':24} " + " ".join(f"{c:>13}" for c in cols))
-    for task, row in rows.items():
-        print(f"{task:24} " + " ".join(f"{row.get(c, float('nan')):13.3g}" for c in cols))
-    weights = {t: r["roots"] for t, r in rows.items() if r["roots"]}
-    if weights:
-
-        def mean(c):
-            ok = {t: w for t, w in weights.items() if rows[t][c] == rows[t][c]}  # not NaN
-            total = sum(ok.values())
-            return sum(rows[t][c] * w for t, w in ok.items()) / total if total else float("nan")
-
-        line = " ".join(f"{mean(c):13.3g}" for c in cols[1:])
-        print(f"{'mean (weighted by roots)':24} {sum(weights.values()):13d} {line}")
+    per_task = {task: measure(task, setup) for task in resolve_tasks(args.suite)}
+    means = {}
+    for path in setup.values:
+        rows = {task: per_task[task][path] for task in per_task}
+        print(f"\n{path} vs the oracle, same root children:")
+        _print_table(rows, "task")
+        means[path] = _mean_row(rows)
+    print("\nmean over roots:")
+    _print_table(means, "value")
 
 
 if __name__ == "__main__":

@@ -180,9 +180,10 @@ def test_sibling_ranking_runs_on_two_roots(tmp_path):
     ProgressValue().save_pretrained(tmp_path / "value")  # untrained: any ranking
     small = HorizonConfig(horizon=2, continuation=2, num_children=3, num_expansions=2)
     setup = bench.SiblingSetup(
-        value=str(tmp_path / "value"), horizon=small, episodes=2, roots=2, max_steps=15
+        values=(str(tmp_path / "value"),), horizon=small, episodes=2, roots=2, max_steps=15
     )
-    oracle_spec, learned_spec = setup.specs()
+    oracle_spec, (learned_spec,) = setup.specs()
+    assert learned_spec.planner == oracle_spec.planner and learned_spec.value.type == "progress"
     env, roots = bench.failed_states("reach", setup, oracle_spec)  # 15 steps: all fail
     assert roots.batch_size == (2,)
     oracle, learned = oracle_spec.build("reach", env), learned_spec.build("reach", env)
@@ -192,7 +193,10 @@ def test_sibling_ranking_runs_on_two_roots(tmp_path):
     # the oracle against itself ranks the same, and chooses the same child
     twin = bench.sibling_ranking(roots, oracle, oracle_spec.build("reach", env))
     assert torch.equal(twin["same_choice"], torch.ones(2, dtype=torch.float64))
-    assert torch.allclose(twin["q_rho"][twin["oracle_spread"] > 0], torch.tensor(1.0).double())
+    spread = twin["oracle_spread"] > 0
+    assert torch.allclose(twin["q_rho"][spread], torch.ones(int(spread.sum())).double())
     env.close()
-    row = bench.measure("reach", setup)
+    rows = bench.measure("reach", setup)
+    row = rows[str(tmp_path / "value")]
     assert row["roots"] == 2 and set(row) >= {"q_rho", "leaf_rho", "same_choice"}
+    assert bench._mean_row({"reach": row})["roots"] == 2
