@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks  # noqa: E402
 
 from vlar_torchrl.components import (  # noqa: E402
@@ -113,7 +114,8 @@ def failed_states(task: str, setup: SiblingSetup, spec: ReasonerSpec):
     env = make_batched_env(task, setup.episodes, config)
     policy = spec.base.build(task, env)
     seeds = torch.arange(setup.seed, setup.seed + setup.episodes).reshape(-1, 1)
-    start = env.reset(env.reset().set("episode_seed", seeds))
+    # the layouts by seed alone: a reset tensordict holding "sim_state" would restore it
+    start = env.reset(TensorDict({"episode_seed": seeds}, batch_size=[setup.episodes]))
     with torch.no_grad():
         traj = env.rollout(setup.max_steps, policy, tensordict=start, break_when_any_done=False)
     failed = ~traj.get(("next", "success")).reshape(setup.episodes, -1).any(-1)

@@ -186,6 +186,8 @@ def test_sibling_ranking_runs_on_two_roots(tmp_path):
     assert learned_spec.planner == oracle_spec.planner and learned_spec.value.type == "progress"
     env, roots = bench.failed_states("reach", setup, oracle_spec)  # 15 steps: all fail
     assert roots.batch_size == (2,)
+    layouts = set(range(setup.seed, setup.seed + setup.episodes))
+    assert set(roots.get("episode_seed").reshape(-1).tolist()) <= layouts  # seeded
     oracle, learned = oracle_spec.build("reach", env), learned_spec.build("reach", env)
     out = bench.sibling_ranking(roots, oracle, learned)
     assert out["q_rho"].shape == (2,) and out["searched"].all()
