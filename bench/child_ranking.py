@@ -26,6 +26,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 from torchrl.data import NonTensor  # noqa: E402
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env, resolve_tasks  # noqa
 
@@ -53,9 +54,9 @@ def _visited_states(task, policy_path, episodes, roots, seed):
         task, episodes, MetaWorldConfig(render=True, return_sim_state=True, max_steps=200)
     )
     policy = load_policy_factory("visuomotor")(task, env, path=policy_path)
-    start = env.reset(
-        env.reset().set("episode_seed", torch.arange(seed, seed + episodes).reshape(-1, 1))
-    )
+    # the seeds alone: a reset tensordict that also holds sim_state restores that state
+    seeds = torch.arange(seed, seed + episodes).reshape(-1, 1)
+    start = env.reset(TensorDict({"episode_seed": seeds}, batch_size=[episodes]))
     with torch.no_grad():
         traj = env.rollout(200, policy, tensordict=start, break_when_any_done=False)
     env.close()
