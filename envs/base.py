@@ -23,10 +23,11 @@ Examples:
 
 from __future__ import annotations
 
-import difflib
 import functools
 
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+
+from .names import resolve_names
 
 __all__ = ["BenchmarkBase", "batched"]
 
@@ -80,29 +81,15 @@ class BenchmarkBase:
     def resolve_tasks(self, spec: str | list[str] | tuple[str, ...]) -> list[str]:
         """A suite, a task or a comma-separated list of either -> task names, in order,
         without duplicates; an unknown name is a ``ValueError`` listing the valid ones."""
-        parts = spec.split(",") if isinstance(spec, str) else list(spec)
-        parts = [p.strip() for p in parts if p.strip()]
-        if not parts:
-            raise ValueError(
-                f"no task or suite given: name a suite of benchmark {self.name!r} "
-                f"({', '.join(self.suites())}) or a task"
-            )
-        suites, tasks = self.suites(), tuple(self.tasks())
-        out: list[str] = []
-        for part in parts:
-            if part in suites:
-                names = list(suites[part])
-            elif self.normalise_task(part) in tasks:
-                names = [self.normalise_task(part)]
-            else:
-                close = difflib.get_close_matches(self.normalise_task(part), tasks, n=3)
-                hint = f" Did you mean {', '.join(close)}?" if close else ""
-                raise ValueError(
-                    f"unknown task or suite {part!r} of benchmark {self.name!r}.{hint} Valid "
-                    f"suites: {', '.join(suites)}. Valid tasks: {', '.join(sorted(tasks))}."
-                )
-            out.extend(n for n in names if n not in out)
-        return out
+        suites = self.suites()
+        return resolve_names(
+            spec,
+            suites,
+            tuple(self.tasks()),
+            self.normalise_task,
+            benchmark=self.name,
+            empty_hint=f" ({', '.join(suites)})",
+        )
 
     def make_env(self, task: str, config=None, *, seed=None, device=None, **overrides) -> EnvBase:
         raise NotImplementedError

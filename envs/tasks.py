@@ -16,10 +16,11 @@ Examples:
 
 from __future__ import annotations
 
-import difflib
 import functools
 import json
 from importlib import resources
+
+from .names import resolve_names
 
 __all__ = [
     "MW_DEV",
@@ -82,27 +83,7 @@ def resolve_tasks(spec: str | list[str] | tuple[str, ...]) -> list[str]:
     Raises:
         ValueError: for an unknown name, listing the valid suites and the closest tasks.
     """
-    parts = spec.split(",") if isinstance(spec, str) else list(spec)
-    parts = [p.strip() for p in parts if p.strip()]
-    if not parts:
-        raise ValueError("no task or suite given: name a suite (e.g. 'mw-dev') or a task")
-    suites = _suites()
-    tasks = set(all_tasks())
-    out: list[str] = []
-    for part in parts:
-        if part in suites:
-            names = list(suites[part])
-        elif _normalise(part) in tasks:
-            names = [_normalise(part)]
-        else:
-            close = difflib.get_close_matches(_normalise(part), sorted(tasks), n=3)
-            hint = f" Did you mean {', '.join(close)}?" if close else ""
-            raise ValueError(
-                f"unknown task or suite {part!r}.{hint} Valid suites: "
-                f"{', '.join(suites)}. Valid tasks: {', '.join(sorted(tasks))}."
-            )
-        out.extend(n for n in names if n not in out)
-    return out
+    return resolve_names(spec, _suites(), all_tasks(), _normalise, empty_hint=" (e.g. 'mw-dev')")
 
 
 def instruction_for(task: str) -> str:

@@ -34,9 +34,10 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from collections.abc import Sequence
 from typing import Any, Callable, Protocol, runtime_checkable
+
+from .import_path import import_attribute
 
 __all__ = [
     "DEFAULT_BENCHMARK",
@@ -213,15 +214,7 @@ def _materialise(obj, where: str) -> Benchmark:
 
 
 def _import(path: str) -> Benchmark:
-    module_name, _, attr = path.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise ValueError(f"cannot import module {module_name!r} of benchmark {path!r}: {err}")
-    try:
-        obj = getattr(module, attr)
-    except AttributeError:
-        raise ValueError(f"module {module_name!r} has no attribute {attr!r} (benchmark {path!r})")
+    obj = import_attribute(path, f"benchmark {path!r}")
     return _materialise(obj, f"benchmark {path!r}")
 
 

@@ -16,11 +16,12 @@ Examples:
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import json
 from pathlib import Path
 from typing import Callable
+
+from vlar_torchrl.import_path import import_attribute
 
 __all__ = [
     "POLICIES",
@@ -166,15 +167,7 @@ def load_policy_factory(spec: str) -> PolicyFactory:
             f"unknown policy {spec!r}: use a registered name ({', '.join(sorted(POLICIES))}) "
             "or an import path 'package.module:factory'"
         )
-    module_name, _, attr = spec.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise ValueError(f"cannot import module {module_name!r} of policy {spec!r}: {err}")
-    try:
-        factory = getattr(module, attr)
-    except AttributeError:
-        raise ValueError(f"module {module_name!r} has no attribute {attr!r} (policy {spec!r})")
+    factory = import_attribute(spec, f"policy {spec!r}")
     if not callable(factory):
         raise ValueError(f"policy factory {spec!r} is not callable")
     check_factory_signature(factory, spec)
