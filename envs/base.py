@@ -74,6 +74,10 @@ class BenchmarkBase:
         """The scripted expert of ``task`` as a TensorDict policy; None: there is none."""
         return None
 
+    def scene_poses(self, task: str, states) -> dict:
+        """The poses of the scene's frames along ``[T, state_dim]`` states; none here."""
+        return {}
+
     def normalise_task(self, name: str) -> str:
         """A task name as the user may write it -> the canonical name (unchanged here)."""
         return name.strip()

@@ -24,6 +24,7 @@ from typing import Callable
 from .base import BenchmarkBase
 from .batched import make_batched_env
 from .metaworld_env import STATE_DIM, MetaWorldConfig, make_env
+from .metaworld_scene import scene_poses
 from .tasks import all_tasks, instruction_for, resolve_tasks, suite_names
 
 __all__ = ["DIFFICULTY_GROUPS", "MetaWorldBenchmark"]
@@ -70,6 +71,10 @@ class MetaWorldBenchmark(BenchmarkBase):
 
     def expert(self, task: str, **options):
         return None if self._expert is None else self._expert(task, **options)
+
+    def scene_poses(self, task: str, states) -> dict:
+        """The hand, the object and the goal (:func:`.metaworld_scene.scene_poses`)."""
+        return scene_poses(task, states)
 
     def make_env(self, task: str, config=None, *, seed=None, device=None, **overrides):
         return make_env(task, config, seed=seed, device=device, **overrides)

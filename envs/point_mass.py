@@ -358,5 +358,16 @@ class PointMassBenchmark(BenchmarkBase):
     def expert(self, task: str, **options) -> PointMassExpert:
         return PointMassExpert(task, **options)
 
+    def scene_poses(self, task: str, states) -> dict:
+        """The mass and the goal, in the plane ``z = 0`` of the scene."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != STATE_DIM:
+            raise ValueError(f"point-mass states are [T, {STATE_DIM}], got {states.shape}")
+        rest = np.tile([0.0, 0.0, 0.0, 0.0, 1.0], (len(states), 1))  # z, identity rotation
+        return {
+            "mass": np.concatenate([states[:, 0:2], rest], axis=1),
+            "goal": np.concatenate([states[:, 2:4], rest], axis=1),
+        }
+
     def make_env(self, task: str, config=None, *, seed=None, device=None, **overrides):
         return PointMassEnv(task, config, seed=seed, device=device, **overrides)

@@ -53,7 +53,10 @@ def test_eval_results_and_mcap_contents(tmp_out):
     steps = [json.loads(m.data) for _, m, _ in by_topic["/step"]]
     assert len(steps) == sum(s["length"] for s in summaries)
     assert len(by_topic["/camera"]) == len(steps)
-    assert stats.message_count == len(steps) * 2 + len(summaries)
+    # per step: the state, the camera frame and the scene's poses (/tf); per episode: its
+    # summary and the scene's markers (/scene)
+    assert len(by_topic["/tf"]) == len(steps) and len(by_topic["/scene"]) == len(summaries)
+    assert stats.message_count == len(steps) * 3 + len(summaries) * 2
     schema, _, image = by_topic["/camera"][0]
     assert schema.name == "foxglove.CompressedImage" and image.format == "png"
     import io

@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from PIL import Image
 from tensordict import TensorDict
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
 
+from envs.benchmark import MetaWorldBenchmark
 from vlar_torchrl.cli import main
 from vlar_torchrl.evaluation import (
     EpisodeLogWriter,
@@ -44,6 +46,7 @@ from vlar_torchrl.search import MCTSConfig, MCTSPlanner
 from vlar_torchrl.values import OracleRewardValue
 from vlar_torchrl.world_models import SimulatorWorldModel
 
+LAYOUT = Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json"
 SIZE = 32  # camera and imagined frames
 K = 3
 SEARCH = dict(num_samples=16, num_children=K, max_depth=2, record_images="children")
@@ -110,6 +113,7 @@ def _write(log, traj, index, search=True, policy="reasoner"):
         successes=traj.get(("next", "success")).reshape(-1).numpy(),
         images=traj.get(("observation", "image")).numpy(),
         search=search_records(traj) if search else None,
+        poses=MetaWorldBenchmark().scene_poses("reach-v3", traj.get(("observation", "state"))),
     )
 
 
@@ -428,3 +432,65 @@ def test_vlar_inspect_command(run_dir, tmp_path, capsys):
     assert Image.open(strip).size[1] == 2 * (STRIP_WIDTH + 2 * TILE_PAD + label_height(2))
     assert main(["inspect", str(tmp_path / "none.mcap")]) == 2
     assert "no MCAP file" in capsys.readouterr().err
+
+
+def _decoded(path):
+    """topic -> decoded messages (protobuf messages, JSON dicts) of an MCAP file."""
+    return {
+        topic: [
+            (e["msg"].log_time, e["image"] if "image" in e else json.loads(e["msg"].data))
+            for e in entries
+        ]
+        for topic, entries in _read_topics(path).items()
+    }
+
+
+def _layout_paths(config):
+    """(topic, field path) of every topic and message path the layout names."""
+    named = []
+    for panel in config["configById"].values():
+        if "imageMode" in panel:
+            named.append((panel["imageMode"]["imageTopic"], None))
+        for topic in panel.get("topics", {}):
+            named.append((topic, None))
+        for path in panel.get("paths", []):
+            topic, _, field = path["value"].partition(".")
+            named.append((topic, field))
+        if "topicPath" in panel:
+            named.append((panel["topicPath"], None))
+    return named
+
+
+def _panels(tree):
+    if isinstance(tree, str):
+        return [tree]
+    return _panels(tree["first"]) + _panels(tree["second"])
+
+
+def _field(message, path):
+    """The values at a Foxglove message path like ``children[:].q`` of a JSON message."""
+    values = [message]
+    for part in path.split("."):
+        name, many = (part[:-3], True) if part.endswith("[:]") else (part, False)
+        values = [v[name] for v in values]
+        if many:
+            values = [item for v in values for item in v]
+    return values
+
+
+def test_foxglove_layout_names_only_what_a_reasoner_run_writes(run_dir):
+    """Every topic of docs/foxglove-layout.json is in a reasoner run's MCAP, every plotted
+    path reads numbers from its messages, and every panel is placed in the layout."""
+    config = json.loads(LAYOUT.read_text())
+    assert sorted(_panels(config["layout"])) == sorted(config["configById"])
+    topics = _decoded(run_dir / "eval.mcap")
+    named = _layout_paths(config)
+    assert {t for t, _ in named} >= {"/camera", "/search/imagined", "/tf", "/scene", "/search"}
+    for topic, field in named:
+        assert topic in topics, f"the layout names {topic}, which the run does not write"
+        if field:
+            values = [v for _, m in topics[topic] for v in _field(m, field)]
+            numbers = [v for v in values if v is not None]
+            assert numbers and all(isinstance(v, (int, float)) for v in numbers), (topic, field)
+    followed = config["configById"]["3D!scene"]["followTf"]
+    assert all(tf.parent_frame_id == followed for _, m in topics["/tf"] for tf in m.transforms)

@@ -118,6 +118,12 @@ class Benchmark(Protocol):
       restore to skip rebuilding it (the simulator world model keeps one env per key).
       Restoring a state of another task raises ``ValueError``.
 
+    **The 3D scene** (optional): ``scene_poses(task, states) -> {frame: [T, 7]}`` turns an
+    episode's ``[T, state_dim]`` states into the poses of named frames (position ``x, y,
+    z``, unit quaternion ``x, y, z, w``, in a fixed ``world`` frame), which the evaluation
+    log writes for Foxglove's 3D panel (``/tf``, ``/scene``); ``{}`` (or no such method):
+    the log has no scene.
+
     :class:`vlar_torchrl.envs.BenchmarkBase` provides ``resolve_tasks``,
     ``make_batched_env``, ``suites`` (one ``all``), ``difficulty_groups`` (none) and
     ``expert`` (none) from the rest.

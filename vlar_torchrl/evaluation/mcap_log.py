@@ -18,17 +18,27 @@ Topics:
   world model imagines frames (an image world model, a rendering simulator);
 * ``/search/children`` - ``foxglove.CompressedImage`` (PNG): every root child's imagined
   frame side by side with its index, Q and value, the chosen one framed in orange and
-  marked ``*`` (with ``MCTSConfig(record_images="children")``).
+  marked ``*`` (with ``MCTSConfig(record_images="children")``);
+* ``/tf`` - ``foxglove.FrameTransforms``, every step: the poses of the benchmark's scene
+  frames (Meta-World: ``hand``, ``object``, ``goal``) under ``world``;
+* ``/scene`` - ``foxglove.SceneUpdate``, at each episode's first step: a labelled sphere
+  locked to each scene frame (:mod:`~vlar_torchrl.evaluation.mcap_scene`).
 
-In Foxglove (the paper's Fig. 4 for any step of any episode): open the file, add an
-Image panel on ``/camera`` (what happened), one on ``/search/imagined`` (what the search
-expected) and one on ``/search/children`` (the alternatives), a Plot panel of
-``/search.children[:].q`` with the x axis set to the index (the Q of each child at the
-current step; ``/search.chosen_q`` against time for the whole run), and a Raw Messages
-panel on ``/search`` and ``/step``; scrub the timeline to a step.
+In Foxglove (the paper's Fig. 4 for any step of any episode): open the file and import
+the layout ``docs/foxglove-layout.json`` (Layouts -> Import from file). It holds an Image
+panel on ``/camera`` (what happened), one on ``/search/imagined`` (what the search
+expected) and one on ``/search/children`` (the alternatives), a Plot of
+``/search.children[:].q`` against the child index (the Q of each child at the current
+step), a Plot of ``/search.chosen_q`` and ``/step.reward`` against time, a 3D panel of
+``/tf`` and ``/scene`` in the ``world`` frame, and a Raw Messages panel on ``/search``;
+scrub the timeline to a step.
 
-Episodes lie one after another on the timeline at Meta-World's control rate (80 Hz), with
-half a second between episodes. Every finished episode is flushed as whole chunks and
+The timeline starts at the wall-clock time the file was created (``start_ns``), and
+episodes lie one after another on it at the benchmark's control rate (``step_ns``;
+Meta-World's 80 Hz by default), with half a second between episodes: a step's time is
+*simulated* time from the run's start, not the moment a worker computed it (episodes run
+out of order, in parallel, and are written in order). A resumed file keeps its times and
+continues after its last episode. Every finished episode is flushed as whole chunks and
 fsynced, so a run killed halfway leaves a file whose records up to the last summary are
 complete: :func:`read_episodes` and :class:`EpisodeLogWriter` with ``resume=True`` read
 such a file (a killed file has no index at its end; Foxglove still opens it by scanning,
@@ -57,6 +67,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -76,16 +87,19 @@ from .mcap_read import (  # re-exported: reading logs lives there
     read_log,
     recorded_episodes,
 )
+from .mcap_scene import check_poses, frame_transforms, scene_entities
 from .mcap_topics import (
     _TOPICS,
     CAMERA_TOPIC,
     EPISODE_TOPIC,
     GAP_NS,
+    SCENE_TOPIC,
     SEARCH_CHILDREN_TOPIC,
     SEARCH_IMAGINED_TOPIC,
     SEARCH_TOPIC,
     STEP_NS,
     STEP_TOPIC,
+    TF_TOPIC,
     json_safe,
 )
 from .search_log import children_view, imagined_view
@@ -97,8 +111,10 @@ __all__ = [
     "LogCheck",
     "SEARCH_CHILDREN_TOPIC",
     "SEARCH_IMAGINED_TOPIC",
+    "SCENE_TOPIC",
     "SEARCH_TOPIC",
     "STEP_TOPIC",
+    "TF_TOPIC",
     "EpisodeLogWriter",
     "check_log",
     "iter_complete_messages",
@@ -119,12 +135,25 @@ class EpisodeLogWriter:
             ``resume`` an existing file is an error, so nothing is ever overwritten. A
             damaged file (see :func:`check_log`) is not resumed: :class:`DamagedLogError`.
         metadata: strings stored as MCAP metadata ``vlar`` (e.g. the run's config).
+        start_ns: the time of a new file's first message (nanoseconds since the Unix
+            epoch); ``None``: the wall clock now. A resumed file keeps its own times.
+        step_ns: the time between two steps of an episode (the benchmark's control
+            period; Meta-World's 80 Hz by default).
     """
 
     def __init__(
-        self, path: str | os.PathLike, *, resume: bool = False, metadata: dict | None = None
+        self,
+        path: str | os.PathLike,
+        *,
+        resume: bool = False,
+        metadata: dict | None = None,
+        start_ns: int | None = None,
+        step_ns: int = STEP_NS,
     ):
         self.path = Path(path)
+        if step_ns <= 0:
+            raise ValueError(f"step_ns must be positive, got {step_ns}")
+        self.step_ns = int(step_ns)
         kept = []
         if self.path.exists():
             if not resume:
@@ -144,11 +173,13 @@ class EpisodeLogWriter:
         self._writer.start(profile="", library="vlar-torchrl")
         if metadata:
             self._writer.add_metadata("vlar", {k: str(v) for k, v in metadata.items()})
-        self._image_schema = register_protobuf_schema(self._writer, CompressedImage)
+        self._protobuf_schemas = {}  # message class -> schema id, registered on first use
         self._channels = {}  # registered on first use, from _TOPICS
         for topic in (CAMERA_TOPIC, STEP_TOPIC, EPISODE_TOPIC):
             self._channel(topic)
-        self._next_start_ns = 0
+        self._next_start_ns = time.time_ns() if start_ns is None else int(start_ns)
+        if kept:
+            self._next_start_ns = 0
         for topic, message in kept:
             self._add(topic, message.log_time, message.data)
             self._next_start_ns = max(self._next_start_ns, message.log_time + GAP_NS)
@@ -173,8 +204,10 @@ class EpisodeLogWriter:
             if kind == "json":
                 self._channels[topic] = self._json_channel(topic, schema)
             else:
+                if schema not in self._protobuf_schemas:
+                    self._protobuf_schemas[schema] = register_protobuf_schema(self._writer, schema)
                 self._channels[topic] = self._writer.register_channel(
-                    topic, "protobuf", self._image_schema
+                    topic, "protobuf", self._protobuf_schemas[schema]
                 )
         return self._channels[topic]
 
@@ -204,6 +237,7 @@ class EpisodeLogWriter:
         successes: np.ndarray,
         images: np.ndarray | None = None,
         search: list[dict] | None = None,
+        poses: dict[str, np.ndarray] | None = None,
     ) -> None:
         """Log one finished episode of ``T`` steps, then its summary, and flush to disk.
 
@@ -217,7 +251,11 @@ class EpisodeLogWriter:
                 (:func:`~vlar_torchrl.evaluation.search_log.search_records`), written to
                 ``/search``, ``/search/imagined`` and ``/search/children`` at the time of
                 their step; ``None`` or ``[]`` for a policy that does not search.
+            poses: ``{frame: [T, 7]}`` scene poses (position, unit quaternion ``x, y, z,
+                w``; the benchmark's ``scene_poses``), written to ``/tf`` every step and
+                as markers to ``/scene``; ``None`` or ``{}``: no scene.
         """
+        poses = check_poses(poses or {}, len(actions))
         start = self._next_start_ns
         by_step = {}
         for record in search or []:
@@ -230,7 +268,7 @@ class EpisodeLogWriter:
                 )
             by_step[step] = record
         for t in range(len(actions)):
-            stamp = start + t * STEP_NS
+            stamp = start + t * self.step_ns
             step = {
                 "episode": summary["episode"],
                 "task": summary["task"],
@@ -244,9 +282,14 @@ class EpisodeLogWriter:
             self._add(STEP_TOPIC, stamp, json.dumps(step).encode())
             if images is not None:
                 self._add_image(CAMERA_TOPIC, stamp, "camera", images[t].transpose(1, 2, 0))
+            if poses:
+                if t == 0:
+                    scene = scene_entities(poses, stamp).SerializeToString()
+                    self._add(SCENE_TOPIC, stamp, scene)
+                self._add(TF_TOPIC, stamp, frame_transforms(poses, t, stamp).SerializeToString())
             if t in by_step:
                 self._write_search(summary, by_step[t], stamp)
-        end = start + max(len(actions) - 1, 0) * STEP_NS
+        end = start + max(len(actions) - 1, 0) * self.step_ns
         self.write_summary(summary, log_time=end)
 
     def _write_search(self, summary: dict, record: dict, stamp: int) -> None:

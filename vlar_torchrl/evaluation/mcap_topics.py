@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from vlar_torchrl.search.contract import CHILD_FIELDS, ROOT_FIELDS
 
@@ -18,9 +21,12 @@ __all__ = [
     "GAP_NS",
     "SEARCH_CHILDREN_TOPIC",
     "SEARCH_IMAGINED_TOPIC",
+    "SCENE_TOPIC",
     "SEARCH_TOPIC",
     "STEP_NS",
     "STEP_TOPIC",
+    "TF_TOPIC",
+    "WORLD_FRAME",
     "json_safe",
 ]
 
@@ -31,6 +37,10 @@ EPISODE_TOPIC = "/episode"
 SEARCH_TOPIC = "/search"
 SEARCH_IMAGINED_TOPIC = "/search/imagined"
 SEARCH_CHILDREN_TOPIC = "/search/children"
+TF_TOPIC = "/tf"
+SCENE_TOPIC = "/scene"
+#: the fixed frame of the 3D scene: every pose of ``/tf`` is a child of it
+WORLD_FRAME = "world"
 STEP_NS = 12_500_000  # Meta-World's 80 Hz control step
 GAP_NS = 500_000_000
 
@@ -95,14 +105,16 @@ _SEARCH_SCHEMA = {
         },
     },
 }
-#: how each topic's channel is registered: ("json", schema) or ("image", None)
+#: how each topic's channel is registered: ("json", JSON schema) or ("protobuf", message)
 _TOPICS = {
-    CAMERA_TOPIC: ("image", None),
+    CAMERA_TOPIC: ("protobuf", CompressedImage),
     STEP_TOPIC: ("json", _STEP_SCHEMA),
     EPISODE_TOPIC: ("json", _EPISODE_SCHEMA),
     SEARCH_TOPIC: ("json", _SEARCH_SCHEMA),
-    SEARCH_IMAGINED_TOPIC: ("image", None),
-    SEARCH_CHILDREN_TOPIC: ("image", None),
+    SEARCH_IMAGINED_TOPIC: ("protobuf", CompressedImage),
+    SEARCH_CHILDREN_TOPIC: ("protobuf", CompressedImage),
+    TF_TOPIC: ("protobuf", FrameTransforms),
+    SCENE_TOPIC: ("protobuf", SceneUpdate),
 }
 
 

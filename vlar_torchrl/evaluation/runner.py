@@ -379,7 +379,10 @@ def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
     factory = policy_factory(bench, cfg.policy)
     env_cfg = policy_env_config(cfg.env, factory, cfg.policy_kwargs())
     log = EpisodeLogWriter(
-        mcap_path, resume=resuming, metadata={"config": json.dumps(cfg.to_json())}
+        mcap_path,
+        resume=resuming,
+        metadata={"config": json.dumps(cfg.to_json())},
+        step_ns=round(1e9 / bench.fps),
     )
     bar = tqdm(
         total=len(tasks) * cfg.episodes,
@@ -391,7 +394,7 @@ def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
     try:
         with make_backend(cfg.backend, cfg, cfg.workers, cfg.ray_address) as backend:
             for outcome in run_jobs(backend, jobs):
-                done.append(_log_outcome(log, cfg, outcome))
+                done.append(_log_outcome(log, cfg, outcome, bench))
                 bar.update(1)
     finally:
         log.close()
@@ -406,7 +409,7 @@ def _evaluate(cfg: EvalConfig, progress: bool) -> dict:
     return result
 
 
-def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome) -> dict:
+def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome, bench) -> dict:
     """Write one episode (or the failure of one) to the log; return its summary."""
     summary = {
         "episode": f"{outcome.task}/{outcome.episode_index}",
@@ -438,5 +441,7 @@ def _log_outcome(log: EpisodeLogWriter, cfg: EvalConfig, outcome: EpisodeOutcome
         )
     summary.update(payload)
     summary.update(search_counts(arrays["search"]))  # the reasoner's; 0 for other policies
-    log.write_episode(summary, **arrays)
+    scene = getattr(bench, "scene_poses", None)  # optional member of the Benchmark protocol
+    poses = scene(outcome.task, arrays["states"]) if scene is not None else None
+    log.write_episode(summary, **arrays, poses=poses)
     return summary
