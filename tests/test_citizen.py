@@ -396,3 +396,36 @@ def test_a_lerobot_policy_keeps_its_action_queue_inside_the_reasoner(tmp_path):
     reasoned = rollout(_mw_reasoner(LeRobotPolicy.from_pretrained(folder), num_samples=8))
     assert reasoned["reasoner", "searched"].all()
     assert torch.equal(reasoned["action"], alone["action"])  # alpha = 1: the base's actions
+
+
+def test_to_tensor_image_is_named_and_its_shape_tolerant_form_acts_the_same():
+    """TorchRL's ToTensorImage permutes the env's channels-first frames: the policy and the
+    image value name it; with shape_tolerant=True (float in [0, 1]) they act as on uint8."""
+    from torchrl.envs import ToTensorImage
+
+    from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+
+    torch.manual_seed(0)
+    policy = VisuomotorPolicy(
+        VisuomotorConfig(instructions=["Reach a goal position"], image_size=32)
+    ).eval()
+    value = ProgressValue(ProgressValueConfig(input="image", image_size=32)).eval()
+    image = ("observation", "image")
+
+    def env(**kw):
+        bare = make_env("reach", image_size=32)
+        return bare if kw.get("bare") else TransformedEnv(bare, ToTensorImage(in_keys=[image], **kw))
+
+    bare = env(bare=True).reset(TensorDict({"episode_seed": torch.tensor([3])}, []))
+    permuted = env().reset(TensorDict({"episode_seed": torch.tensor([3])}, []))
+    assert permuted[image].shape == (32, 3, 32)
+    for module in (policy, value):
+        with pytest.raises(ValueError, match=r"shape_tolerant=True"):
+            module(permuted.clone())
+    tolerant = env(shape_tolerant=True).reset(TensorDict({"episode_seed": torch.tensor([3])}, []))
+    assert tolerant[image].dtype == torch.float32 and tolerant[image].shape == (3, 32, 32)
+    assert torch.equal(policy(tolerant.clone())["action"], policy(bare.clone())["action"])
+    assert torch.allclose(
+        value(tolerant.clone())["state_value"], value(bare.clone())["state_value"], atol=1e-6
+    )

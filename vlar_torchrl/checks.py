@@ -2,9 +2,15 @@
 
 Examples:
     >>> import torch
-    >>> from vlar_torchrl.checks import check_device, state_dtype_message
+    >>> from vlar_torchrl.checks import check_device, image_as_float, state_dtype_message
     >>> check_device("cpu")
     device(type='cpu')
+    >>> image_as_float(torch.full((3, 4, 4), 255, dtype=torch.uint8)).max().item()
+    1.0
+    >>> image_as_float(torch.zeros(4, 3, 4))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: ('observation', 'image') must be [*batch, 3, H, W] images, got (4, 3, 4): ...
     >>> print(state_dtype_message("sim_state", torch.float32, torch.float64, "SimulatorWorldModel"))
     ... # doctest: +ELLIPSIS
     the env writes 'sim_state' as torch.float32, but ... sim_state must stay float64 ...
@@ -14,7 +20,35 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["check_device", "state_dtype_message"]
+__all__ = ["check_device", "check_image", "image_as_float", "state_dtype_message"]
+
+
+def check_image(image: torch.Tensor, what: str = "('observation', 'image')") -> torch.Tensor:
+    """``image`` if it is channels-first ``[*batch, 3, H, W]`` (uint8, or float in
+    ``[0, 1]``), else a ``ValueError`` that names the likely cause.
+
+    The project's envs already give channels-first uint8 frames. TorchRL's
+    ``ToTensorImage`` assumes channels-last input and permutes the last three dimensions
+    anyway, so on these frames it yields ``[*batch, H, 3, W]``; with
+    ``shape_tolerant=True`` it only converts the dtype (float in ``[0, 1]``), which every
+    image reader here accepts.
+    """
+    if image.dim() >= 3 and image.shape[-3] == 3:
+        return image
+    hint = ""
+    if image.dim() >= 3 and 3 in tuple(image.shape[-2:]):
+        hint = (
+            ": the frames look permuted, as TorchRL's ToTensorImage does to frames that are "
+            "already channels-first; pass ToTensorImage(..., shape_tolerant=True), or drop "
+            "it (the env's frames are channels-first uint8 already)"
+        )
+    raise ValueError(f"{what} must be [*batch, 3, H, W] images, got {tuple(image.shape)}{hint}")
+
+
+def image_as_float(image: torch.Tensor, what: str = "('observation', 'image')") -> torch.Tensor:
+    """Channels-first frames as float in ``[0, 1]``: uint8 divided by 255, float as is."""
+    check_image(image, what)
+    return image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
 
 
 def state_dtype_message(key: str, got, want, model: str, where: str = "the env") -> str:

@@ -23,6 +23,8 @@ from collections.abc import Mapping
 import torch
 from tensordict import NestedKey, TensorDictBase
 
+from vlar_torchrl.checks import image_as_float
+
 __all__ = ["action_bounds", "clip", "lerobot_batch", "read_inputs", "read_tasks"]
 
 
@@ -93,8 +95,8 @@ def lerobot_batch(
     batch = {}
     for feature, value in frames.items():
         value = value.reshape(value.shape[0] * n_obs, *value.shape[2:]).to(device)
-        if features[feature].type.value == "VISUAL" and not value.is_floating_point():
-            value = value.float() / 255.0
+        if features[feature].type.value == "VISUAL":
+            value = image_as_float(value, feature)
         batch[feature] = value.float() if not value.is_floating_point() else value
     if tasks is not None:
         batch["task"] = [t for t in tasks for _ in range(n_obs)]

@@ -41,7 +41,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.vla import VLAWrapperBase
 
-from vlar_torchrl.checks import check_device
+from vlar_torchrl.checks import check_device, check_image, image_as_float
 from vlar_torchrl.encoders import conv_encoder
 from vlar_torchrl.pretrained import PretrainedMixin
 
@@ -118,7 +118,7 @@ class VisuomotorNet(nn.Module):
         images, ``[N, state_dim]`` states and ``[N]`` instruction indices."""
         feats = []
         if self.config.use_image:
-            image = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+            image = image_as_float(image)
             feats.append(self.image(image))
         if self.config.use_state:
             feats.append(self.state((state.float() - self.state_mean) / self.state_std))
@@ -205,7 +205,7 @@ class VisuomotorPolicy(PretrainedMixin, VLAWrapperBase):
         n = batch.numel()
         image = state = None
         if cfg.use_image:
-            image = self._get_image(tensordict)
+            image = check_image(self._get_image(tensordict), str(self._tensor_keys.image))
             size = (3, cfg.image_size, cfg.image_size)
             if tuple(image.shape[-3:]) != size:
                 raise ValueError(

@@ -31,7 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data.vla import IMAGE_KEY, STATE_KEY
 
-from vlar_torchrl.checks import check_device
+from vlar_torchrl.checks import check_device, image_as_float
 from vlar_torchrl.encoders import conv_encoder
 from vlar_torchrl.pretrained import PretrainedMixin
 
@@ -159,7 +159,7 @@ class ProgressValue(PretrainedMixin, TensorDictModuleBase):
         """``phi(obs)`` for ``[N, ...]`` observations."""
         if self.config.input == "state":
             return obs.float()
-        image = obs.float() / 255.0
+        image = image_as_float(obs)  # uint8, or float in [0, 1] (ToTensorImage)
         if self.config.encoder == "resnet34":
             image = nn.functional.interpolate(image, size=224, mode="bilinear")
             image = (image - self._mean) / self._std
