@@ -106,9 +106,37 @@ def test_interrupted_collection_keeps_finished_tasks(tmp_out, monkeypatch):
     assert LeRobotDataset(REPO, root=tmp_out).num_episodes == 4
 
 
-def test_video_mode(tmp_out):
-    collect(_cfg(tmp_out, suite="reach", episodes_per_task=1, video=True), progress=False)
-    ds = LeRobotDataset(REPO, root=tmp_out, video_backend="pyav")
+def test_video_mode(tmp_path):
+    """A video dataset reads back everywhere images are read (read_images, the trainers),
+    with a backend that works here, and its frames match the PNG dataset of the same
+    layouts up to the codec's loss."""
+    from vlar_torchrl.data import read_images, video_backend
+    from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
+    from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
+
+    video, png = tmp_path / "video", tmp_path / "png"
+    collect(_cfg(video, suite="reach", episodes_per_task=2, video=True), progress=False)
+    collect(_cfg(png, suite="reach", episodes_per_task=2), progress=False)
+    ds = LeRobotDataset(REPO, root=video, video_backend="pyav")
     assert ds.meta.video_keys == ["observation.image"]
-    frame = ds[ds.num_frames // 2]["observation.image"]
-    assert frame.shape == (3, 32, 32) and frame.std() > 0.02
+    assert video_backend() in ("torchcodec", "pyav")
+    got = read_images(video, extra=["observation.state"])
+    want = read_images(png, extra=["observation.state"])
+    assert got["observation.image"].dtype == torch.uint8
+    assert got["observation.image"].shape == want["observation.image"].shape
+    assert torch.equal(got["observation.state"], want["observation.state"])
+    assert torch.equal(got["frame_index"], want["frame_index"])
+    error = (got["observation.image"].float() - want["observation.image"].float()).abs()
+    assert error.mean() < 6.0  # lossy AV1 at 32 px; a wrong or shifted frame is ~30
+    shifted = (got["observation.image"][1:].float() - want["observation.image"][:-1].float())
+    assert error.mean() < shifted.abs().mean()
+    info = train_policy(
+        TrainPolicyConfig(
+            data=(video,), out=tmp_path / "policy", steps=4, checkpoint_every=2,
+            policy=VisuomotorConfig(image_size=32, hidden=16),
+        ),
+        progress=False,
+    )
+    assert info["val_action_mse"] > 0
+    policy = VisuomotorPolicy.from_pretrained(tmp_path / "policy")
+    assert policy.config.instructions == [instruction_for("reach")]

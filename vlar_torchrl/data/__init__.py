@@ -8,6 +8,7 @@ from .lerobot_columns import (
     open_dataset,
     read_columns,
     read_images,
+    video_backend,
 )
 
 __all__ = [
@@ -16,4 +17,5 @@ __all__ = [
     "open_dataset",
     "read_columns",
     "read_images",
+    "video_backend",
 ]

@@ -2,7 +2,9 @@
 
 Fitting a prior or a state model needs a few numeric columns of every frame, not the
 decoded images, so :func:`read_columns` reads them straight from the dataset's Hugging
-Face table. :func:`read_images` decodes one image column into one uint8 tensor. Both take
+Face table. :func:`read_images` decodes one image column into one uint8 tensor: PNG
+frames stored in the table, or video (``vlar collect --video``), decoded one episode at a
+time with the first of LeRobot's video backends that works here (:func:`video_backend`). Both take
 one dataset folder or several (demonstrations plus the base policy's own rollouts, say):
 episodes are then numbered one after the other and tasks are merged by their string.
 
@@ -15,6 +17,7 @@ Examples:
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -27,6 +30,7 @@ __all__ = [
     "open_dataset",
     "read_columns",
     "read_images",
+    "video_backend",
 ]
 
 _INDEX = ("episode_index", "frame_index", "task_index")
@@ -116,6 +120,27 @@ def check_dataset_files(root: str | Path) -> None:
         )
 
 
+_BACKEND: list[str] = []  # the backend video_backend() chose, once per process
+
+
+def video_backend() -> str:
+    """The LeRobot video backend that decodes here: ``"torchcodec"`` (LeRobot's default)
+    where its FFmpeg libraries load, else ``"pyav"`` (PyAV bundles its own FFmpeg).
+
+    LeRobot picks torchcodec whenever the package is installed, and it then fails at the
+    first decoded frame where FFmpeg's shared libraries are missing; trying to load it
+    once tells the two apart.
+    """
+    if not _BACKEND:
+        try:
+            import torchcodec.decoders  # noqa: F401  (loads libtorchcodec and FFmpeg)
+
+            _BACKEND.append("torchcodec")
+        except Exception:  # ImportError, or RuntimeError "Could not load libtorchcodec"
+            _BACKEND.append("pyav")
+    return _BACKEND[0]
+
+
 def open_dataset(root: str | Path):
     """The ``LeRobotDataset`` of a local folder, offline, or a clear error (see
     :func:`check_dataset_files`)."""
@@ -123,7 +148,7 @@ def open_dataset(root: str | Path):
 
     root = Path(root)
     check_dataset_files(root)
-    return LeRobotDataset(f"local/{root.name}", root=root)
+    return LeRobotDataset(f"local/{root.name}", root=root, video_backend=video_backend())
 
 
 def _roots(roots) -> list[Path]:
@@ -149,10 +174,42 @@ def _task_names(dataset) -> dict[int, str]:
     }
 
 
+def _video_frames(dataset, root: Path, feature: str, episodes, timestamps) -> torch.Tensor:
+    """The frames of video ``feature`` at rows (``episodes``, ``timestamps``), in row order,
+    decoded one episode (one run through its video) at a time."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    frames = [None] * len(episodes)
+    by_episode: dict[int, list[int]] = {}
+    for row, episode in enumerate(episodes):
+        by_episode.setdefault(int(episode), []).append(row)
+    for episode, rows in tqdm(by_episode.items(), desc=f"video {root.name}", leave=False):
+        offset = float(dataset.meta.episodes[episode][f"videos/{feature}/from_timestamp"])
+        path = root / dataset.meta.get_video_file_path(episode, feature)
+        stamps = [offset + float(timestamps[r]) for r in rows]
+        with warnings.catch_warnings():  # torchvision's notice that it moves to torchcodec
+            warnings.filterwarnings("ignore", message=".*video decoding and encoding.*")
+            decoded = decode_video_frames(path, stamps, dataset.tolerance_s, video_backend())
+        for r, frame in zip(rows, decoded):
+            frames[r] = frame
+    return torch.stack(frames) if frames else torch.zeros(0, 3, 1, 1)
+
+
 def _one(root: Path, features: list[str], decode) -> dict:
     dataset = open_dataset(root)
     _check_features(dataset, root, features)
-    if decode:
+    videos = [f for f in features if decode and dataset.meta.features[f]["dtype"] == "video"]
+    if videos:
+        # video frames are not in the table: decode them from the episodes' files
+        stored = [f for f in features if f not in videos]
+        table = dataset.hf_dataset.select_columns([*stored, *_INDEX, "timestamp"])
+        table = table.with_format("numpy")[:]
+        columns = {key: torch.as_tensor(table[key]) for key in (*stored, *_INDEX)}
+        for feature in videos:
+            columns[feature] = _video_frames(
+                dataset, root, feature, table["episode_index"], table["timestamp"]
+            )
+    elif decode:
         table = dataset.hf_dataset.select_columns([*features, *_INDEX]).with_format("torch")
         rows = {key: [] for key in (*features, *_INDEX)}
         for row in tqdm(table, desc=f"decode {root.name}", unit="frame", leave=False):
