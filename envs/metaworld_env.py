@@ -35,6 +35,7 @@ __all__ = ["MAX_EPISODE_STEPS", "MetaWorldConfig", "MetaWorldEnv", "make_env"]
 MAX_EPISODE_STEPS = 500
 STATE_DIM = 39
 ACTION_DIM = 4
+AGENT_POS_DIM = 4  # LeRobot's Meta-World state: hand xyz, gripper opening
 
 
 @dataclass
@@ -42,9 +43,14 @@ class MetaWorldConfig:
     """Options of a :class:`MetaWorldEnv` (everything but the task).
 
     Attributes:
-        image_size: side of the square camera image in pixels (16 to 224).
+        image_size: side of the square camera image in pixels (16 to 480).
         camera: Meta-World camera, see :data:`vlar_torchrl.envs.rendering.CAMERAS`.
         render: whether observations carry ``("observation", "image")``.
+        render_quality: ``"fast"`` (no shadows, multisampling or reflections: about 5 ms
+            per 64 px frame) or ``"full"`` (Meta-World's own look, LeRobot's frames).
+        agent_pos: add LeRobot's Meta-World state ``("observation", "agent_pos")``,
+            float32 ``[4]``: the hand position and the gripper opening (the first 4 of the
+            39 state values), what LeRobot's policies read as ``observation.state``.
         max_steps: step limit of an episode (at most Meta-World's 500); ``truncated`` then.
         terminate_on_success: end the episode (``terminated``) once the task succeeded.
         steps_after_success: with ``terminate_on_success``, steps still taken after the
@@ -55,13 +61,25 @@ class MetaWorldConfig:
     image_size: int = 64
     camera: str = "corner4"
     render: bool = True
+    render_quality: str = "fast"
+    agent_pos: bool = False
     max_steps: int = MAX_EPISODE_STEPS
     terminate_on_success: bool = True
     steps_after_success: int = 0
     return_sim_state: bool = False
 
+    @classmethod
+    def lerobot(cls, **overrides) -> MetaWorldConfig:
+        """LeRobot's Meta-World observation convention (``lerobot.envs.metaworld``,
+        ``obs_type="pixels_agent_pos"``): 480 px frames of its camera (``corner4`` here,
+        the pose LeRobot moves its ``corner2`` to) at Meta-World's full render quality,
+        and the 4-D ``agent_pos``. ``overrides`` replace fields (a smaller
+        ``image_size``, say)."""
+        convention = dict(image_size=480, camera="corner4", render_quality="full", agent_pos=True)
+        return cls(**{**convention, **overrides})
+
     def validate(self) -> None:
-        check_camera(self.camera, self.image_size)
+        check_camera(self.camera, self.image_size, self.render_quality)
         if not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
             raise ValueError(
                 f"max_steps={self.max_steps} is out of range: Meta-World episodes have at "
@@ -137,7 +155,7 @@ class MetaWorldEnv(EnvBase):
         self.sim = self._sim_cls()
         self.sim.max_path_length = MAX_EPISODE_STEPS
         self._renderer = (
-            SceneRenderer(self.sim.model, config.image_size, config.camera)
+            SceneRenderer(self.sim.model, config.image_size, config.camera, config.render_quality)
             if config.render
             else None
         )
@@ -155,6 +173,10 @@ class MetaWorldEnv(EnvBase):
             state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device),
             device=self.device,
         )
+        if cfg.agent_pos:
+            observation["agent_pos"] = Unbounded(
+                shape=(AGENT_POS_DIM,), dtype=torch.float32, device=self.device
+            )
         if cfg.render:
             size = cfg.image_size
             observation["image"] = Bounded(
@@ -237,6 +259,8 @@ class MetaWorldEnv(EnvBase):
 
     def _observation(self, success: bool) -> TensorDict:
         obs = {"state": torch.as_tensor(self._obs, dtype=torch.float32)}
+        if self.config.agent_pos:
+            obs["agent_pos"] = obs["state"][:AGENT_POS_DIM].clone()
         if self._renderer is not None:
             obs["image"] = torch.from_numpy(self._renderer.render(self.sim.data))
         out = {

@@ -2,7 +2,10 @@
 
 A default Meta-World frame costs about 50 ms whatever its size: the shadow map and
 multisampled offscreen buffer dominate. Turning both off (and mirror reflections) brings a
-64 px frame to about 5 ms. Four of Meta-World's cameras are mounted upside down; their
+64 px frame to about 5 ms (``quality="fast"``, the default). ``quality="full"`` keeps
+Meta-World's visual settings: its frames equal, pixel for pixel, those of LeRobot's
+Meta-World env (``lerobot.envs.metaworld``: its ``corner2`` camera moved to the pose of
+``corner4`` and turned upright, 480 px), at about 180 ms per 480 px frame. Four of Meta-World's cameras are mounted upside down; their
 frames are rotated by 180 degrees so every camera gives an upright image.
 
 Examples:
@@ -26,7 +29,7 @@ configure_headless_rendering()  # before mujoco is imported here
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["CAMERAS", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE", "SceneRenderer"]
+__all__ = ["CAMERAS", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE", "QUALITIES", "SceneRenderer"]
 
 #: Camera name -> whether its raw frame is upside down.
 CAMERAS: dict[str, bool] = {
@@ -39,7 +42,9 @@ CAMERAS: dict[str, bool] = {
     "gripperPOV": False,
 }
 MIN_IMAGE_SIZE = 16
-MAX_IMAGE_SIZE = 224
+MAX_IMAGE_SIZE = 480  # Meta-World's offscreen buffer is 640 x 480 (LeRobot's frames: 480)
+#: render qualities: "fast" (no shadows, multisampling, reflections) or Meta-World's "full"
+QUALITIES = ("fast", "full")
 
 # GL contexts must be freed before the interpreter tears down the EGL bindings, or
 # MuJoCo's finalizers print tracebacks at exit.
@@ -55,10 +60,13 @@ def _close_all() -> None:
             pass
 
 
-def check_camera(camera: str, size: int) -> None:
-    """Raise a ``ValueError`` naming the problem for an unknown camera or a bad size."""
+def check_camera(camera: str, size: int, quality: str = "fast") -> None:
+    """Raise a ``ValueError`` naming the problem for an unknown camera or quality, or a
+    bad size."""
     if camera not in CAMERAS:
         raise ValueError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
+    if quality not in QUALITIES:
+        raise ValueError(f"unknown render quality {quality!r}; choose one of {', '.join(QUALITIES)}")
     if not isinstance(size, int) or not MIN_IMAGE_SIZE <= size <= MAX_IMAGE_SIZE:
         raise ValueError(
             f"image size {size!r} is out of range: use an integer from {MIN_IMAGE_SIZE} to "
@@ -81,13 +89,22 @@ class SceneRenderer:
 
     Args:
         model: the MuJoCo model to render; its visual settings are made fast in place.
-        size: frame height and width in pixels, from 16 to 224.
+        size: frame height and width in pixels, from 16 to 480.
         camera: one of :data:`CAMERAS`.
+        quality: ``"fast"`` makes the model's visual settings fast in place
+            (:func:`make_fast`); ``"full"`` leaves Meta-World's (LeRobot's frames).
     """
 
-    def __init__(self, model: mujoco.MjModel, size: int = 64, camera: str = "corner4"):
-        check_camera(camera, size)
-        make_fast(model)
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        size: int = 64,
+        camera: str = "corner4",
+        quality: str = "fast",
+    ):
+        check_camera(camera, size, quality)
+        if quality == "fast":
+            make_fast(model)
         self.model = model
         self.size = size
         self.camera = camera

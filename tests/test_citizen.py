@@ -260,6 +260,10 @@ def test_append_with_another_camera_is_refused(demos, tmp_path):
     with pytest.raises(ValueError, match="frames are from camera 'corner4'.*from 'topview'"):
         collect(cfg, progress=False)
     assert not (tmp_path / "demos.partial").exists()  # refused before collecting anything
+    env = MetaWorldConfig(image_size=32, render_quality="full", max_steps=200, steps_after_success=2)
+    cfg = CollectConfig(suite="reach", episodes_per_task=1, out=root, append=True, env=env)
+    with pytest.raises(ValueError, match="render_quality 'fast'.*from 'full'.*--env.render-quality"):
+        collect(cfg, progress=False)
 
 
 # ------------------------------------------------------- 5. a factory of the wrong signature

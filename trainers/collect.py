@@ -15,7 +15,9 @@ Each task's episodes are collected into a LeRobot dataset of their own in a stag
 command again collects only the missing ones.
 
 Frames follow LeRobot's conventions: ``observation.image`` (H, W, 3), ``observation.state``
-(the benchmark's ``state_dim``: 39 for Meta-World), ``action`` (4 for Meta-World),
+(the benchmark's ``state_dim``: 39 for Meta-World; with ``--env.agent-pos``, LeRobot's
+Meta-World convention, the 4-D ``agent_pos``, and the 39-D state as ``vlar.state``),
+``action`` (4 for Meta-World),
 ``next.reward``, ``next.success``, ``next.done``, the per-frame
 ``task`` string (the language instruction), and ``episode_seed`` (the layout).
 
@@ -42,6 +44,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
+from vlar_torchrl.envs.metaworld_env import AGENT_POS_DIM
 
 from vlar_torchrl.benchmarks import (
     DEFAULT_BENCHMARK,
@@ -54,7 +57,11 @@ from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
 from vlar_torchrl.policies.registry import parse_json_object
 
-__all__ = ["CollectConfig", "collect", "dataset_features", "split_by_outcome"]
+__all__ = ["FULL_STATE", "CollectConfig", "collect", "dataset_features", "split_by_outcome"]
+
+#: where a dataset in LeRobot's Meta-World convention (``observation.state`` the 4-D
+#: ``agent_pos``, ``--env.agent-pos``) keeps the full state
+FULL_STATE = "vlar.state"
 
 FPS = 80  # Meta-World's control rate; a dataset gets its benchmark's ``fps``
 KEEP = ("successes", "failures", "all")
@@ -172,14 +179,22 @@ def dataset_features(env, video: bool, benchmark: Benchmark | str = DEFAULT_BENC
     env config is ``env``."""
     bench = get_benchmark(benchmark)
     names = list(bench.action_names)
+    state_dim = bench.state_dim
+    if getattr(env, "agent_pos", False):
+        # LeRobot's Meta-World convention: policies read the 4-D agent_pos as
+        # observation.state; the full state stays in the dataset under a name LeRobot's
+        # policies do not take as an input (only "observation.*" keys are inputs)
+        state_dim = AGENT_POS_DIM
     features = {
-        "observation.state": {"dtype": "float32", "shape": (bench.state_dim,), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
         "action": {"dtype": "float32", "shape": (len(names),), "names": names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
         "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if state_dim != bench.state_dim:
+        features[FULL_STATE] = {"dtype": "float32", "shape": (bench.state_dim,), "names": None}
     if getattr(env, "render", False):
         size = env.image_size
         features["observation.image"] = {
@@ -224,24 +239,30 @@ def _existing_seed_start(out: Path, cfg: CollectConfig) -> int:
 
 
 def _check_camera(out: Path, cfg: CollectConfig, features: dict) -> None:
-    """Refuse to append frames of another camera than the dataset's (its collections'
-    saved configs ``vlar/collect-*.json`` name theirs): the features would match, the
-    frames would not."""
+    """Refuse to append frames of another camera or render quality than the dataset's
+    (its collections' saved configs ``vlar/collect-*.json`` name theirs): the features
+    would match, the frames would not."""
     camera = getattr(cfg.env, "camera", None)
     if camera is None or not any(v["dtype"] in ("image", "video") for v in features.values()):
         return
+    wanted = {"camera": camera, "render_quality": getattr(cfg.env, "render_quality", "fast")}
     for saved in sorted((out / "vlar").glob("collect-*.json")):
         try:
             env = json.loads(saved.read_text())["config"]["env"]
         except (OSError, ValueError, KeyError, TypeError):
             continue  # not ours to judge: the features matched
-        have = env.get("camera") if isinstance(env, dict) and env.get("render", True) else None
-        if have is not None and have != camera:
-            raise ValueError(
-                f"cannot append to {out}: its frames are from camera {have!r} ({saved}), this "
-                f"collection's from {camera!r}; collect with the same image size, camera "
-                f"and video setting (--env.camera {have}), or into a new --out"
-            )
+        if not isinstance(env, dict) or not env.get("render", True):
+            continue
+        have = {"camera": env.get("camera"), "render_quality": env.get("render_quality", "fast")}
+        for option, value in wanted.items():
+            if have[option] is not None and have[option] != value:
+                flag = option.replace("_", "-")
+                raise ValueError(
+                    f"cannot append to {out}: its frames are from {option} {have[option]!r} "
+                    f"({saved}), this collection's from {value!r}; collect with the same "
+                    f"image size, camera, render quality and video setting (--env.{flag} "
+                    f"{have[option]}), or into a new --out"
+                )
 
 
 def _stage_task(task: str, cfg: CollectConfig, root: Path, seed_start: int, bar) -> dict:
@@ -352,6 +373,9 @@ def _stage_task_collected(task: str, cfg: CollectConfig, root: Path, seed: int, 
 
 def _add_episode(dataset, traj, instruction: str) -> int:
     states = traj.get(("observation", "state")).numpy()
+    full_states = None
+    if FULL_STATE in dataset.features:  # LeRobot's convention: agent_pos is the state
+        full_states, states = states, traj.get(("observation", "agent_pos")).numpy()
     actions = traj.get("action").numpy()
     rewards = traj.get(("next", "reward")).numpy()
     successes = traj.get(("next", "success")).numpy()
@@ -371,6 +395,8 @@ def _add_episode(dataset, traj, instruction: str) -> int:
         }
         if images is not None:
             frame["observation.image"] = images[t]
+        if full_states is not None:
+            frame[FULL_STATE] = full_states[t]
         dataset.add_frame(frame)
     dataset.save_episode()
     return traj.shape[0]

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.data import check_dataset_files
+from vlar_torchrl.policies.lerobot_resize import add_image_resize
 
 from .run_dir import RunDir
 
@@ -82,6 +83,10 @@ class TrainLeRobotConfig:
         layers: ACT's encoder layers (and VAE encoder layers); Diffusion's U-Net levels.
         noise_scheduler: Diffusion's sampler, ``DDIM`` (few deterministic steps) or ``DDPM``.
         num_inference_steps: Diffusion's denoising steps per chunk (DDIM).
+        resize_images: put LeRobot's resize step in the saved preprocessor
+            (:func:`vlar_torchrl.policies.lerobot_resize.add_image_resize`): the policy
+            then takes frames of any size, resized to the dataset's, as LeRobot's own
+            evaluation needs (its Meta-World frames are 480 px).
         lerobot_args: further ``lerobot-train`` options ``name=value``, without the
             leading dashes (``--lerobot-args policy.dropout=0.0 policy.kl_weight=1``);
             they come last, so they override the ones above.
@@ -105,6 +110,7 @@ class TrainLeRobotConfig:
     layers: int = 2
     noise_scheduler: Literal["DDIM", "DDPM"] = "DDIM"
     num_inference_steps: int = 10
+    resize_images: bool = False
     lerobot_args: tuple[str, ...] = ()
 
     @property
@@ -348,6 +354,11 @@ def _train_into(cfg: TrainLeRobotConfig, partial: Path, progress: bool) -> None:
     shutil.copytree(last / "pretrained_model", tmp)
     shutil.rmtree(model_dir, ignore_errors=True)
     tmp.rename(model_dir)
+    if cfg.resize_images:
+        size = _dataset_image_size(cfg.data)
+        if size is None:
+            raise ValueError(f"--resize-images: the dataset {cfg.data} has no image feature")
+        add_image_resize(model_dir, size)
     metrics = {
         "policy": cfg.policy,
         "steps": cfg.steps,
@@ -363,6 +374,13 @@ def _train_into(cfg: TrainLeRobotConfig, partial: Path, progress: bool) -> None:
     metrics_tmp.replace(partial / METRICS)
     # LeRobot's checkpoints hold optimiser states (twice the weights each): not kept
     shutil.rmtree(lerobot_dir)
+
+
+def _dataset_image_size(data: Path) -> tuple[int, int] | None:
+    """(height, width) of the dataset's ``observation.image``, from its ``info.json``."""
+    features = json.loads((Path(data) / "meta" / "info.json").read_text())["features"]
+    image = features.get("observation.image")
+    return None if image is None else (int(image["shape"][0]), int(image["shape"][1]))
 
 
 def train_lerobot(cfg: TrainLeRobotConfig, *, progress: bool = True) -> dict:
