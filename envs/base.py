@@ -25,19 +25,22 @@ from __future__ import annotations
 
 import functools
 
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, SerialEnv
 
 from .names import resolve_names
+from .parallel import InterruptibleParallelEnv
 
 __all__ = ["BenchmarkBase", "batched"]
 
 
 def batched(factory, num_envs: int, *, parallel: bool = False, device=None) -> EnvBase:
     """``num_envs`` envs built by ``factory()``, stepped together: ``SerialEnv``, or
-    ``ParallelEnv`` (spawned worker processes, so ``factory`` must pickle) if ``parallel``."""
+    ``ParallelEnv`` (spawned worker processes, so ``factory`` must pickle; workers that
+    leave Ctrl-C to this process, :class:`.parallel.InterruptibleParallelEnv`) if
+    ``parallel``."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    cls = ParallelEnv if parallel else SerialEnv
+    cls = InterruptibleParallelEnv if parallel else SerialEnv
     kwargs = {"mp_start_method": "spawn"} if parallel else {}
     return cls(num_envs, factory, device=device, **kwargs)
 

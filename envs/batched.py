@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import functools
 
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase
 
+from .base import batched
 from .metaworld_env import MetaWorldConfig, make_env
 
 __all__ = ["make_batched_env"]
@@ -28,9 +29,5 @@ def make_batched_env(
     **overrides,
 ) -> EnvBase:
     """``num_envs`` copies of one task, stepped together (``ParallelEnv`` if ``parallel``)."""
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     factory = functools.partial(make_env, task, config, device=device, **overrides)
-    cls = ParallelEnv if parallel else SerialEnv
-    kwargs = {"mp_start_method": "spawn"} if parallel else {}
-    return cls(num_envs, factory, device=device, **kwargs)
+    return batched(factory, num_envs, parallel=parallel, device=device)

@@ -46,7 +46,7 @@ def test_unknown_task_lists_valid_names():
         make_env("not-a-task")
 
 
-@pytest.mark.parametrize("size", [8, 300, 64.5])
+@pytest.mark.parametrize("size", [8, 481, 64.5])
 def test_image_size_out_of_range(size):
     with pytest.raises(ValueError, match="image size"):
         make_env("reach", image_size=size)

@@ -88,6 +88,32 @@ def test_interrupt_before_the_first_reset_ends_without_a_traceback(tmp_path, mon
     assert len(read_episodes(out / "eval.mcap")) == 1
 
 
+@pytest.mark.parametrize("delay", [6.0])
+def test_ctrl_c_of_a_parallel_env_run_ends_without_a_traceback(tmp_path, delay):
+    """A terminal's Ctrl-C (SIGINT to the whole process group) while ``ParallelEnv``
+    workers start or run: exit 130 with the resume hint, no worker traceback, and the
+    same command then finishes the run."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "vlar_torchrl.cli", "eval", "--suite", "reach"]
+    cmd += ["--episodes", "2", "--num-envs", "2", "--parallel", "--env.max-steps", "30"]
+    cmd += ["--env.image-size", "16", "--no-log-images", "--out", str(out)]
+    run = subprocess.Popen(
+        cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
+    time.sleep(delay)
+    if run.poll() is None:
+        os.killpg(run.pid, signal.SIGINT)
+    err = run.communicate(timeout=120)[1].decode()
+    assert "Traceback" not in err, err
+    assert run.returncode in (0, 130), err
+    if run.returncode == 130:
+        assert "interrupted" in err
+    again = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "Traceback" not in again.stderr
+    assert len(read_episodes(out / "eval.mcap")) == 2
+
+
 # ------------------------------------------------------------------ 2. a failed start
 def test_a_run_that_finished_no_episode_does_not_block_its_correction(tmp_path, capsys):
     out = tmp_path / "run"
