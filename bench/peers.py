@@ -46,7 +46,7 @@ from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
 PLANNERS = ("horizon", "mcts", "best-of-n", "cem", "mppi")
 #: the horizon search at B world-model steps per executed control step: (expansions, k,
-#: H, R), B = expansions * k * (H + R) / H; 64 is its default
+#: H, R), B = expansions * k * (H + R) / H; 24 is its default
 HORIZON_SHAPES = {8: (1, 4, 8, 8), 24: (1, 8, 8, 16), 64: (2, 8, 8, 24)}
 MPC_SHAPES = {8: (4, 1), 24: (4, 3), 64: (8, 4)}  # budget: (candidates, iterations), H = 2
 

@@ -3,7 +3,7 @@
 Two planners, each from B roots at once, on two world models:
 
 * ``horizon``: the default planner (:class:`~vlar_torchrl.search.horizon.HorizonPlanner`):
-  for B in {1, 8, 32}, its default ``HorizonConfig`` (H = 8, R = 24, k = 8, 2 expansions)
+  for B in {1, 8, 32}, its default ``HorizonConfig`` (H = 8, R = 16, k = 8, 1 expansion)
   and other sizes: k = 4; k = 16 with 4 expansions; H + R = 4 + 12 (the last two not for
   the simulator at B = 32);
 * ``paper``: the paper preset (:class:`~vlar_torchrl.search.MCTSPlanner`, Algorithm 1's
@@ -361,6 +361,8 @@ HORIZON_COLUMNS = [
 def horizon_sizes(quick: bool) -> list[HorizonConfig]:
     """The default HorizonConfig first, then a few sizes around it."""
     sizes = [HorizonConfig(), HorizonConfig(num_children=4)]
+    # the default until 2026-12-17: two expansions to depth 2, R = 24
+    sizes.append(HorizonConfig(num_expansions=2, max_depth=2, continuation=24))
     if not quick:
         sizes += [
             HorizonConfig(num_children=16, num_expansions=4),

@@ -11,7 +11,7 @@ horizon search at a time (the rest at its defaults):
 
 * ``alpha``: eq. 1's injection strength in {1.0, 0.8, 0.6, 0.4, 0.2, 0.0};
 * ``horizon``: H in {4, 8, 16} control steps per edge (and between decisions);
-* ``continuation``: R in {0, 8, 24, 56} steps of the base after each new child;
+* ``continuation``: R in {0, 8, 16, 24, 56} steps of the base after each new child;
 * ``depth``: (expansions, depth) in {(1, 1), (2, 2), (4, 2)};
 * ``candidates``: seeded directions of norm 0.5, of norms 0.25 / 0.5 / 1.0, and the KDE
   prior's samples as directions (``--prior``), without the previous correction as child 1;
@@ -50,7 +50,7 @@ from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 ABLATIONS = {
     "alpha": [(f"alpha-{a}", {"alpha": a}) for a in (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)],
     "horizon": [(f"H-{h}", {"horizon": {"horizon": h}}) for h in (4, 8, 16)],
-    "continuation": [(f"R-{r}", {"horizon": {"continuation": r}}) for r in (0, 8, 24, 56)],
+    "continuation": [(f"R-{r}", {"horizon": {"continuation": r}}) for r in (0, 8, 16, 24, 56)],
     "depth": [
         (f"expansions-{e}_depth-{d}", {"horizon": {"num_expansions": e, "max_depth": d}})
         for e, d in ((1, 1), (2, 2), (4, 2))
@@ -63,6 +63,13 @@ ABLATIONS = {
     ],
     "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4)],
 }
+
+
+#: the horizon search's default until 2026-12-17 (64 world-model steps per executed step)
+PREVIOUS = (
+    "2 expansions, R 24",
+    {"horizon": {"num_expansions": 2, "max_depth": 2, "continuation": 24}},
+)
 
 
 def horizon_budget(options: dict) -> float:
@@ -120,7 +127,7 @@ def main() -> None:
     )
     base = run_setting(runs / "base", args.base, json.loads(args.base_args), args)
     print(f"  base: {base['successes']}/{base['episodes']}", flush=True)
-    settings = ABLATIONS.get(args.ablation) or [("default", {}), ("paper", None)]
+    settings = ABLATIONS.get(args.ablation) or [("default", {}), ("paper", None), PREVIOUS]
     rows = []
     for name, options in settings:
         if options is None:  # the paper's Algorithm 1 at its defaults

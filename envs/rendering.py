@@ -5,8 +5,9 @@ multisampled offscreen buffer dominate. Turning both off (and mirror reflections
 64 px frame to about 5 ms (``quality="fast"``, the default). ``quality="full"`` keeps
 Meta-World's visual settings: its frames equal, pixel for pixel, those of LeRobot's
 Meta-World env (``lerobot.envs.metaworld``: its ``corner2`` camera moved to the pose of
-``corner4`` and turned upright, 480 px), at about 180 ms per 480 px frame. Four of Meta-World's cameras are mounted upside down; their
-frames are rotated by 180 degrees so every camera gives an upright image.
+``corner4`` and turned upright, 480 px), at about 180 ms per 480 px frame. Four of
+Meta-World's cameras are mounted upside down; their frames are rotated by 180 degrees so
+every camera gives an upright image.
 
 Examples:
     >>> import vlar_torchrl.envs  # sets MUJOCO_GL for headless rendering
@@ -66,7 +67,8 @@ def check_camera(camera: str, size: int, quality: str = "fast") -> None:
     if camera not in CAMERAS:
         raise ValueError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
     if quality not in QUALITIES:
-        raise ValueError(f"unknown render quality {quality!r}; choose one of {', '.join(QUALITIES)}")
+        choices = ", ".join(QUALITIES)
+        raise ValueError(f"unknown render quality {quality!r}; choose one of {choices}")
     if not isinstance(size, int) or not MIN_IMAGE_SIZE <= size <= MAX_IMAGE_SIZE:
         raise ValueError(
             f"image size {size!r} is out of range: use an integer from {MIN_IMAGE_SIZE} to "

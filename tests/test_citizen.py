@@ -260,9 +260,9 @@ def test_append_with_another_camera_is_refused(demos, tmp_path):
     with pytest.raises(ValueError, match="frames are from camera 'corner4'.*from 'topview'"):
         collect(cfg, progress=False)
     assert not (tmp_path / "demos.partial").exists()  # refused before collecting anything
-    env = MetaWorldConfig(image_size=32, render_quality="full", max_steps=200, steps_after_success=2)
+    env = MetaWorldConfig(image_size=32, render_quality="full", max_steps=200)
     cfg = CollectConfig(suite="reach", episodes_per_task=1, out=root, append=True, env=env)
-    with pytest.raises(ValueError, match="render_quality 'fast'.*from 'full'.*--env.render-quality"):
+    with pytest.raises(ValueError, match="quality 'fast'.*from 'full'.*--env.render-quality"):
         collect(cfg, progress=False)
 
 
@@ -419,7 +419,9 @@ def test_to_tensor_image_is_named_and_its_shape_tolerant_form_acts_the_same():
 
     def env(**kw):
         bare = make_env("reach", image_size=32)
-        return bare if kw.get("bare") else TransformedEnv(bare, ToTensorImage(in_keys=[image], **kw))
+        if kw.get("bare"):
+            return bare
+        return TransformedEnv(bare, ToTensorImage(in_keys=[image], **kw))
 
     bare = env(bare=True).reset(TensorDict({"episode_seed": torch.tensor([3])}, []))
     permuted = env().reset(TensorDict({"episode_seed": torch.tensor([3])}, []))

@@ -110,8 +110,9 @@ def test_video_mode(tmp_path):
     """A video dataset reads back everywhere images are read (read_images, the trainers),
     with a backend that works here, and its frames match the PNG dataset of the same
     layouts up to the codec's loss."""
-    from vlar_torchrl.data import read_images, video_backend
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
+
+    from vlar_torchrl.data import read_images, video_backend
     from vlar_torchrl.policies.visuomotor import VisuomotorConfig, VisuomotorPolicy
 
     video, png = tmp_path / "video", tmp_path / "png"
@@ -133,7 +134,10 @@ def test_video_mode(tmp_path):
     assert error < (a[5:] - b[:-5]).abs().mean() - 1.0
     info = train_policy(
         TrainPolicyConfig(
-            data=(video,), out=tmp_path / "policy", steps=4, checkpoint_every=2,
+            data=(video,),
+            out=tmp_path / "policy",
+            steps=4,
+            checkpoint_every=2,
             policy=VisuomotorConfig(image_size=32, hidden=16),
         ),
         progress=False,

@@ -15,7 +15,6 @@ from envs.metaworld_env import make_env
 from envs.metaworld_scene import quaternion_order, scene_poses
 
 
-
 @pytest.mark.parametrize(
     "task, frame",
     [("push-v3", ("geom", "objGeom")), ("basketball-v3", ("body", "bsktball"))],
@@ -106,8 +105,11 @@ def test_resumed_log_keeps_its_times_and_continues(tmp_path):
     def episode(log, i):
         log.write_episode(
             {"episode": f"t/{i}", "task": "t", "episode_index": i},
-            states=np.zeros((3, 2)), actions=np.zeros((3, 1)), rewards=np.zeros(3),
-            successes=np.zeros(3, bool), poses=poses,
+            states=np.zeros((3, 2)),
+            actions=np.zeros((3, 1)),
+            rewards=np.zeros(3),
+            successes=np.zeros(3, bool),
+            poses=poses,
         )
 
     with EpisodeLogWriter(path, start_ns=5_000_000_000, step_ns=10) as log:
@@ -117,6 +119,7 @@ def test_resumed_log_keeps_its_times_and_continues(tmp_path):
     with EpisodeLogWriter(path, resume=True, step_ns=10) as log:
         episode(log, 1)
     second = _messages(path)
+
     def raw(entries):
         return [(t, m.SerializeToString()) for t, m in entries]
 

@@ -6,18 +6,17 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from vlar_torchrl.envs import MetaWorldConfig, make_env
 from vlar_torchrl.envs.rendering import SceneRenderer
+from vlar_torchrl.trainers.collect import FULL_STATE, CollectConfig, collect
+from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot
 
 from vlar_torchrl.evaluation import EvalConfig, evaluate
 from vlar_torchrl.prior import KDEPrior
-from vlar_torchrl.trainers.collect import FULL_STATE, CollectConfig, collect
-from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot
 
 SIZE = 32
 

@@ -81,4 +81,3 @@ def scene_entities(poses: dict[str, np.ndarray], stamp_ns: int) -> SceneUpdate:
         entity.texts.append(label)
         update.entities.append(entity)
     return update
-

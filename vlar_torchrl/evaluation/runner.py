@@ -281,11 +281,26 @@ def _difference(saved: dict, cfg: EvalConfig) -> tuple[list[str], bool]:
         grown = False
     if grown:
         saved["episodes"] = mine["episodes"]
+    # an env option added since the run was saved ran at its default value
+    if isinstance(saved.get("env"), dict) and dataclasses.is_dataclass(cfg.env):
+        defaults = _field_defaults(type(cfg.env))
+        saved["env"] = {**{k: v for k, v in defaults.items() if k in mine["env"]}, **saved["env"]}
     # the policy's options are JSON: the order of their keys does not change results
     for options in (saved, mine):
         options["policy_args"] = _parsed_options(options.get("policy_args"))
     diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
     return diff, grown
+
+
+def _field_defaults(config_type) -> dict:
+    """The JSON values of a config dataclass's fields that have a default."""
+    defaults = {}
+    for f in dataclasses.fields(config_type):
+        if f.default is not dataclasses.MISSING:
+            defaults[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            defaults[f.name] = f.default_factory()
+    return json.loads(json.dumps(defaults, default=str))
 
 
 def _parsed_options(text):

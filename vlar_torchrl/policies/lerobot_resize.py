@@ -11,6 +11,9 @@ have the step that bridges the two, ``ImageCropResizeProcessorStep`` (registered
 the policy was trained on. Nothing else in the folder changes.
 
 Examples:
+    >>> from lerobot.processor import ProcessorStepRegistry
+    >>> ProcessorStepRegistry.get(RESIZE_STEP).__name__  # LeRobot's own step
+    'ImageCropResizeProcessorStep'
     >>> add_image_resize("runs/act/pretrained_model", 64)  # doctest: +SKIP
     (64, 64)
 """

@@ -12,7 +12,7 @@ Examples:
     >>> MCTSConfig(max_depth=2).num_expansions
     2
     >>> HorizonConfig(horizon=4, continuation=4, num_children=4).world_model_steps_per_decision
-    64
+    32
     >>> MCTSConfig(num_children=9, num_samples=8).validate()
     Traceback (most recent call last):
     ...
@@ -151,10 +151,10 @@ class HorizonConfig:
     """
 
     horizon: int = 8
-    continuation: int = 24
+    continuation: int = 16
     num_children: int = 8
-    num_expansions: int = 2
-    max_depth: int = 2
+    num_expansions: int = 1
+    max_depth: int = 1
     source: str = "directions"
     scales: tuple[float, ...] = (0.5,)
     num_samples: int = 64

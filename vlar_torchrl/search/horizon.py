@@ -40,7 +40,7 @@ Examples:
     >>> td["reasoner", "action"].shape, td["reasoner", "search", "child_q"].shape
     (torch.Size([4]), torch.Size([4]))
     >>> planner.world_model_steps_per_control_step
-    16.0
+    8.0
 """
 
 from __future__ import annotations
