@@ -200,3 +200,16 @@ def test_resume_compares_policy_options_as_json_not_text(tmp_out):
     assert _difference(saved, cfg) == ([], False)
     saved["policy_args"] = json.dumps({"planner": "horizon", "alpha": 0.5})
     assert _difference(saved, cfg)[0] == ["policy_args"]
+
+
+def test_a_run_saved_before_an_env_option_existed_resumes_at_its_default(tmp_out):
+    """A config.json written before ``render_quality`` and ``agent_pos`` existed ran at
+    their defaults: it is the same run; asking for another value is not."""
+    from vlar_torchrl.evaluation.runner import _difference
+
+    cfg = _small(tmp_out, log_images=False)
+    saved = cfg.to_json()
+    saved["env"] = {k: v for k, v in saved["env"].items() if k not in ("render_quality", "agent_pos")}
+    assert _difference(saved, cfg) == ([], False)
+    cfg.env.render_quality = "full"
+    assert _difference(saved, cfg)[0] == ["env"]
