@@ -209,7 +209,8 @@ def test_a_run_saved_before_an_env_option_existed_resumes_at_its_default(tmp_out
 
     cfg = _small(tmp_out, log_images=False)
     saved = cfg.to_json()
-    saved["env"] = {k: v for k, v in saved["env"].items() if k not in ("render_quality", "agent_pos")}
+    added = ("render_quality", "agent_pos")
+    saved["env"] = {k: v for k, v in saved["env"].items() if k not in added}
     assert _difference(saved, cfg) == ([], False)
     cfg.env.render_quality = "full"
     assert _difference(saved, cfg)[0] == ["env"]
