@@ -22,6 +22,7 @@ from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
 from vlar_torchrl.search.mpc import MPCConfig, MPCPlanner
 
 from .base import ComponentSpec
+from .base_policy import BasePolicySpec
 from .prior import PriorSpec
 from .proposal import GaussianProposalSpec, KDEProposalSpec, ProposalSpec
 
@@ -65,6 +66,11 @@ class PlannerSpec(ComponentSpec):
         """The MCTS options the planner runs (``ReasonerConfig.search``), if any."""
         return None
 
+    def policy_in_model(self, task: str, base_policy):
+        """The policy :meth:`build` gets as ``base_policy``: the one that acts inside the
+        world model, where the planner runs one (the base itself, unless overridden)."""
+        return base_policy
+
 
 @PlannerSpec.register_subclass("horizon")
 @dataclass
@@ -74,6 +80,14 @@ class HorizonPlannerSpec(PlannerSpec):
     loaded (and so checked) when given, and drawn on by ``source="kde"``."""
 
     horizon: HorizonConfig = field(default_factory=HorizonConfig)
+    #: the policy that acts inside the world model (the held correction's closed loop and
+    #: the continuation); ``None``: the base policy. A world model that does not produce
+    #: the base's inputs (a state model, or the simulator without frames, under a
+    #: visuomotor base) needs one that reads what it does produce: a state policy
+    #: distilled from the base's own rollouts (``vlar collect --policy BASE --keep all``,
+    #: then ``vlar train policy --policy.no-use-image`` on them: the actions it learns
+    #: are the base's)
+    rollout_policy: BasePolicySpec | None = None
 
     #: the executed action is ``a_VLA + (1 - alpha) c``: the corrections' norms already
     #: set the step away from the base (docs/algorithm.md, "The horizon search")
@@ -81,6 +95,13 @@ class HorizonPlannerSpec(PlannerSpec):
 
     def validate(self) -> None:
         self.horizon.validate()
+        if self.rollout_policy is not None:
+            self.rollout_policy.validate()
+
+    def policy_in_model(self, task: str, base_policy):
+        if self.rollout_policy is None:
+            return base_policy
+        return self.rollout_policy.build(task)
 
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
         kde = None if prior is None else prior.build()

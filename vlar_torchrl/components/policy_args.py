@@ -107,6 +107,12 @@ class ReasonerPolicyArgs:
             re-ranking is ``{"max_depth": 1, "num_children": N}`` with either.
         proposal_std: sigma of the Gaussian proposal.
         mpc: fields of :class:`~vlar_torchrl.search.mpc.MPCConfig` for ``"cem"``/``"mppi"``.
+        rollout_policy: the policy that acts inside the world model for the horizon
+            search (a registered name or ``module:factory``; ``None``: the base policy),
+            e.g. ``"visuomotor"`` with ``rollout_policy_args {"path": DISTILLED}``, a
+            state policy distilled from the base's rollouts, where the world model does
+            not produce the base's inputs.
+        rollout_policy_args: keyword arguments of its factory.
     """
 
     prior: str | None = None
@@ -125,6 +131,8 @@ class ReasonerPolicyArgs:
     proposal: str | None = None
     proposal_std: float = 0.1
     mpc: dict[str, Any] | None = None
+    rollout_policy: str | None = None
+    rollout_policy_args: dict[str, Any] | None = None
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReasonerPolicyArgs:
@@ -171,8 +179,17 @@ class ReasonerPolicyArgs:
     def planner_spec(self) -> PlannerSpec:
         planner = self.planner_name()
         search, horizon, mpc = self.options()
+        if self.rollout_policy is not None and planner != "horizon":
+            raise ValueError(
+                f"rollout_policy is the horizon search's (it runs a policy inside the world "
+                f"model); the {planner} planner does not: drop it or use planner 'horizon'"
+            )
         if planner == "horizon":
-            return HorizonPlannerSpec(horizon=horizon)
+            rollout = None
+            if self.rollout_policy is not None:
+                args = dict(self.rollout_policy_args or {})
+                rollout = BasePolicySpec(policy=self.rollout_policy, args=args)
+            return HorizonPlannerSpec(horizon=horizon, rollout_policy=rollout)
         if planner == "cem":
             return CEMPlannerSpec(mpc=mpc)
         if planner == "mppi":

@@ -134,8 +134,9 @@ class ReasonerSpec:
         base_policy = self.base.build(task, env)
         model = self.world_model.build(task, env, chunk_size=self.chunk_size)
         scorer = self.value.build(model, self.world_model)
+        in_model = self.planner.policy_in_model(task, base_policy)
         planner = self.planner.build(
-            model, scorer, base_policy, self.prior, chunk_size=self.chunk_size
+            model, scorer, in_model, self.prior, chunk_size=self.chunk_size
         )
         return VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
 

@@ -177,6 +177,7 @@ class VisuomotorPolicy(PretrainedMixin, VLAWrapperBase):
             device=device,
         )
         self.config = config
+        self._update_keys()  # the inputs it reads follow the config (no image: no image key)
         self.net = VisuomotorNet(config)
         self._index = {text: i for i, text in enumerate(config.instructions)}
         if device is not None:
@@ -184,6 +185,9 @@ class VisuomotorPolicy(PretrainedMixin, VLAWrapperBase):
 
     def _update_keys(self) -> None:
         super()._update_keys()
+        config = getattr(self, "config", None)  # None while TorchRL's __init__ runs
+        if config is not None and not config.use_image:
+            self.in_keys = [k for k in self.in_keys if k != self._tensor_keys.image]
         if self._tensor_keys.action not in self.out_keys:
             self.out_keys = [*self.out_keys, self._tensor_keys.action]
 

@@ -196,8 +196,9 @@ class HorizonPlanner(RootPlannerBase):
             raise ValueError(
                 f"the rollout policy reads {missing}, which the world model "
                 f"({type(world_model).__name__}) does not produce: give a rollout policy that "
-                "reads the world model's state (e.g. a state policy distilled from the base), "
-                "or a world model that predicts those inputs (a rendering simulator)"
+                "reads the world model's state (e.g. a state policy distilled from the base: "
+                'the reasoner\'s "rollout_policy" option), or a world model that predicts '
+                'those inputs (a rendering simulator: "imagine_frames": true)'
             )
         self.context_keys = tuple(context_keys)
         self.proposal_key = proposal_key
