@@ -33,7 +33,8 @@ def parts(tmp_path_factory):
     collect(
         CollectConfig(
             suite="reach", policy="visuomotor",
-            policy_args=json.dumps({"path": str(root / "base")}), keep="all", episodes_per_task=3, max_attempts=1, num_envs=3, out=root / "rollouts",
+            policy_args=json.dumps({"path": str(root / "base")}), keep="all",
+            episodes_per_task=3, max_attempts=1, num_envs=3, out=root / "rollouts",
             env=MetaWorldConfig(image_size=SIZE, max_steps=40),
         ),
         progress=False,
