@@ -1,0 +1,104 @@
+"""How far off is a learned state world model where the search uses it?
+
+Starts the model at every state of the base policy's own recorded rollouts (a LeRobot
+dataset collected with ``vlar collect --policy BASE --keep all``; failures are where a
+search has something to correct), feeds it the actions really taken, and prints per
+episode outcome (failed, succeeded) and per ``k`` in (1, H, H + R) of the horizon search's
+defaults: the open-loop MSE of the state, the MSE of copying the start state, their
+ratio (below 1: the model is worth having), the ensemble's mean disagreement and the
+Spearman correlation of disagreement with error over the starts (its calibration).
+See :func:`vlar_torchrl.world_models.kstep.kstep_errors`.
+
+    python bench/world_model_kstep.py --world-model runs/main/world_model \\
+        --rollouts data/drift-rollouts --max-starts 4000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from vlar_torchrl.data import read_columns  # noqa: E402
+from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
+from vlar_torchrl.world_models import StateEnsembleWorldModel  # noqa: E402
+from vlar_torchrl.world_models.kstep import STATE, kstep_errors  # noqa: E402
+
+
+def padded_episodes(cols: dict, success: torch.Tensor | None = None):
+    """``[N, T]`` trajectories of states and actions from the rows of ``read_columns``,
+    their lengths, and each episode's outcome (any ``next.success``)."""
+    episodes = torch.unique(cols["episode_index"])
+    rows = [torch.nonzero(cols["episode_index"] == e).flatten() for e in episodes]
+    lengths = torch.tensor([len(r) for r in rows])
+    t = int(lengths.max())
+    state_dim, action_dim = cols["observation.state"].shape[1], cols["action"].shape[1]
+    states, actions = torch.zeros(len(rows), t, state_dim), torch.zeros(len(rows), t, action_dim)
+    outcome = torch.zeros(len(rows), dtype=torch.bool)
+    for i, r in enumerate(rows):
+        states[i, : len(r)] = cols["observation.state"][r]
+        actions[i, : len(r)] = cols["action"][r]
+        if success is not None:
+            outcome[i] = bool(success[r].any())
+    trajectories = TensorDict({STATE: states, "action": actions}, [len(rows), t])
+    return trajectories, lengths, outcome
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--world-model", required=True, help="a vlar train world-model folder")
+    parser.add_argument("--rollouts", required=True, nargs="+", help="LeRobot dataset folders")
+    parser.add_argument("--ks", default=None, help="comma-separated k (default: 1, H, H + R)")
+    parser.add_argument("--max-starts", type=int, default=4000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    defaults = HorizonConfig()
+    ks = (
+        [int(k) for k in args.ks.split(",")]
+        if args.ks
+        else [1, defaults.horizon, defaults.horizon + defaults.continuation]
+    )
+    model = StateEnsembleWorldModel.from_pretrained(args.world_model)
+    cols = read_columns(args.rollouts, ["observation.state", "action", "next.success"])
+    trajectories, lengths, outcome = padded_episodes(cols, cols["next.success"].flatten() > 0)
+    print(
+        f"{len(lengths)} episodes ({int(outcome.sum())} succeeded), {int(lengths.sum())} steps; "
+        f"k = {ks}; at most {args.max_starts} starts per group"
+    )
+    header = f"{'episodes':>9} {'k':>4} {'starts':>7} {'mse':>10} {'copy mse':>10} {'ratio':>7}"
+    print(header + f" {'spread':>8} {'calib':>6}")
+    table = []
+    for name, pick in (("failed", ~outcome), ("succeeded", outcome)):
+        if not bool(pick.any()):
+            continue
+        rows = kstep_errors(
+            model,
+            trajectories[pick],
+            ks,
+            lengths=lengths[pick],
+            max_starts=args.max_starts,
+            seed=args.seed,
+            progress=True,
+        )
+        for k, row in rows.items():
+            table.append({"episodes": name, "k": k, **row})
+            fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
+            print(
+                f"{name:>9} {k:>4} {row['starts']:>7} {row['mse']:>10.3g} "
+                f"{row['copy_last_mse']:>10.3g} {fmt(row['ratio'], '>7.3f')} "
+                f"{fmt(row['spread'], '>8.3g')} {fmt(row['calibration'], '>6.2f')}"
+            )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(table, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""The k-step evaluation of world models on a toy model whose error is known."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from vlar_torchrl.world_models.kstep import kstep_errors, spearman
+
+STATE, STD = ("observation", "state"), ("observation", "state_std")
+DRIFT = 0.1  # the real world adds this to every state dim each step; the model does not
+
+
+class _Shift(TensorDictModuleBase):
+    """Predicts s + a, and a spread that grows with the step count."""
+
+    in_keys = [STATE, "action", STD]
+    out_keys = [STATE, STD, "reward", "done"]
+
+    def forward(self, td):
+        td.set(STATE, td.get(STATE) + td.get("action"))
+        td.set(STD, td.get(STD) + 1.0)
+        td.set("reward", torch.zeros(*td.batch_size, 1))
+        return td.set("done", torch.zeros(*td.batch_size, 1, dtype=torch.bool))
+
+
+class _ShiftModel(ModelBasedEnvBase):
+    def __init__(self):
+        super().__init__(_Shift(), batch_size=torch.Size([]))
+        self.observation_spec = Composite(
+            observation=Composite(state=Unbounded(shape=(3,)), state_std=Unbounded(shape=(3,)))
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(3,))
+        self.reward_spec = Unbounded(shape=(1,))
+
+    def _reset(self, tensordict=None, **kwargs):
+        out = tensordict.select(STATE).clone()
+        out.set(STD, torch.zeros_like(out.get(STATE)))
+        return out.update(self.full_done_spec.zero(tensordict.batch_size))
+
+
+def _trajectories(n=4, t=12, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    actions = torch.rand(n, t, 3, generator=gen) * 0.2 - 0.1
+    states = torch.zeros(n, t, 3)
+    states[:, 0] = torch.randn(n, 3, generator=gen)
+    for s in range(1, t):
+        states[:, s] = states[:, s - 1] + actions[:, s - 1] + DRIFT
+    return TensorDict({STATE: states, "action": actions}, [n, t]), states, actions
+
+
+def test_kstep_error_of_a_model_that_misses_a_known_drift():
+    trajectories, states, actions = _trajectories()
+    rows = kstep_errors(_ShiftModel(), trajectories, ks=(1, 3, 8))
+    for k, row in rows.items():
+        # k steps without the drift: the error is (k * drift)^2 in every dim
+        assert row["mse"] == pytest.approx((k * DRIFT) ** 2, rel=1e-5)
+        # copying the start misses the k actions as well as the drift
+        copy = torch.stack(
+            [((states[:, s] - states[:, s + k]) ** 2).mean(-1) for s in range(12 - 8)], 1
+        )
+        assert row["copy_last_mse"] == pytest.approx(float(copy.double().mean()), rel=1e-5)
+        assert row["starts"] == 4 * (12 - 8)
+        assert row["spread"] == pytest.approx(float(k))
+    # lengths cut the starts; a too short set is refused, naming why
+    short = kstep_errors(_ShiftModel(), trajectories, ks=(2,), lengths=torch.tensor([12, 5, 5, 5]))
+    assert short[2]["starts"] == 10 + 3 * 3
+    with pytest.raises(ValueError, match="too short"):
+        kstep_errors(_ShiftModel(), trajectories, ks=(12,))
+    with pytest.raises(KeyError, match="action"):
+        kstep_errors(_ShiftModel(), trajectories.exclude("action"), ks=(1,))
+
+
+def test_spearman():
+    assert spearman(torch.arange(5.0), torch.arange(5.0) ** 2) == pytest.approx(1.0)
+    assert spearman(torch.arange(5.0), -torch.arange(5.0)) == pytest.approx(-1.0)
+    assert spearman(torch.tensor([1.0, 1.0, 2.0]), torch.tensor([1.0, 2.0, 3.0])) == pytest.approx(
+        0.8660254, rel=1e-6
+    )
