@@ -19,13 +19,14 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         eval_episodes=1,
         num_envs=1,
         policy_steps=30,
-        rollouts_per_task=1,
+        rollouts_per_task=2,  # one held out by the rollout policy's training
         value_steps=50,
         world_model_steps=50,
         max_steps=30,
-        reasoner_args=json.dumps(
-            {"search": {"num_samples": 16, "num_children": 2, "max_depth": 1}}
-        ),
+        rollout_policy_steps=30,
+        # the horizon search, tiny: the visuomotor base reads images no world model here
+        # renders, so a state policy distilled from its rollouts acts in its place
+        reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
         out=tmp_path / "main",
     )
     report = run_pipeline(cfg, progress=False)
@@ -33,8 +34,8 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     policy = VisuomotorPolicy.from_pretrained(out / "policy")
     assert policy.config.instructions == ["Reach a goal position"]
     rollouts = read_columns(out / "rollouts", ["action"])
-    assert rollouts["episode_index"].unique().numel() == 1
-    assert rollouts["action"].shape[0] == 30  # the base policy's own 30-step episode
+    assert rollouts["episode_index"].unique().numel() == 2
+    assert rollouts["action"].shape[0] == 60  # the base policy's own 30-step episodes
     for stage in ("eval-base", "eval-reasoner", "eval-reasoner-learned"):
         result = json.loads((out / stage / "results.json").read_text())
         assert result["overall"]["episodes"] == 1
@@ -46,6 +47,9 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         ]
     )
     assert args["world_model"] == str(out / "world-model") and args["base"] == "visuomotor"
+    assert args["rollout_policy_args"] == {"path": str(out / "rollout-policy")}
+    distilled = VisuomotorPolicy.from_pretrained(out / "rollout-policy")
+    assert not distilled.config.use_image and ("observation", "image") not in distilled.in_keys
     # every evaluation, the expert's reference row included, ran the same layouts
     stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
     seeds = {json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in stages}
@@ -56,12 +60,19 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert report["report"] == str(out / "report" / "report.md")
     assert "simulator+value" in markdown and (out / "report" / "success_by_task.png").is_file()
     meta = json.loads((out / "value" / "config.json").read_text())
-    assert meta["metrics"]["rollouts"]["episodes"] == 1
+    assert meta["metrics"]["rollouts"]["episodes"] == 2
     capsys.readouterr()
     again = run_pipeline(cfg, progress=False)
     printed = capsys.readouterr().out
     lines = printed.splitlines()
-    for stage in ("collect", "train-policy", "collect-rollouts", "fit-prior", "train-value"):
+    for stage in (
+        "collect",
+        "train-policy",
+        "collect-rollouts",
+        "train-rollout-policy",
+        "fit-prior",
+        "train-value",
+    ):
         assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
     assert again["eval-base"] == report["eval-base"]
 

@@ -14,8 +14,9 @@ skipped, or resumed, when run again.
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
     >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
-    ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'fit-prior', 'train-value',
-     'train-world-model', 'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
+    ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'train-rollout-policy',
+     'fit-prior', 'train-value', 'train-world-model', 'eval-base', 'eval-reasoner',
+     'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -27,10 +28,12 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
+from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
 from vlar_torchrl.policies.registry import parse_json_object
+from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect, split_by_outcome
@@ -60,7 +63,13 @@ class PipelineConfig:
         value_steps: training steps of the progress value.
         world_model_steps: training steps of the state world model.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
-            collector) for the world model's failures and the value's AUROC.
+            collector) for the world model's failures, the value's AUROC and the rollout
+            policy.
+        rollout_policy_steps: training steps of the rollout policy: a state policy
+            distilled from the visuomotor base's own rollouts (their actions are the
+            base's), which acts inside the world models in the base's place when the
+            reasoner runs the horizon search (neither world model renders the images
+            the base reads). Trained only for a visuomotor base and the horizon search.
         reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
             ``search_every``, ``search``...), a JSON object string.
         max_steps: episode step limit of the evaluations.
@@ -88,6 +97,7 @@ class PipelineConfig:
     value_steps: int = 3000
     world_model_steps: int = 5000
     rollouts_per_task: int = 3
+    rollout_policy_steps: int = 2000
     # Algorithm 1 until the state world model has a rollout policy for the visuomotor
     # base (the horizon search continues leaves with the base, which reads images)
     reasoner_args: str = '{"planner": "paper"}'
@@ -106,6 +116,7 @@ class PipelineConfig:
             "eval-expert",
             "train-policy",
             "collect-rollouts",
+            "train-rollout-policy",
             "fit-prior",
             "train-value",
             "train-world-model",
@@ -146,6 +157,42 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     )
     print("[eval-expert]\n" + format_table(result))
     return result["overall"]
+
+
+def _rollout_policy(cfg, rollouts: Path, folder: Path, reasoner_args: dict, progress) -> dict:
+    """Train (or keep) the state rollout policy of a visuomotor base under the horizon
+    search; returns the reasoner options that use it (``{}`` when none is needed)."""
+    planner = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).planner_name()
+    if cfg.base_policy != "visuomotor" or planner != "horizon":
+        why = "the base reads no images" if cfg.base_policy != "visuomotor" else planner
+        print(f"[train-rollout-policy] not needed ({why})")
+        return {}
+    if (folder / "model.safetensors").exists():
+        print(f"[train-rollout-policy] {folder} exists, skipping")
+    else:
+        try:
+            info = train_policy(
+                TrainPolicyConfig(
+                    data=(rollouts,),
+                    out=folder,
+                    steps=cfg.rollout_policy_steps,
+                    seed=cfg.seed,
+                    policy=VisuomotorConfig(use_image=False, chunk_size=1),
+                ),
+                progress=progress,
+            )
+        except ValueError as err:  # too few rollouts to hold any out
+            raise ValueError(
+                f"[train-rollout-policy] {err} (the base's rollouts in {rollouts}): raise "
+                "rollouts_per_task, or run the paper preset (reasoner_args "
+                '\'{"planner": "paper"}\')'
+            ) from err
+        print(
+            f"[train-rollout-policy] held-out error against the base's own actions "
+            f"{info['val_action_mse']:.4f} (their mean {info['val_action_mse_mean_baseline']:.4f})"
+            f" -> {folder}"
+        )
+    return {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(folder)}}
 
 
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
@@ -236,6 +283,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         split_by_outcome(rollouts, split)
     failures = split / "failures"
     report["collect-rollouts"] = {"out": str(rollouts), "failures": failures.exists()}
+    rollout_args = _rollout_policy(cfg, rollouts, out / "rollout-policy", reasoner_args, progress)
 
     prior = out / "prior"
     if (prior / "prior.safetensors").exists():
@@ -289,6 +337,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         "base": cfg.base_policy,
         "base_args": base_args,
         "value": str(value),
+        **rollout_args,
     }
     for stage, policy, args in (
         ("eval-base", cfg.base_policy, base_args),

@@ -30,10 +30,30 @@ __all__ = [
     "RootPlannerBase",
     "finite_rows",
     "repeat_rows",
+    "roots_with_model_state",
     "strings",
     "unravel",
     "world_model_keys",
 ]
+
+
+def roots_with_model_state(world_model: ModelBasedEnvBase, roots, state_keys) -> TensorDictBase:
+    """``roots`` with every entry of the world model's state: a model whose state is not
+    the env's observation (a learned model's extra outputs such as its ensemble spread,
+    a latent) builds the missing ones from the observation with TorchRL's
+    ``ModelBasedEnvBase.reset(tensordict)``; a ``KeyError`` names what is missing when
+    it cannot."""
+    keys = roots.keys(True, True)
+    if all(key in keys for key in state_keys):
+        return roots
+    try:
+        return roots.clone(False).update(world_model.reset(roots.clone(False)))
+    except (KeyError, NotImplementedError) as err:
+        missing = [k for k in state_keys if k not in keys]
+        raise KeyError(
+            f"the planner needs {missing} in the tensordict (the world model's state), "
+            f"and the world model could not build them with reset(): {err}"
+        ) from None
 
 
 def world_model_keys(world_model: ModelBasedEnvBase) -> tuple[list, list]:

@@ -54,7 +54,15 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
-from .base import RepeatedValues, RootPlannerBase, repeat_rows, strings, unravel, world_model_keys
+from .base import (
+    RepeatedValues,
+    RootPlannerBase,
+    repeat_rows,
+    roots_with_model_state,
+    strings,
+    unravel,
+    world_model_keys,
+)
 from .bounds import action_bounds
 from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
@@ -188,7 +196,12 @@ class HorizonPlanner(RootPlannerBase):
         low, high = action_bounds(spec)
         self.register_buffer("_low", low)
         self.register_buffer("_high", high)
-        self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
+        self.state_keys, non_tensor_keys = world_model_keys(world_model)
+        # the instruction does not change along a branch: a world model that does not
+        # predict it (a state model) gets the root's, as the rollout policy reads it
+        if unravel(instruction_key) not in {unravel(k) for k in non_tensor_keys}:
+            non_tensor_keys = [*non_tensor_keys, instruction_key]
+        self.non_tensor_keys = non_tensor_keys
         provided = {unravel(k) for k in self.state_keys + self.non_tensor_keys}
         provided |= {unravel(k) for k in context_keys} | {("step_count",)}  # imagine() counts
         missing = [k for k in rollout_policy.in_keys if unravel(k) not in provided]
@@ -246,14 +259,10 @@ class HorizonPlanner(RootPlannerBase):
         cfg = self.config
         batch = roots.batch_size[0]
         device = self._dims.device
-        keys = roots.keys(True, True)
-        if self.proposal_key not in keys:
+        if self.proposal_key not in roots.keys(True, True):
             raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        missing = [key for key in self.state_keys if key not in keys]
-        if missing:
-            raise KeyError(
-                f"the planner needs {missing} in the tensordict (the world model's state)"
-            )
+        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
+        keys = roots.keys(True, True)
         proposal = roots.get(self.proposal_key).reshape(batch, -1).float().to(device)
         if proposal.shape[-1] != self.action_dim:
             raise ValueError(

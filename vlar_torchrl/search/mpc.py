@@ -46,7 +46,7 @@ from torchrl.modules import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
 from . import counter_rng
-from .base import RootPlannerBase, world_model_keys
+from .base import RootPlannerBase, roots_with_model_state, world_model_keys
 from .contract import empty_search_stats
 from .value_delta_env import VALUE, ValueDeltaEnv
 
@@ -184,8 +184,7 @@ class MPCPlanner(RootPlannerBase):
         device = self.world_model.device
         if self.proposal_key not in roots.keys(True, True):
             raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        if any(key not in roots.keys(True, True) for key in self.state_keys):
-            roots = roots.clone(False).update(self.world_model.reset(roots.clone(False)))
+        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
         proposal = roots.get(self.proposal_key).to(device).reshape(batch, *self.action_shape)
         state = roots.select(*self.state_keys).to(device)
         self.env.model_time_s = self.env.value_time_s = 0.0

@@ -31,7 +31,14 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
-from .base import RootPlannerBase, finite_rows, strings, unravel, world_model_keys
+from .base import (
+    RootPlannerBase,
+    finite_rows,
+    roots_with_model_state,
+    strings,
+    unravel,
+    world_model_keys,
+)
 from .config import RECORD_IMAGES, SEARCH_MODES, MCTSConfig
 from .contract import empty_search_stats, search_stats
 from .tree import Tree
@@ -209,18 +216,7 @@ class MCTSPlanner(RootPlannerBase):
         device = self.world_model.device
         if self.proposal_key not in roots.keys(True, True):
             raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        if any(key not in roots.keys(True, True) for key in self.state_keys):
-            # a model whose state is not the env's observation (a learned model's extra
-            # outputs, a latent) builds its root state from the observation: TorchRL's
-            # ModelBasedEnvBase.reset(tensordict)
-            try:
-                roots = roots.clone(False).update(self.world_model.reset(roots.clone(False)))
-            except (KeyError, NotImplementedError) as err:
-                missing = [k for k in self.state_keys if k not in roots.keys(True, True)]
-                raise KeyError(
-                    f"the planner needs {missing} in the tensordict (the world model's state), "
-                    f"and the world model could not build them with reset(): {err}"
-                )
+        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
         proposal = roots.get(self.proposal_key).to(device)
         proposal = proposal.reshape(batch, -1).float()
         if proposal.shape[-1] != self.action_dim:
