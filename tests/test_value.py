@@ -83,12 +83,13 @@ def test_killed_training_resumes_to_the_same_weights(demos, tmp_path):
     a = ProgressValue.from_pretrained(tmp_path / "k").state_dict()
     b = ProgressValue.from_pretrained(tmp_path / "straight").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
-    # an interrupted run is resumed only with the same options
+    # an interrupted run that saved a checkpoint is resumed only with the same options
     (tmp_path / "other.partial").mkdir()
     other = replace(cfg, out=tmp_path / "other")
     (tmp_path / "other.partial" / "train_value_config.json").write_text(
         json.dumps({**other.to_json(), "lr": 0.5})
     )
+    (tmp_path / "other.partial" / "checkpoint.pt").write_bytes(b"a checkpoint")
     with pytest.raises(FileExistsError, match="lr"):
         train_value(other, progress=False)
 

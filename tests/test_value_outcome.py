@@ -202,3 +202,39 @@ def test_sibling_ranking_runs_on_two_roots(tmp_path):
     row = rows[str(tmp_path / "value")]
     assert row["roots"] == 2 and set(row) >= {"q_rho", "leaf_rho", "same_choice"}
     assert bench._mean_row({"reach": row})["roots"] == 2
+
+
+def test_rollouts_with_other_features_are_refused_before_anything_is_written(datasets, tmp_path):
+    """Rollouts whose state is another feature than the demonstrations' (here LeRobot's
+    4-D agent_pos convention) are refused, naming both shapes, and leave nothing that
+    blocks the corrected run."""
+    other = tmp_path / "agent-pos"
+    collect(
+        CollectConfig(
+            suite="reach",
+            policy="drifting-expert",
+            keep="all",
+            episodes_per_task=1,
+            max_attempts=1,
+            num_envs=1,
+            out=other,
+            env=MetaWorldConfig(render=False, agent_pos=True, max_steps=20),
+        ),
+        progress=False,
+    )
+    cfg = TrainValueConfig(
+        data=datasets / "demos", rollouts=(other,), target="outcome", out=tmp_path / "v", steps=5
+    )
+    with pytest.raises(ValueError, match=r"different shapes \[\(4,\), \(39,\)\]"):
+        train_value(cfg, progress=False)
+    assert not (tmp_path / "v").exists()
+    # what the failed start left (its options, no checkpoint) does not block the correction
+    fixed = TrainValueConfig(
+        data=datasets / "demos",
+        rollouts=(datasets / "rollouts",),
+        target="outcome",
+        out=tmp_path / "v",
+        steps=5,
+    )
+    train_value(fixed, progress=False)
+    assert (tmp_path / "v" / "model.safetensors").is_file()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +80,17 @@ class RunDir:
         if self.out.exists():
             raise FileExistsError(f"{self.out} already exists; choose another --out or delete it")
         path = self.partial / config_name
+        if path.exists() and not (self.partial / CHECKPOINT).exists():
+            # a run that failed before its first checkpoint (bad input, say) kept nothing:
+            # it does not block its corrected rerun
+            saved = json.loads(path.read_text())
+            if saved != run_config:
+                print(
+                    f"vlar: {self.partial} holds no checkpoint (its run, with other options, "
+                    "stopped before its first); replacing it with this run",
+                    file=sys.stderr,
+                )
+                shutil.rmtree(self.partial)
         if path.exists():
             saved = json.loads(path.read_text())
             if saved != run_config:
