@@ -80,14 +80,14 @@ class RunDir:
         if self.out.exists():
             raise FileExistsError(f"{self.out} already exists; choose another --out or delete it")
         path = self.partial / config_name
-        if path.exists() and not (self.partial / CHECKPOINT).exists():
-            # a run that failed before its first checkpoint (bad input, say) kept nothing:
-            # it does not block its corrected rerun
+        if path.exists() and [p.name for p in self.partial.iterdir()] == [config_name]:
+            # a run that failed before it wrote anything but its options (bad input, say)
+            # kept nothing: it does not block its corrected rerun
             saved = json.loads(path.read_text())
             if saved != run_config:
                 print(
-                    f"vlar: {self.partial} holds no checkpoint (its run, with other options, "
-                    "stopped before its first); replacing it with this run",
+                    f"vlar: {self.partial} holds only the options of a run that stopped "
+                    "before its first checkpoint; replacing it with this run",
                     file=sys.stderr,
                 )
                 shutil.rmtree(self.partial)
