@@ -79,6 +79,19 @@ def horizon_budget(options: dict) -> float:
     return config.world_model_steps_per_decision / config.horizon
 
 
+def explicit(options: dict) -> dict:
+    """``options`` without the ``horizon`` fields that equal :class:`HorizonConfig`'s
+    defaults (and without ``horizon`` when none is left)."""
+    defaults = HorizonConfig()
+    horizon = {
+        key: value
+        for key, value in (options.get("horizon") or {}).items()
+        if (tuple(value) if isinstance(value, list) else value) != getattr(defaults, key)
+    }
+    rest = {k: v for k, v in options.items() if k != "horizon"}
+    return {**rest, **({"horizon": horizon} if horizon else {})}
+
+
 def run_name(options: dict, alpha: float) -> str:
     """A run's folder: what its options change from the defaults (``default`` if nothing)."""
     defaults = HorizonConfig()
@@ -136,7 +149,9 @@ def main() -> None:
             budget = float(defaults.num_children * defaults.max_depth)
         else:
             folder = run_name(options, horizon_alpha)
-            full = {**common, "planner": "horizon", "alpha": horizon_alpha, **options}
+            # the options as the run stores them: a value equal to its default is not
+            # named, so a setting at the defaults is the default run itself
+            full = {**common, "planner": "horizon", "alpha": horizon_alpha, **explicit(options)}
             budget = horizon_budget(options.get("horizon") or {})
             budget /= options.get("search_every", 1)
         result = run_setting(runs / folder, "reasoner", full, args)

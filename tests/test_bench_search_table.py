@@ -1,0 +1,44 @@
+"""bench/search_table.py's run names and stored options: a setting at the defaults is
+the default run (it used to be refused as another configuration)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    if "search_table" not in sys.modules:
+        sys.path.insert(0, str(ROOT / "bench"))  # it imports bench/peers.py
+        spec = importlib.util.spec_from_file_location(
+            "search_table", ROOT / "bench" / "search_table.py"
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["search_table"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["search_table"]
+
+
+def test_a_setting_at_the_defaults_is_the_default_run():
+    table = _module()
+    for options in (
+        {"horizon": {"continuation": 16}},
+        {"horizon": {"num_expansions": 1, "max_depth": 1}},
+    ):
+        assert table.run_name(options, 0.0) == "default"
+        assert table.explicit(options) == {}
+    other = {"horizon": {"continuation": 24, "num_children": 8}, "search_every": 2}
+    assert table.explicit(other) == {"horizon": {"continuation": 24}, "search_every": 2}
+    assert table.run_name(other, 0.0) == "every-2_continuation-24"
+    # every setting of every ablation stores only what differs from the defaults
+    for settings in table.ABLATIONS.values():
+        for _, options in settings:
+            horizon = table.explicit(options).get("horizon", {})
+            defaults = table.HorizonConfig()
+            assert all(
+                (tuple(v) if isinstance(v, list) else v) != getattr(defaults, k)
+                for k, v in horizon.items()
+            )
