@@ -38,15 +38,12 @@ STATE_STD = ("observation", "state_std")
 
 
 def _ranks(x: torch.Tensor) -> torch.Tensor:
-    """Ranks of ``x`` (ties get the mean of their ranks)."""
-    order = torch.argsort(x)
-    ranks = torch.empty_like(x, dtype=torch.float64)
-    ranks[order] = torch.arange(len(x), dtype=torch.float64)
-    for value in torch.unique(x):  # average ties, as Spearman's rho defines them
-        tied = x == value
-        if int(tied.sum()) > 1:
-            ranks[tied] = ranks[tied].mean()
-    return ranks
+    """Ranks of ``x`` from 0, ties given the mean of their ranks (as Spearman's rho
+    defines them), in one pass over the sorted distinct values."""
+    _, inverse, counts = torch.unique(x, return_inverse=True, return_counts=True)
+    first = torch.cumsum(counts, 0) - counts  # the rank of each value's first copy
+    mean_rank = first.double() + (counts.double() - 1) / 2
+    return mean_rank[inverse]
 
 
 def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
