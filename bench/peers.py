@@ -51,6 +51,20 @@ HORIZON_SHAPES = {8: (1, 4, 8, 8), 24: (1, 8, 8, 16), 64: (2, 8, 8, 24)}
 MPC_SHAPES = {8: (4, 1), 24: (4, 3), 64: (8, 4)}  # budget: (candidates, iterations), H = 2
 
 
+def explicit(options: dict) -> dict:
+    """``options`` without the ``horizon`` fields that equal :class:`HorizonConfig`'s
+    defaults (and without ``horizon`` when none is left): a run names only what differs,
+    so a setting at the defaults is the default run."""
+    defaults = HorizonConfig()
+    horizon = {
+        key: value
+        for key, value in (options.get("horizon") or {}).items()
+        if (tuple(value) if isinstance(value, list) else value) != getattr(defaults, key)
+    }
+    rest = {k: v for k, v in options.items() if k != "horizon"}
+    return {**rest, **({"horizon": horizon} if horizon else {})}
+
+
 def planner_options(planner: str, budget: int, noise: float) -> dict:
     """The ``reasoner`` policy options of one planner at ``budget`` world-model steps per
     executed control step (an edge of H steps counts H, a continuation step counts one)."""
@@ -67,9 +81,7 @@ def planner_options(planner: str, budget: int, noise: float) -> dict:
         }
         # only what differs from the defaults: at its default budget the run is the
         # reasoner's default search, the same run as bench/search_table.py's default row
-        defaults = HorizonConfig()
-        shape = {key: v for key, v in shape.items() if getattr(defaults, key) != v}
-        return {"planner": "horizon", **({"horizon": shape} if shape else {})}
+        return {"planner": "horizon", **explicit({"horizon": shape})}
     if planner == "mcts":
         if budget % 8:
             raise ValueError(f"mcts runs k = 8 children per level: budget {budget} is no multiple")

@@ -38,7 +38,12 @@ import json
 import os
 from pathlib import Path
 
-from peers import add_setting_arguments, reasoner_options, run_setting  # noqa: E402  (bench/ is the script's folder)
+from peers import (  # noqa: E402  (bench/ is the script's folder)
+    add_setting_arguments,
+    explicit,
+    reasoner_options,
+    run_setting,
+)
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -77,19 +82,6 @@ def horizon_budget(options: dict) -> float:
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
     config = HorizonConfig(**fields)
     return config.world_model_steps_per_decision / config.horizon
-
-
-def explicit(options: dict) -> dict:
-    """``options`` without the ``horizon`` fields that equal :class:`HorizonConfig`'s
-    defaults (and without ``horizon`` when none is left)."""
-    defaults = HorizonConfig()
-    horizon = {
-        key: value
-        for key, value in (options.get("horizon") or {}).items()
-        if (tuple(value) if isinstance(value, list) else value) != getattr(defaults, key)
-    }
-    rest = {k: v for k, v in options.items() if k != "horizon"}
-    return {**rest, **({"horizon": horizon} if horizon else {})}
 
 
 def run_name(options: dict, alpha: float) -> str:
