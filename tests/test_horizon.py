@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torchrl.data import Composite, Unbounded
 from toy_world import PointMassWorld, distance_value
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
 
@@ -387,3 +388,137 @@ def test_continue_with_sets_how_long_the_correction_is_held(monkeypatch, continu
     q_other = other.search(_toy_roots([[0.0, 0.0]]))[1]["child_q"]
     assert torch.equal(q[:, 0], q_other[:, 0])  # child 0 has no correction to hold
     assert not torch.equal(q[:, 1:], q_other[:, 1:])
+
+
+class _UnsureDynamics(TensorDictModule):
+    """The point mass, with a spread ``("observation", "state_std")`` = |s'| per dim, and
+    done within 0.15 of the goal (so some rows end early)."""
+
+    def __init__(self):
+        super().__init__(
+            lambda s, a: (s + a, (s + a).abs(), ((s + a - GOAL).norm(dim=-1, keepdim=True) < 0.15)),
+            in_keys=[("observation", "state"), "action"],
+            out_keys=[("observation", "state"), ("observation", "state_std"), "done"],
+        )
+
+    def forward(self, td):
+        td = super().forward(td)
+        done = td.get("done")
+        td.set("terminated", done.clone())
+        td.set("truncated", torch.zeros_like(done))
+        td.set("reward", torch.zeros(done.shape, dtype=torch.float32))
+        return td
+
+
+class _UnsureWorld(PointMassWorld):
+    def __init__(self):
+        super().__init__()
+        self.world_model = _UnsureDynamics()
+        self.observation_spec = Composite(
+            observation=Composite(
+                state=Unbounded(shape=(2,)),
+                state_std=Unbounded(shape=(2,)),
+                marker=Unbounded(shape=(1,)),
+            )
+        )
+
+
+def test_imagined_disagreement_is_the_mean_spread_along_each_rollout():
+    world, base = _UnsureWorld(), _biased_controller()
+    roots = _toy_roots([[0.0, 0.0], [0.45, 0.4], [0.2, 0.6]])
+    corrections = torch.tensor([[0.3, 0.3], [0.0, 0.0], [-0.2, 0.1]])
+    out = imagine(
+        world,
+        base,
+        distance_value(),
+        roots,
+        7,
+        correction=corrections,
+        correction_steps=3,
+        disagreement_key=("observation", "state_std"),
+    )
+    for i in range(3):
+        s, spreads = roots[i]["observation", "state"], []
+        for t in range(7):
+            a = base(TensorDict({("observation", "state"): s}))["action"]
+            s = s + (a + corrections[i] if t < 3 else a)
+            spreads.append(s.abs().mean())
+            if (s - GOAL).norm() < 0.15:
+                break
+        assert int(out.steps[i]) == len(spreads)
+        assert out.disagreement[i].item() == pytest.approx(torch.stack(spreads).mean().item())
+    assert out.steps.min() < 7 < out.steps.max() + 1  # a row ended early, one ran on
+    no_key = imagine(world, base, distance_value(), roots, 7)
+    assert no_key.disagreement is None
+
+
+def test_disagreement_penalty_lowers_each_leaf_by_beta_times_its_disagreement():
+    roots = _toy_roots([[0.0, 0.0], [0.3, 0.45]])
+    roots.set(("observation", "state_std"), torch.zeros(2, 2))  # the model's state
+    options = {"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None}
+    plain = HorizonPlanner(
+        _UnsureWorld(), _biased_controller(), distance_value(), HorizonConfig(**options)
+    )
+    unsure = HorizonPlanner(
+        _UnsureWorld(),
+        _biased_controller(),
+        distance_value(),
+        HorizonConfig(**options, disagreement_penalty=0.5),
+    )
+    _, a = plain.search(roots.clone())
+    _, b = unsure.search(roots.clone())
+    assert torch.equal(a["child_correction"], b["child_correction"])
+    starts = roots.unsqueeze(1).expand(2, 6).reshape(-1).clone()
+    out = imagine(
+        _UnsureWorld(),
+        _biased_controller(),
+        distance_value(),
+        starts,
+        7,
+        correction=a["child_correction"].reshape(12, 2),
+        correction_steps=3,
+        disagreement_key=("observation", "state_std"),
+    )
+    expected = a["child_value"] - 0.5 * out.disagreement.reshape(2, 6)
+    torch.testing.assert_close(b["child_value"], expected.float())
+    assert not torch.equal(a["child_value"], b["child_value"])
+
+
+def test_disagreement_penalty_needs_a_world_model_that_predicts_it():
+    with pytest.raises(ValueError, match="disagreement_penalty must be a finite number >= 0"):
+        _toy_planner(disagreement_penalty=-1.0)
+    with pytest.raises(ValueError, match=r"disagreement_penalty 0.1 reads the world model's"):
+        _toy_planner(disagreement_penalty=0.1)  # the point mass predicts no spread
+
+
+def test_a_base_that_reads_the_step_count_sees_it_advance_in_a_learned_world_model():
+    """A learned world model predicts no step count; the drifting expert keys its drift by
+    it, so each branch carries the root's count on, one per imagined step."""
+    from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+
+    seen = []
+
+    def act(state, step):
+        seen.append(step.reshape(-1).clone())
+        return torch.zeros(*state.shape[:-1], 4)
+
+    base = TensorDictModule(
+        act, in_keys=[("observation", "state"), "step_count"], out_keys=["action"]
+    )
+    model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=39, action_dim=4))
+    config = HorizonConfig(horizon=2, continuation=3, num_children=3, num_expansions=2, max_depth=2)
+    planner = HorizonPlanner(model, base, distance_value(goal=(0.0,) * 39), config)
+    roots = TensorDict(
+        {
+            ("observation", "state"): torch.rand(2, 39),
+            "step_count": torch.tensor([[7], [40]]),
+            ("reasoner", "proposal"): torch.zeros(2, 4),
+        },
+        [2],
+    )
+    planner.search(roots)
+    first = torch.stack(seen[:5])  # the root's expansion: [5 steps, 2 roots x 3 children]
+    expected = torch.tensor([7, 40]).repeat_interleave(3)[None] + torch.arange(5)[:, None]
+    assert torch.equal(first, expected)
+    second = torch.stack(seen[5:10])  # a child's expansion starts H = 2 steps on
+    assert torch.equal(second[0], torch.tensor([7, 40]).repeat_interleave(3) + 2)

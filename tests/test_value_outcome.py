@@ -17,6 +17,7 @@ from vlar_torchrl.trainers.value import TrainValueConfig, outcome_aurocs, train_
 from vlar_torchrl.data import read_columns
 from vlar_torchrl.search.horizon import HorizonConfig
 from vlar_torchrl.values import ProgressValue, outcome_labels, progress_labels
+from vlar_torchrl.values.outcome_labels import state_rewards
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,6 +41,20 @@ def test_outcome_labels_on_a_hand_made_episode_table():
         outcome_labels(success, torch.tensor([0, 1] * 5))
     with pytest.raises(ValueError, match="rows"):
         outcome_labels(success, episode[:4])
+
+
+def test_state_rewards_label_each_state_with_the_reward_that_reached_it():
+    # next.reward of frame t is the reward of frame t + 1's state
+    reward = torch.tensor([2.0, 4.0, 9.0, 30.0, 1.0, 5.0])
+    episode = torch.tensor([3, 3, 3, 3, 8, 8])
+    got = state_rewards(reward.reshape(-1, 1), episode, reward_scale=10.0)
+    expected = torch.tensor([0.2, 0.2, 0.4, 0.9, 0.1, 0.1])  # 30 / 10 would be 3: clamped
+    torch.testing.assert_close(got, expected)
+    assert state_rewards(torch.tensor([50.0]), torch.tensor([0])).tolist() == [1.0]
+    with pytest.raises(ValueError, match="reward_scale"):
+        state_rewards(reward, episode, reward_scale=0.0)
+    with pytest.raises(ValueError, match="rows"):
+        state_rewards(reward, episode[:3])
 
 
 def test_auroc_at_fractions_reads_the_right_frames():
@@ -149,6 +164,27 @@ def test_outcome_training_end_to_end(datasets, tmp_path):
         for d in (datasets / "demos", datasets / "rollouts")
     )
     assert info["train_frames"] + info["val_frames"] == frames
+
+
+def test_reward_weight_mixes_the_state_reward_into_the_outcome_label(datasets, tmp_path):
+    from vlar_torchrl.trainers.value import _outcome_data
+
+    common = dict(data=datasets / "demos", rollouts=(datasets / "rollouts",), target="outcome")
+    plain = _outcome_data(TrainValueConfig(**common))
+    mixed = _outcome_data(TrainValueConfig(**common, reward_weight=0.25))
+    cols = read_columns([datasets / "demos", datasets / "rollouts"], ["next.reward"])
+    shaped = state_rewards(cols["next.reward"], cols["episode_index"])
+    torch.testing.assert_close(mixed["label"], 0.75 * plain["label"] + 0.25 * shaped)
+    assert 0.0 < float(shaped.min()) and float(shaped.max()) <= 1.0
+    assert (mixed["label"] != plain["label"]).any()
+    with pytest.raises(ValueError, match="reward_weight must be in"):
+        TrainValueConfig(**common, reward_weight=1.5).validate()
+    with pytest.raises(ValueError, match="with --target outcome"):
+        TrainValueConfig(reward_weight=0.5).validate()
+    # the options of a run without a reward term are those of the runs before it
+    saved = TrainValueConfig(**common).to_json()
+    assert "reward_weight" not in saved and "reward_scale" not in saved
+    assert TrainValueConfig(**common, reward_weight=0.5).to_json()["reward_weight"] == 0.5
 
 
 def test_outcome_needs_rollouts_with_failures(datasets, tmp_path):

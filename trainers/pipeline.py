@@ -70,8 +70,12 @@ class PipelineConfig:
             base's), which acts inside the world models in the base's place when the
             reasoner runs the horizon search (neither world model renders the images
             the base reads). Trained only for a visuomotor base and the horizon search.
-        reasoner_args: options of the ``reasoner`` policy factory (``alpha``,
-            ``search_every``, ``search``...), a JSON object string.
+        value_target: the value's label (``vlar train value --target``): ``"progress"``
+            (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
+            of the demonstrations' and the base's rollouts' frames).
+        reasoner_args: options of the ``reasoner`` policy factory, a JSON object string;
+            ``{}``: the horizon search at its defaults (``{"planner": "paper"}``: Algorithm
+            1 as written).
         max_steps: episode step limit of the evaluations.
         backend: where evaluation episodes run (``serial``, ``process``, ``ray``), see
             :class:`~vlar_torchrl.evaluation.EvalConfig`.
@@ -98,9 +102,8 @@ class PipelineConfig:
     world_model_steps: int = 5000
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
-    # Algorithm 1 until the state world model has a rollout policy for the visuomotor
-    # base (the horizon search continues leaves with the base, which reads images)
-    reasoner_args: str = '{"planner": "paper"}'
+    value_target: Literal["progress", "outcome"] = "progress"
+    reasoner_args: str = "{}"
     max_steps: int = 500
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
@@ -300,7 +303,13 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[train-value] {value} exists, skipping")
     else:
         info = train_value(
-            TrainValueConfig(data=demos, out=value, rollouts=(rollouts,), steps=cfg.value_steps),
+            TrainValueConfig(
+                data=demos,
+                out=value,
+                rollouts=(rollouts,),
+                steps=cfg.value_steps,
+                target=cfg.value_target,
+            ),
             progress=progress,
         )
         scored = info["rollouts"]

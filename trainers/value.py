@@ -8,7 +8,11 @@
   rollouts (``rollouts``: successes and failures) is labelled with its discounted
   Monte-Carlo return of success (:mod:`vlar_torchrl.values.outcome_labels`: ``gamma **
   (T_s - t)`` before the first success at ``T_s``, 1 after it, 0 in a failed episode), and
-  the same network is fitted with a binary cross-entropy on its logit.
+  the same network is fitted with a binary cross-entropy on its logit. With
+  ``reward_weight`` w > 0 the label is a success classifier with a progress term:
+  ``(1 - w) * return + w * r(s) / reward_scale``, where ``r(s)`` is the shaped reward
+  the dataset recorded for reaching the frame's state (``next.reward`` of the frame
+  before, :func:`~vlar_torchrl.values.outcome_labels.state_rewards`).
 
 Both split train and held-out data by episode. With ``rollouts``, the report gives the
 AUROC of the final outcome read from the value of the state at 0%, 25%, 50% and 75% of
@@ -46,7 +50,7 @@ from vlar_torchrl.values import (
     outcome_labels,
     progress_labels,
 )
-from vlar_torchrl.values.outcome_labels import DEFAULT_GAMMA
+from vlar_torchrl.values.outcome_labels import DEFAULT_GAMMA, state_rewards
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
@@ -90,6 +94,11 @@ class TrainValueConfig(TrainingOptions):
             with failures).
         gamma: the discount of ``outcome`` (see
             :data:`~vlar_torchrl.values.outcome_labels.DEFAULT_GAMMA` for the choice).
+        reward_weight: w in ``[0, 1]``, the share of the label that is the state's shaped
+            reward (``outcome`` only; 0: the return of success alone). The return tells
+            successes from failures; the reward ranks nearby states, such as the search's
+            sibling candidates, whose returns are alike.
+        reward_scale: the reward that means done (Meta-World's: 10), as the oracle's.
     """
 
     data: Path = Path("data/mw-dev")
@@ -99,6 +108,8 @@ class TrainValueConfig(TrainingOptions):
     rollouts: tuple[Path, ...] = ()
     target: Literal["progress", "outcome"] = "progress"
     gamma: float = DEFAULT_GAMMA
+    reward_weight: float = 0.0
+    reward_scale: float = 10.0
 
     def validate(self) -> None:
         self.value.validate()
@@ -109,6 +120,15 @@ class TrainValueConfig(TrainingOptions):
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.target == "outcome" and not self.rollouts:
             raise ValueError(NEEDS_ROLLOUTS)
+        if not 0.0 <= self.reward_weight <= 1.0:
+            raise ValueError(f"reward_weight must be in [0, 1], got {self.reward_weight}")
+        if self.reward_weight and self.target != "outcome":
+            raise ValueError(
+                "reward_weight mixes the shaped reward into the outcome label: use it with "
+                "--target outcome"
+            )
+        if not (self.reward_scale > 0 and math.isfinite(self.reward_scale)):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale}")
 
     def to_json(self) -> dict:
         """The options as JSON; a ``progress`` run leaves out ``target`` and ``gamma``, so
@@ -116,6 +136,8 @@ class TrainValueConfig(TrainingOptions):
         out = super().to_json()
         if self.target == "progress" and self.gamma == DEFAULT_GAMMA:
             del out["target"], out["gamma"]
+        if self.reward_weight == 0.0 and self.reward_scale == 10.0:  # as runs before them
+            del out["reward_weight"], out["reward_scale"]
         return out
 
 
@@ -198,10 +220,10 @@ def outcome_aurocs(
     }
 
 
-def _read(value: ProgressValueConfig, roots, success: bool = False) -> dict:
+def _read(value: ProgressValueConfig, roots, success: bool = False, reward: bool = False):
     """The frames the value reads (under ``"frames"``), the index columns and, with
-    ``success``, ``next.success``."""
-    extra = ["next.success"] if success else []
+    ``success`` (``reward``), ``next.success`` (``next.reward``)."""
+    extra = (["next.success"] if success else []) + (["next.reward"] if reward else [])
     if value.input == "image":
         cols = read_images(roots, extra=extra)
         cols["frames"] = cols["observation.image"]
@@ -236,9 +258,14 @@ def _check_failures(cfg: TrainValueConfig) -> None:
 def _outcome_data(cfg: TrainValueConfig) -> dict:
     """Every frame of ``data`` and ``rollouts`` (``"frames"``) with its outcome label
     (``"label"``), its episode and whether it is a rollout's (``"rollout"``)."""
-    cols = _read(cfg.value, [cfg.data, *cfg.rollouts], success=True)
+    mixed = cfg.reward_weight > 0
+    cols = _read(cfg.value, [cfg.data, *cfg.rollouts], success=True, reward=mixed)
     cols["success"] = cols["next.success"].reshape(-1) > 0.5
     cols["label"] = outcome_labels(cols["success"], cols["episode_index"], cfg.gamma)
+    if mixed:
+        w = cfg.reward_weight
+        shaped = state_rewards(cols["next.reward"], cols["episode_index"], cfg.reward_scale)
+        cols["label"] = (1.0 - w) * cols["label"] + w * shaped
     cols["rollout"] = cols["dataset_index"] > 0
     return cols
 
@@ -270,7 +297,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     if outcome:
         cols = _outcome_data(cfg)
         x, y, ep = cols["frames"], cols["label"], cols["episode_index"]
-        info = {"target": "outcome", "gamma": cfg.gamma}
+        info = {"target": "outcome", "gamma": cfg.gamma, "reward_weight": cfg.reward_weight}
     else:
         x, y, ep, info = _progress_data(cfg)
     held = held_out_episodes(ep, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))

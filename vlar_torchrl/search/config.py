@@ -147,6 +147,11 @@ class HorizonConfig:
         visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
         min_improvement: the root child with the highest Q replaces the base policy's
             (child 0) only if its Q is higher by more than this.
+        disagreement_penalty: beta: a leaf's score is lowered by beta times the world
+            model's disagreement along its rollout (the mean over steps of the mean over
+            state dims of ``("observation", "state_std")``, the state ensemble's spread, in
+            state units). 0 (the default) reads no disagreement; above 0 the world model
+            must predict it (the simulator does not).
         seed: seed of the search's random draws.
     """
 
@@ -166,6 +171,7 @@ class HorizonConfig:
     q_normalization: str = "minmax"
     visit_prior: str = "uniform"
     min_improvement: float = 0.0
+    disagreement_penalty: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -195,6 +201,9 @@ class HorizonConfig:
             raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
         if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
             raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
+        penalty = self.disagreement_penalty
+        if isinstance(penalty, bool) or not (penalty >= 0 and math.isfinite(penalty)):
+            raise ValueError(f"disagreement_penalty must be a finite number >= 0, got {penalty!r}")
 
     @property
     def world_model_steps_per_decision(self) -> int:

@@ -125,6 +125,8 @@ class HorizonPlanner(RootPlannerBase):
         instruction_key: keys (see above).
         context_keys: root entries copied into every imagined state (what names the
             episode, e.g. the layout seed a scripted policy keys its noise by).
+        disagreement_key: the world model's spread of its prediction, read only with
+            ``config.disagreement_penalty > 0`` (the state ensemble writes it).
     """
 
     acts_by = "correction"
@@ -149,6 +151,7 @@ class HorizonPlanner(RootPlannerBase):
         value_key: NestedKey = "state_value",
         instruction_key: NestedKey = "language_instruction",
         context_keys: tuple = ("episode_seed",),
+        disagreement_key: NestedKey = ("observation", "state_std"),
     ):
         super().__init__()
         config = config or HorizonConfig()
@@ -213,6 +216,17 @@ class HorizonPlanner(RootPlannerBase):
                 'the reasoner\'s "rollout_policy" option), or a world model that predicts '
                 'those inputs (a rendering simulator: "imagine_frames": true)'
             )
+        if config.disagreement_penalty > 0:
+            predicted = {unravel(k) for k in world_model.observation_spec.keys(True, True)}
+            if unravel(disagreement_key) not in predicted:
+                raise ValueError(
+                    f"disagreement_penalty {config.disagreement_penalty} reads the world "
+                    f"model's disagreement {disagreement_key!r}, which "
+                    f"{type(world_model).__name__} does not predict: leave "
+                    "disagreement_penalty at 0, or use a learned ensemble world model (the "
+                    'reasoner\'s "world_model" option: a `vlar train world-model` folder)'
+                )
+        self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
         self.context_keys = tuple(context_keys)
         self.proposal_key = proposal_key
         self.previous_key = previous_key
@@ -277,7 +291,11 @@ class HorizonPlanner(RootPlannerBase):
         )
         k = cfg.num_children
         carried = [key for key in self.state_keys if key not in self.context_keys]
-        state = roots.select(*carried, *[c for c in self.context_keys if c in keys])
+        # the context, and the step counter the base may read (a learned world model does
+        # not predict it: imagine() advances it along each branch from the root's)
+        named = {unravel(key) for key in carried}
+        extra = [c for c in (*self.context_keys, "step_count") if c in keys]
+        state = roots.select(*carried, *[c for c in extra if unravel(c) not in named])
         tree = Tree.allocate(state, previous, num_children=k, num_expansions=cfg.num_expansions)
         task = self._task_index(roots)
         rng = roots.get(self.rng_key_key, None)
@@ -358,13 +376,17 @@ class HorizonPlanner(RootPlannerBase):
             state_keys=state.state_leaves,
             context_keys=self.context_keys,
             value_key=self.value_key,
+            disagreement_key=self.disagreement_key,
             leaf_score=cfg.leaf_score,
             low=self._low,
             high=self._high,
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
-        score = out.score.reshape(r, k)
+        score = out.score
+        if out.disagreement is not None:  # leaves the model is unsure of score lower
+            score = score - cfg.disagreement_penalty * out.disagreement
+        score = score.reshape(r, k)
         state.wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
         terminal = out.recorded_done.reshape(r, k)
         recorded = [out.recorded.get(key) for key in state.state_leaves]

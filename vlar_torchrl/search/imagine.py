@@ -58,6 +58,8 @@ class ImaginedRollout:
             ended, if earlier); ``None`` without ``record_at``.
         recorded_done: ``[N]`` the row had ended by ``record_at`` steps.
         steps: ``[N]`` world-model steps taken by each row.
+        disagreement: ``[N]`` the mean over the row's steps of the mean of
+            ``disagreement_key`` over its last dim; ``None`` without ``disagreement_key``.
         model_time_s, value_time_s: seconds spent in the world model and in the value.
     """
 
@@ -69,6 +71,7 @@ class ImaginedRollout:
     steps: torch.Tensor
     model_time_s: float
     value_time_s: float
+    disagreement: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -88,6 +91,7 @@ def imagine(
     action_key: NestedKey = "action",
     value_key: NestedKey = "state_value",
     success_key: NestedKey = "success",
+    disagreement_key: NestedKey | None = None,
     leaf_score: str = "max",
     low: torch.Tensor | None = None,
     high: torch.Tensor | None = None,
@@ -118,6 +122,9 @@ def imagine(
             world model predicts for them).
         step_key: a step counter the policy may read: advanced by one per step where the
             world model does not predict it.
+        disagreement_key: the world model's spread of its prediction (the state
+            ensemble's ``("observation", "state_std")``), averaged along each rollout
+            into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
     """
@@ -141,7 +148,7 @@ def imagine(
     # While every row runs (``rows`` None), the per-row results are plain references to
     # each step's outputs (``taken`` is a count); they become tensors written row-wise
     # at the first step some row ends.
-    best = last = done = None
+    best = last = done = spread = None
     success = torch.zeros(n, dtype=torch.bool, device=device)
     taken = 0
     recorded = live.clone() if record_at == 0 else None
@@ -176,6 +183,13 @@ def imagine(
             hit = hit.reshape(-1).to(device=device, dtype=torch.bool)
             ended = ended | hit
             v = v.masked_fill(hit, 1.0)
+        if disagreement_key is not None:
+            d = nxt.get(disagreement_key)
+            d = d.reshape(d.shape[0], -1).mean(-1).to(device=device, dtype=v.dtype)
+            if rows is None:
+                spread = spread + d if t else d
+            else:
+                spread[rows] += d
         if rows is None:
             best = torch.maximum(best, v) if t else v
             last = v
@@ -219,6 +233,7 @@ def imagine(
             keep = (~ended).nonzero().squeeze(1)
             if rows is None:  # from now on the results are written row by row
                 best, last, done = best.clone(), last.clone(), done.clone()
+                spread = spread.clone() if spread is not None else None
                 taken = torch.full((n,), taken, dtype=torch.long, device=device)
             if keep.numel() == 0:
                 break
@@ -232,6 +247,7 @@ def imagine(
         taken = torch.full((n,), taken, dtype=torch.long, device=device)
     score = best if leaf_score == "max" else last
     score = torch.where(success, torch.ones_like(score), score)
+    disagreement = spread / taken.to(spread.dtype) if spread is not None else None
     return ImaginedRollout(
         score=score,
         success=success,
@@ -241,6 +257,7 @@ def imagine(
         steps=taken,
         model_time_s=model_time,
         value_time_s=value_time,
+        disagreement=disagreement,
     )
 
 

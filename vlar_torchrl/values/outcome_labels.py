@@ -26,9 +26,11 @@ Examples:
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["DEFAULT_GAMMA", "episode_outcomes", "outcome_labels"]
+__all__ = ["DEFAULT_GAMMA", "episode_outcomes", "outcome_labels", "state_rewards"]
 
 #: The default discount. The base policy's successes on Meta-World take on the order of
 #: 50 to 200 control steps, so with 0.99 a state 100 steps before success keeps a label
@@ -85,3 +87,33 @@ def outcome_labels(
             labels[start : start + count] = gamma ** (t_s - t).clamp(min=0)
         start += count
     return labels.float()
+
+
+def state_rewards(
+    reward: torch.Tensor, episode_index: torch.Tensor, reward_scale: float = 10.0
+) -> torch.Tensor:
+    """``[n]`` the shaped reward of each row's *state*, scaled into ``[0, 1]``: the
+    progress term of a success classifier with a progress term (``vlar train value
+    --target outcome --reward-weight W``).
+
+    A dataset's ``next.reward`` of frame ``t`` is the reward of the state the action of
+    frame ``t`` leads to, that is of frame ``t + 1``'s state; so frame ``t``'s state gets
+    ``next.reward`` of frame ``t - 1`` of its episode, and an episode's first frame (whose
+    state no recorded step reached) that of its own step. Scaled as the oracle value
+    scales it (:class:`~vlar_torchrl.values.OracleRewardValue`): ``clamp(r / reward_scale,
+    0, 1)``.
+
+    Examples:
+        >>> import torch
+        >>> reward = torch.tensor([1.0, 2.0, 4.0, 3.0, 20.0])
+        >>> state_rewards(reward, torch.tensor([0, 0, 0, 1, 1]), reward_scale=4.0).tolist()
+        [0.25, 0.25, 0.5, 0.75, 0.75]
+    """
+    if not (reward_scale > 0 and math.isfinite(reward_scale)):
+        raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale}")
+    reward = torch.as_tensor(reward).reshape(-1).float()
+    _, counts = _episodes(episode_index, reward.numel())
+    previous = torch.cat([reward[:1], reward[:-1]])
+    first = torch.cumsum(counts, 0) - counts  # each episode's first row: its own reward
+    previous[first] = reward[first]
+    return (previous / reward_scale).clamp(0.0, 1.0)
