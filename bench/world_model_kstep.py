@@ -10,7 +10,12 @@ Spearman correlation of disagreement with error over the starts (its calibration
 See :func:`vlar_torchrl.world_models.kstep.kstep_errors`.
 
     python bench/world_model_kstep.py --world-model runs/main/world_model \\
-        --rollouts data/drift-rollouts --max-starts 4000
+        --rollouts data/drift-rollouts --max-starts 4000 [--dims positions]
+
+``--dims`` compares only some state dims: ``positions`` drops the object quaternions of
+Meta-World's observation (dims 7-10 and 14-17, and 25-28 and 32-35 of the previous frame:
+on failures, where objects are knocked over, they dominate the error), or give
+``START:STOP`` ranges, comma-separated.
 """
 
 from __future__ import annotations
@@ -49,6 +54,24 @@ def padded_episodes(cols: dict, success: torch.Tensor | None = None):
     return trajectories, lengths, outcome
 
 
+#: Meta-World's 39-dim observation without its four object quaternions (see the docstring)
+POSITIONS = "0:7,11:14,18:25,29:32,36:39"
+
+
+def parse_dims(text: str | None) -> list[int] | None:
+    """``"0:3,5:7"`` (or ``"positions"``) -> ``[0, 1, 2, 5, 6]``; ``None`` -> ``None``."""
+    if text is None:
+        return None
+    text = POSITIONS if text == "positions" else text
+    dims = []
+    for part in text.split(","):
+        start, _, stop = part.partition(":")
+        if not start.strip().isdigit() or not stop.strip().isdigit() or int(stop) <= int(start):
+            raise SystemExit(f"--dims: {part!r} is not a START:STOP range (e.g. 0:7)")
+        dims.extend(range(int(start), int(stop)))
+    return dims
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--world-model", required=True, help="a vlar train world-model folder")
@@ -56,6 +79,7 @@ def main() -> None:
     parser.add_argument("--ks", default=None, help="comma-separated k (default: 1, H, H + R)")
     parser.add_argument("--max-starts", type=int, default=4000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--dims", default=None, help='"positions" or START:STOP,... ranges')
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -65,6 +89,7 @@ def main() -> None:
         if args.ks
         else [1, defaults.horizon, defaults.horizon + defaults.continuation]
     )
+    dims = parse_dims(args.dims)
     model = StateEnsembleWorldModel.from_pretrained(args.world_model)
     cols = read_columns(args.rollouts, ["observation.state", "action", "next.success"])
     trajectories, lengths, outcome = padded_episodes(cols, cols["next.success"].flatten() > 0)
@@ -84,6 +109,7 @@ def main() -> None:
             ks,
             lengths=lengths[pick],
             max_starts=args.max_starts,
+            dims=dims,
             seed=args.seed,
             progress=True,
         )

@@ -73,9 +73,9 @@ class PipelineConfig:
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
-        reasoner_args: options of the ``reasoner`` policy factory, a JSON object string;
-            ``{}``: the horizon search at its defaults (``{"planner": "paper"}``: Algorithm
-            1 as written).
+        reasoner_args: options of the ``reasoner`` policy factory, a JSON object string:
+            ``{"planner": "paper"}`` (the default, Algorithm 1 as written), or ``{}`` (the
+            horizon search at its defaults, with the rollout policy trained here).
         max_steps: episode step limit of the evaluations.
         backend: where evaluation episodes run (``serial``, ``process``, ``ray``), see
             :class:`~vlar_torchrl.evaluation.EvalConfig`.
@@ -103,7 +103,9 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     value_target: Literal["progress", "outcome"] = "progress"
-    reasoner_args: str = "{}"
+    # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
+    # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
+    reasoner_args: str = '{"planner": "paper"}'
     max_steps: int = 500
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
