@@ -377,3 +377,29 @@ def test_scene_decoder_makes_the_latent_describe_the_frame(demos, tmp_path):
     assert next_keys(model) == next_keys(plain)
     with pytest.raises(ValueError, match="--model.scene-decoder"):
         plain.networks.decode_scene(torch.zeros(1, 32))
+
+
+def test_horizon_search_runs_on_an_image_world_model_around_a_step_counting_base(tmp_path):
+    """The reasoner's default search imagines frames and states with the image world model;
+    the drifting expert keys its drift by the step count, which the model does not
+    predict and the search carries along each branch."""
+    ImageWorldModel(_tiny()).save_pretrained(tmp_path / "wm")
+    ProgressValue(ProgressValueConfig(input="image", image_size=SIZE)).save_pretrained(
+        tmp_path / "value"
+    )
+    env = make_batched_env(
+        "reach", 2, MetaWorldConfig(image_size=SIZE, max_steps=10, return_sim_state=True)
+    )
+    policy = make_simulated_reasoner(
+        "reach",
+        env,
+        world_model=str(tmp_path / "wm"),
+        value=str(tmp_path / "value"),
+        horizon={"horizon": 2, "continuation": 2, "num_children": 3},
+    )
+    assert type(policy.planner).__name__ == "HorizonPlanner"
+    td = env.rollout(4, policy, break_when_any_done=False)
+    expansions = td["reasoner", "search", "expansions"]
+    assert expansions[:, 0::2].eq(1).all() and expansions[:, 1::2].eq(0).all()  # every H = 2
+    assert not td["reasoner", "search", "fallback"].any()
+    assert torch.isfinite(td["reasoner", "search", "child_value"]).all()
