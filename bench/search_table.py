@@ -77,6 +77,15 @@ PREVIOUS = (
 )
 
 
+def select_settings(settings: list, names: list[str]) -> list:
+    """The settings named in ``names``, in the ablation's order; an unknown name is refused."""
+    known = [name for name, _ in settings]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise SystemExit(f"--settings: unknown setting(s) {unknown}; this ablation has {known}")
+    return [s for s in settings if s[0] in names]
+
+
 def horizon_budget(options: dict) -> float:
     """World-model steps per executed control step of a horizon search's options."""
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
@@ -113,6 +122,11 @@ def _row(name: str, run: str, result: dict, budget: float, folder: Path) -> dict
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--ablation", choices=sorted(ABLATIONS), default=None)
+    parser.add_argument(
+        "--settings",
+        default=None,
+        help="comma-separated setting names of the ablation to run (default: all of them)",
+    )
     add_setting_arguments(parser, episodes=20)
     parser.add_argument("--out", default="bench_runs/search-table")
     parser.set_defaults(alpha=None)
@@ -133,6 +147,8 @@ def main() -> None:
     base = run_setting(runs / "base", args.base, json.loads(args.base_args), args)
     print(f"  base: {base['successes']}/{base['episodes']}", flush=True)
     settings = ABLATIONS.get(args.ablation) or [("default", {}), ("paper", None), PREVIOUS]
+    if args.settings:
+        settings = select_settings(settings, args.settings.split(","))
     rows = []
     for name, options in settings:
         if options is None:  # the paper's Algorithm 1 at its defaults

@@ -7,6 +7,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -42,3 +44,11 @@ def test_a_setting_at_the_defaults_is_the_default_run():
                 (tuple(v) if isinstance(v, list) else v) != getattr(defaults, k)
                 for k, v in horizon.items()
             )
+
+
+def test_settings_select_a_subset_in_the_ablations_order_and_refuse_unknown_names():
+    table = _module()
+    chosen = table.select_settings(table.ABLATIONS["continuation"], ["R-56", "R-16"])
+    assert [name for name, _ in chosen] == ["R-16", "R-56"]
+    with pytest.raises(SystemExit, match="R-17"):
+        table.select_settings(table.ABLATIONS["continuation"], ["R-17"])
