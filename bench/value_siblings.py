@@ -33,8 +33,8 @@ from dataclasses import dataclass, replace
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
-from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, resolve_tasks  # noqa: E402
+from vlar_torchrl.envs import resolve_tasks  # noqa: E402
+from vlar_torchrl.trainers import siblings  # noqa: E402
 
 from vlar_torchrl.components import (  # noqa: E402
     BasePolicySpec,
@@ -45,7 +45,6 @@ from vlar_torchrl.components import (  # noqa: E402
 )
 from vlar_torchrl.components.planner import HorizonPlannerSpec  # noqa: E402
 from vlar_torchrl.policies.registry import reads_frames  # noqa: E402
-from vlar_torchrl.search.counter_rng import stream_key  # noqa: E402
 from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
 
@@ -106,43 +105,15 @@ class SiblingSetup:
 
 
 def failed_states(task: str, setup: SiblingSetup, spec: ReasonerSpec):
-    """``(env, roots)``: up to ``setup.roots`` states (live, before their episode ends) of the
-    base policy's failed episodes, drawn with ``setup.seed``; ``roots`` is ``None`` when
-    every episode succeeded."""
-    needs = {"render": False, **spec.env_requirements()}  # frames only where read
-    config = MetaWorldConfig(max_steps=setup.max_steps, **needs)
-    env = make_batched_env(task, setup.episodes, config)
-    policy = spec.base.build(task, env)
-    seeds = torch.arange(setup.seed, setup.seed + setup.episodes).reshape(-1, 1)
-    # the layouts by seed alone: a reset tensordict holding "sim_state" would restore it
-    start = env.reset(TensorDict({"episode_seed": seeds}, batch_size=[setup.episodes]))
-    with torch.no_grad():
-        traj = env.rollout(setup.max_steps, policy, tensordict=start, break_when_any_done=False)
-    failed = ~traj.get(("next", "success")).reshape(setup.episodes, -1).any(-1)
-    # a frame is live until its episode's first done (the rollout runs on past it)
-    done = traj.get(("next", "done")).reshape(setup.episodes, -1).long()
-    live = (done.cumsum(-1) - done) == 0
-    index = (live & failed[:, None]).reshape(-1).nonzero().reshape(-1)
-    if index.numel() == 0:
-        return env, None
-    g = torch.Generator().manual_seed(setup.seed)
-    pick = index[torch.randperm(index.numel(), generator=g)[: setup.roots]]
-    return env, traj.reshape(-1)[pick].exclude("next")
+    """``(env, roots)``: up to ``setup.roots`` live states of the base policy's failed
+    episodes (:func:`vlar_torchrl.trainers.siblings.failed_states`)."""
+    return siblings.failed_states(
+        task, setup.episodes, setup.roots, setup.max_steps, setup.seed, spec
+    )
 
 
-def search(roots, reasoner):
-    """The reasoner's planner from the ``[B]`` ``roots``: its statistics. The proposal is
-    the base policy's action at each root (as the reasoner's), the search stream is keyed
-    by ``(episode_seed, step_count)``, so any two values see the same root children."""
-    roots = roots.clone()
-    with torch.no_grad():
-        proposal = reasoner.base_policy(roots.clone())["action"]
-    roots.set(("reasoner", "proposal"), proposal)
-    n = roots.batch_size[0]
-    step = roots.get("step_count").reshape(n, -1)[:, 0].long()
-    episode = roots.get("episode_seed").reshape(n, -1)[:, 0].long()
-    roots.set(("reasoner", "rng_key"), stream_key(episode, step))
-    return reasoner.planner.search(roots)[1]
+#: the reasoner's planner from the roots, children keyed by (episode seed, step)
+search = siblings.search_roots
 
 
 def compare(oracle, learned) -> dict:

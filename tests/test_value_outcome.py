@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -274,3 +275,51 @@ def test_rollouts_with_other_features_are_refused_before_anything_is_written(dat
     )
     train_value(fixed, progress=False)
     assert (tmp_path / "v" / "model.safetensors").is_file()
+
+
+def _write_siblings(root: Path, dim: int = 39, roots: int = 60) -> None:
+    """Siblings whose simulator score is a fixed monotone function of the state."""
+    from safetensors.torch import save_file
+
+    g = torch.Generator().manual_seed(3)
+    states = torch.randn(roots, 4, 3, dim, generator=g)
+    w = torch.randn(dim, generator=g)
+    labels = 0.5 * torch.sigmoid(states @ w / dim**0.5)
+    states[:, 3, 2], labels[:, 3, 2] = float("nan"), float("nan")  # a branch that ended
+    root.mkdir(parents=True)
+    save_file(
+        {"states": states, "labels": labels, "episode_seed": torch.arange(roots)},
+        str(root / "siblings.safetensors"),
+    )
+
+
+def test_siblings_teach_the_value_to_rank_the_search_children(datasets, tmp_path):
+    _write_siblings(tmp_path / "sib")
+    common = dict(data=datasets / "demos", siblings=(tmp_path / "sib",), steps=300)
+    ranked = train_value(TrainValueConfig(**common, out=tmp_path / "r"), progress=False)
+    plain = train_value(
+        TrainValueConfig(**common, rank_weight=0.0, out=tmp_path / "p"), progress=False
+    )
+    got, without = ranked["siblings"], plain["siblings"]
+    assert got["val_roots"] == without["val_roots"] == 12  # 20% of 60 roots, by seed
+    assert got["val_leaf_spearman"] > 0.8 > without["val_leaf_spearman"] + 0.3
+    saved = json.loads((tmp_path / "r" / "train_value_config.json").read_text())
+    assert saved["rank_weight"] == 1.0 and saved["siblings"] == [str(tmp_path / "sib")]
+    assert "siblings" not in TrainValueConfig().to_json()  # the options of runs before
+
+
+def test_bad_sibling_input_is_refused_before_training(datasets, tmp_path):
+    _write_siblings(tmp_path / "narrow", dim=4)
+    cfg = TrainValueConfig(data=datasets / "demos", siblings=(tmp_path / "narrow",), steps=5)
+    with pytest.raises(ValueError, match=r"siblings' states have \[4\] dims, the value reads 39"):
+        train_value(replace(cfg, out=tmp_path / "v"), progress=False)
+    with pytest.raises(FileNotFoundError, match="not a `vlar collect-siblings` folder"):
+        train_value(replace(cfg, siblings=(tmp_path,), out=tmp_path / "w"), progress=False)
+    with pytest.raises(ValueError, match="rank_groups"):
+        replace(cfg, rank_groups=0).validate()
+    with pytest.raises(ValueError, match="rank_weight"):
+        replace(cfg, rank_weight=-1.0).validate()
+    from vlar_torchrl.values import ProgressValueConfig
+
+    with pytest.raises(ValueError, match="--value.input state"):
+        replace(cfg, value=ProgressValueConfig(input="image")).validate()

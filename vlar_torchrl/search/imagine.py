@@ -95,6 +95,7 @@ def imagine(
     leaf_score: str = "max",
     low: torch.Tensor | None = None,
     high: torch.Tensor | None = None,
+    trace=None,
 ) -> ImaginedRollout:
     """Roll ``policy`` out for ``steps`` steps in ``world_model`` from the ``[N]`` rows of
     ``start``; the first ``correction_steps`` actions get ``correction`` ``[N, A]`` added.
@@ -127,6 +128,11 @@ def imagine(
             into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
+        trace: ``None``, or a callable ``trace(t, rows, next_states)`` called after each
+            step's value, with the step index ``t``, the indices into ``[0, N)`` of the rows
+            that stepped and their next states (the value's output set): what a caller
+            records of the imagined rollouts (the value's training siblings,
+            :mod:`vlar_torchrl.trainers.siblings`). Not called in the search.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -176,6 +182,8 @@ def imagine(
         nxt = value(nxt)
         value_time += time.perf_counter() - t1
         model_time += t1 - t0
+        if trace is not None:
+            trace(t, torch.arange(n, device=device) if rows is None else rows, nxt)
         v = nxt.get(value_key).reshape(-1).to(device=device, dtype=torch.get_default_dtype())
         ended = nxt.get("done").reshape(-1).to(device=device, dtype=torch.bool)
         hit = nxt.get(success_key, None)
