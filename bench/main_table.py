@@ -24,6 +24,11 @@ layouts (the trained parts are kept).
 
     python bench/main_table.py --episodes 50 [--out bench_runs/main-table]
         [--max-steps 300] [--backend process --workers 2]
+        [--reasoner-args '{}'] [--oracle]
+
+``--reasoner-args`` sets the reasoner of every column (the pipeline's default: the
+``paper`` preset; ``'{}'``: the horizon search at its defaults); ``--oracle`` adds each
+base's reasoner on the simulator with the oracle value (the search's ceiling there).
 """
 
 from __future__ import annotations
@@ -51,6 +56,9 @@ SETTINGS = (
     ("act-eval/eval-base", "ACT"),
     ("act-eval/eval-reasoner-learned", "ACT + reasoner (learned WM)"),
     ("act-eval/eval-reasoner", "ACT + reasoner (simulator)"),
+    # with --oracle only: the search's ceiling around each base (simulator, oracle value)
+    ("bc/eval-reasoner-oracle", "BC + reasoner (simulator, oracle)"),
+    ("act-eval/eval-reasoner-oracle", "ACT + reasoner (simulator, oracle)"),
 )
 
 
@@ -124,6 +132,8 @@ def run(args: argparse.Namespace) -> None:
         policy_steps=args.policy_steps,
         world_model_steps=args.world_model_steps,
         rollouts_per_task=args.rollouts_per_task,
+        reasoner_args=args.reasoner_args,
+        eval_oracle=args.oracle,
     )
     for name, policy, base_args, expert in (
         ("bc", "visuomotor", {}, True),
@@ -139,11 +149,11 @@ def run(args: argparse.Namespace) -> None:
                 out=out / name,
             )
         )
-    folders = [out / f for f, _ in SETTINGS]
+    settings = [(f, label) for f, label in SETTINGS if (out / f / "results.json").exists()]
     write_report(
         ReportConfig(
-            runs=folders,
-            names=[label for _, label in SETTINGS],
+            runs=[out / f for f, _ in settings],
+            names=[label for _, label in settings],
             baseline=1,
             out=out / "report",
             title="Main table: two base policies, alone and with the reasoner",
@@ -171,6 +181,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))
     p.add_argument("--workers", type=int, default=defaults.workers)
+    p.add_argument(
+        "--reasoner-args",
+        default=defaults.reasoner_args,
+        help="the reasoner's options, a JSON object (the pipeline's reasoner_args)",
+    )
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="also run each base's reasoner on the simulator with the oracle value",
+    )
     args = p.parse_args(argv)
     if args.episodes < 1 or args.demos_per_task < 1:
         p.error("--episodes and --demos-per-task must be >= 1")

@@ -88,6 +88,10 @@ class PipelineConfig:
             run on the same layouts has it.
         benchmark: the benchmark of every stage (``metaworld``, ``point-mass``, a
             registered name or an import path), see :mod:`vlar_torchrl.benchmarks`.
+        eval_oracle: also evaluate the reasoner on the simulator with the oracle value
+            (``eval-reasoner-oracle``): what the search can do around this base when
+            neither the world model nor the value is learned, the ceiling of the other
+            two reasoner columns.
     """
 
     suite: str = "mw-dev"
@@ -113,6 +117,7 @@ class PipelineConfig:
     demos: Path | None = None
     eval_expert: bool = True
     benchmark: str = DEFAULT_BENCHMARK
+    eval_oracle: bool = False
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -128,7 +133,7 @@ class PipelineConfig:
             "eval-base",
             "eval-reasoner",
             "eval-reasoner-learned",
-        )
+        ) + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 
     def json_args(self, name: str) -> dict:
         return parse_json_object(getattr(self, name), name)
@@ -350,7 +355,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         "value": str(value),
         **rollout_args,
     }
-    for stage, policy, args in (
+    evaluations = [
         ("eval-base", cfg.base_policy, base_args),
         ("eval-reasoner", "reasoner", {**common, **reasoner_args}),
         (
@@ -358,7 +363,12 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             "reasoner",
             {**common, "world_model": str(world_model), **reasoner_args},
         ),
-    ):
+    ]
+    if cfg.eval_oracle:
+        evaluations.append(
+            ("eval-reasoner-oracle", "reasoner", {**common, "value": "oracle", **reasoner_args})
+        )
+    for stage, policy, args in evaluations:
         runs[stage] = evaluate(
             EvalConfig(
                 policy=policy,
@@ -378,14 +388,15 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         )
         print(f"[{stage}]\n" + format_table(runs[stage]))
         report[stage] = runs[stage]["overall"]
-    table = comparison_table(
-        {
-            "base": runs["eval-base"],
-            "simulator+value": runs["eval-reasoner"],
-            "learned wm+value": runs["eval-reasoner-learned"],
-        }
-    )
-    for stage in ("eval-reasoner", "eval-reasoner-learned"):
+    names = {
+        "eval-base": "base",
+        "eval-reasoner": "simulator+value",
+        "eval-reasoner-learned": "learned wm+value",
+        "eval-reasoner-oracle": "simulator+oracle",
+    }
+    names = {stage: name for stage, name in names.items() if stage in runs}
+    table = comparison_table({name: runs[stage] for stage, name in names.items()})
+    for stage in list(names)[1:]:
         paired = paired_outcomes(out / "eval-base", out / stage)
         table += (
             f"\n{stage} vs base, paired by layout: {paired['fixed']} fixed, "
@@ -396,8 +407,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     (out / "comparison.txt").write_text(table + "\n")
     written = write_report(
         ReportConfig(
-            runs=[out / "eval-base", out / "eval-reasoner", out / "eval-reasoner-learned"],
-            names=["base", "simulator+value", "learned wm+value"],
+            runs=[out / stage for stage in names],
+            names=list(names.values()),
             out=out / "report",
             title="Main job: the base policy alone and with the reasoner",
             overwrite=True,  # a re-run refreshes the report of its (resumed) evaluations
