@@ -323,3 +323,28 @@ def test_bad_sibling_input_is_refused_before_training(datasets, tmp_path):
 
     with pytest.raises(ValueError, match="--value.input state"):
         replace(cfg, value=ProgressValueConfig(input="image")).validate()
+
+
+def test_normalize_state_standardises_by_the_training_frames_and_saves_it(datasets, tmp_path):
+    from vlar_torchrl.values import ProgressValueConfig
+
+    cfg = TrainValueConfig(
+        data=datasets / "demos",
+        value=ProgressValueConfig(normalize_state=True),
+        out=tmp_path / "n",
+        steps=20,
+    )
+    train_value(cfg, progress=False)
+    value = ProgressValue.from_pretrained(tmp_path / "n")
+    frames = read_columns(datasets / "demos", ["observation.state"])["observation.state"]
+    # the shift is the training frames' mean: within the range of all frames, not zero
+    assert value.config.normalize_state and value.state_shift.abs().sum() > 0
+    assert (value.state_shift >= frames.min(0).values - 1e-6).all()
+    assert (value.state_scale >= 1e-3).all()
+    x = frames[:5]
+    manual = value.head((x - value.state_shift) / value.state_scale)
+    torch.testing.assert_close(value.logits(x), manual)
+    with pytest.raises(ValueError, match="normalize_state"):
+        ProgressValueConfig(input="image", normalize_state=True).validate()
+    with pytest.raises(ValueError, match="without normalize_state"):
+        ProgressValue().set_state_normalization(frames)

@@ -409,6 +409,8 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
 
     torch.manual_seed(cfg.seed)
     model = ProgressValue(cfg.value)
+    if cfg.value.normalize_state:
+        model.set_state_normalization(x_train)
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)

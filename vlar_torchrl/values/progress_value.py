@@ -55,6 +55,10 @@ class ProgressValueConfig:
         backbone_weights: a local file of ImageNet ResNet-34 weights (torchvision's
             ``resnet34-*.pth``), for ``encoder="resnet34"``.
         hidden: width of the 2-layer MLP head.
+        normalize_state: standardise each state dim by a shift and scale the trainer
+            sets from its training frames (``vlar train value`` sets them; saved with
+            the weights), so that dims of small range (heights, a gripper) weigh as much
+            as the others. State input only; off: the state as it is (as before).
     """
 
     input: str = "state"
@@ -63,6 +67,7 @@ class ProgressValueConfig:
     encoder: str = "conv"
     backbone_weights: str | None = None
     hidden: int = 256
+    normalize_state: bool = False
 
     def validate(self) -> None:
         if self.input not in INPUTS:
@@ -81,6 +86,8 @@ class ProgressValueConfig:
         for name in ("state_dim", "image_size", "hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.normalize_state and self.input != "state":
+            raise ValueError("normalize_state standardises a state input: use input='state'")
 
 
 def _resnet34_encoder(weights: str) -> tuple[nn.Module, int]:
@@ -144,6 +151,9 @@ class ProgressValue(PretrainedMixin, TensorDictModuleBase):
         self.head = nn.Sequential(
             nn.Linear(features, config.hidden), nn.ELU(), nn.Linear(config.hidden, 1)
         )
+        if config.normalize_state:  # set by the trainer (set_state_normalization)
+            self.register_buffer("state_shift", torch.zeros(config.state_dim))
+            self.register_buffer("state_scale", torch.ones(config.state_dim))
         self.register_buffer("_mean", torch.tensor([0.485, 0.456, 0.406]).reshape(3, 1, 1))
         self.register_buffer("_std", torch.tensor([0.229, 0.224, 0.225]).reshape(3, 1, 1))
         if device is not None:
@@ -155,9 +165,21 @@ class ProgressValue(PretrainedMixin, TensorDictModuleBase):
             self.encoder.eval()  # frozen: its batch-norm statistics stay ImageNet's
         return self
 
+    @torch.no_grad()
+    def set_state_normalization(self, states: torch.Tensor, min_scale: float = 1e-3) -> None:
+        """Standardise by the mean and std (at least ``min_scale``) of ``states`` ``[N, D]``
+        (``normalize_state`` only)."""
+        if not self.config.normalize_state:
+            raise ValueError("this value was built without normalize_state")
+        states = states.reshape(-1, self.config.state_dim).float()
+        self.state_shift.copy_(states.mean(0))
+        self.state_scale.copy_(states.std(0).clamp_min(min_scale))
+
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """``phi(obs)`` for ``[N, ...]`` observations."""
         if self.config.input == "state":
+            if self.config.normalize_state:
+                return (obs.float() - self.state_shift) / self.state_scale
             return obs.float()
         image = image_as_float(obs)  # uint8, or float in [0, 1] (ToTensorImage)
         if self.config.encoder == "resnet34":
