@@ -46,7 +46,6 @@ Examples:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -67,32 +66,12 @@ from .bounds import action_bounds
 from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
 from .corrections import direction_corrections, kde_corrections
+from .horizon_checks import check_disagreement, check_rollout_policy
+from .horizon_state import HorizonSearchState as _HorizonState
 from .imagine import imagine
 from .tree import Tree
 
 __all__ = ["HorizonConfig", "HorizonPlanner"]
-
-
-@dataclass
-class _HorizonState:
-    """The state of one decision's search loop over its B roots."""
-
-    tree: Tree
-    proposal: torch.Tensor  # [B, A] the base policy's action at the root
-    task: torch.Tensor | None
-    rng: torch.Tensor
-    non_tensor: dict
-    active: torch.Tensor
-    fallback: torch.Tensor
-    expansions: torch.Tensor
-    wm_steps: torch.Tensor  # [B] world-model steps made
-    all_rows: torch.Tensor
-    root: torch.Tensor  # [B] zeros: every selection starts at the root
-    state_leaves: list  # the tree's state entries, as imagine() records them
-    repeated: RepeatedValues
-    start: float
-    model_time: float = 0.0
-    value_time: float = 0.0
 
 
 class HorizonPlanner(RootPlannerBase):
@@ -205,27 +184,9 @@ class HorizonPlanner(RootPlannerBase):
         if unravel(instruction_key) not in {unravel(k) for k in non_tensor_keys}:
             non_tensor_keys = [*non_tensor_keys, instruction_key]
         self.non_tensor_keys = non_tensor_keys
-        provided = {unravel(k) for k in self.state_keys + self.non_tensor_keys}
-        provided |= {unravel(k) for k in context_keys} | {("step_count",)}  # imagine() counts
-        missing = [k for k in rollout_policy.in_keys if unravel(k) not in provided]
-        if missing:
-            raise ValueError(
-                f"the rollout policy reads {missing}, which the world model "
-                f"({type(world_model).__name__}) does not produce: give a rollout policy that "
-                "reads the world model's state (e.g. a state policy distilled from the base: "
-                'the reasoner\'s "rollout_policy" option), or a world model that predicts '
-                'those inputs (a rendering simulator: "imagine_frames": true)'
-            )
-        if config.disagreement_penalty > 0:
-            predicted = {unravel(k) for k in world_model.observation_spec.keys(True, True)}
-            if unravel(disagreement_key) not in predicted:
-                raise ValueError(
-                    f"disagreement_penalty {config.disagreement_penalty} reads the world "
-                    f"model's disagreement {disagreement_key!r}, which "
-                    f"{type(world_model).__name__} does not predict: leave "
-                    "disagreement_penalty at 0, or use a learned ensemble world model (the "
-                    'reasoner\'s "world_model" option: a `vlar train world-model` folder)'
-                )
+        provided = [*self.state_keys, *self.non_tensor_keys, *context_keys]
+        check_rollout_policy(rollout_policy, world_model, provided)
+        check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
         self.context_keys = tuple(context_keys)
         self.proposal_key = proposal_key

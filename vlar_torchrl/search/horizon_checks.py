@@ -1,0 +1,52 @@
+"""What the horizon search checks of its parts when it is built, with the fix named.
+
+:class:`~vlar_torchrl.search.horizon.HorizonPlanner` runs a rollout policy inside a world
+model, and may read the model's disagreement: both must fit the model, and a mismatch is
+refused here, before the first search, rather than failing deep inside one.
+
+Example:
+    >>> import torch
+    >>> from tensordict.nn import TensorDictModule
+    >>> from vlar_torchrl.search.horizon_checks import check_rollout_policy
+    >>> policy = TensorDictModule(torch.nn.Identity(), [("observation", "image")], ["action"])
+    >>> check_rollout_policy(policy, object(), [("observation", "state")])
+    Traceback (most recent call last):
+    ...
+    ValueError: the rollout policy reads [('observation', 'image')], ...
+"""
+
+from __future__ import annotations
+
+from .base import unravel
+
+__all__ = ["check_disagreement", "check_rollout_policy"]
+
+
+def check_rollout_policy(rollout_policy, world_model, provided) -> None:
+    """Refuse a rollout policy that reads an entry none of ``provided`` (the world model's
+    state, its non-tensor entries, the context copied from the root) nor imagine()'s step
+    counter supplies."""
+    have = {unravel(k) for k in provided} | {("step_count",)}  # imagine() counts steps
+    missing = [k for k in rollout_policy.in_keys if unravel(k) not in have]
+    if missing:
+        raise ValueError(
+            f"the rollout policy reads {missing}, which the world model "
+            f"({type(world_model).__name__}) does not produce: give a rollout policy that "
+            "reads the world model's state (e.g. a state policy distilled from the base: "
+            'the reasoner\'s "rollout_policy" option), or a world model that predicts '
+            'those inputs (a rendering simulator: "imagine_frames": true)'
+        )
+
+
+def check_disagreement(penalty: float, world_model, disagreement_key) -> None:
+    """Refuse ``disagreement_penalty > 0`` on a world model that predicts no spread."""
+    if penalty <= 0:
+        return
+    predicted = {unravel(k) for k in world_model.observation_spec.keys(True, True)}
+    if unravel(disagreement_key) not in predicted:
+        raise ValueError(
+            f"disagreement_penalty {penalty} reads the world model's disagreement "
+            f"{disagreement_key!r}, which {type(world_model).__name__} does not predict: "
+            "leave disagreement_penalty at 0, or use a learned ensemble world model (the "
+            'reasoner\'s "world_model" option: a `vlar train world-model` folder)'
+        )
