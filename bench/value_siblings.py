@@ -44,23 +44,12 @@ from vlar_torchrl.components import (  # noqa: E402
     SimulatorWorldModelSpec,
 )
 from vlar_torchrl.components.planner import HorizonPlannerSpec  # noqa: E402
+from vlar_torchrl.evaluation.stats import rank_correlation  # noqa: E402
 from vlar_torchrl.policies.registry import reads_frames  # noqa: E402
 from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
-
-def rank_corr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Spearman's correlation along the last dim, ties at their average rank (rows where
-    either side has no spread give NaN)."""
-
-    def ranks(x):
-        x = x.double()
-        less = (x.unsqueeze(-1) > x.unsqueeze(-2)).sum(-1).double()
-        equal = (x.unsqueeze(-1) == x.unsqueeze(-2)).sum(-1).double()
-        return less + (equal - 1) / 2
-
-    ra, rb = ranks(a), ranks(b)
-    ra, rb = ra - ra.mean(-1, keepdim=True), rb - rb.mean(-1, keepdim=True)
-    return (ra * rb).sum(-1) / ((ra * ra).sum(-1) * (rb * rb).sum(-1)).sqrt()
+#: Spearman's correlation along the last dim, ties at their average rank
+rank_corr = rank_correlation
 
 
 @dataclass

@@ -7,6 +7,7 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 from vlar_torchrl.envs import make_env
 from vlar_torchrl.trainers.siblings import (
     CollectSiblingsConfig,
@@ -34,7 +35,9 @@ def test_the_trace_records_every_row_at_every_step_it_took():
             steps_after_success=0,
         )
     )
-    start = env.reset().unsqueeze(0).expand(4).clone()
+    # a fixed layout: with a drawn one, whether some rows end early would vary
+    layout = TensorDict({"episode_seed": torch.tensor([7])}, batch_size=[])
+    start = env.reset(layout).unsqueeze(0).expand(4).clone()
     correction = torch.tensor([[0.0] * 4, [0.5, 0, 0, 0], [-0.5, 0, 0, 0], [0, 0.5, 0, 0]])
     steps, record_at = 50, 5
     recorder = SiblingRecorder()

@@ -107,12 +107,8 @@ class CollectSiblingsConfig:
         resolve_tasks(self.suite)  # an unknown task is named here, before any episode
 
     def to_json(self) -> dict:
-        out = asdict(self)
-        out["out"] = str(self.out)
-        out["horizon"] = {
-            k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.horizon).items()
-        }
-        return out
+        """The options as JSON values (paths as strings, tuples as lists)."""
+        return json.loads(json.dumps(asdict(self), default=str))
 
     def spec(self) -> ReasonerSpec:
         """The reasoner whose search is recorded: simulator world model, oracle value."""

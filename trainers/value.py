@@ -43,6 +43,7 @@ from typing import Literal
 import torch
 
 from vlar_torchrl.data import read_columns, read_images
+from vlar_torchrl.evaluation.stats import rank_correlation
 from vlar_torchrl.values import (
     ProgressValue,
     ProgressValueConfig,
@@ -353,7 +354,7 @@ def _sibling_data(cfg: TrainValueConfig) -> dict | None:
 
     parts = [load_siblings(root) for root in cfg.siblings]
     dims = {p["states"].shape[-1] for p in parts}
-    if len(dims) != 1 or dims != {cfg.value.state_dim}:
+    if dims != {cfg.value.state_dim}:
         raise ValueError(
             f"the siblings' states have {sorted(dims)} dims, the value reads "
             f"{cfg.value.state_dim}: collect them on the value's benchmark"
@@ -370,8 +371,8 @@ def _sibling_metrics(model, states, labels) -> dict:
     with torch.no_grad():
         v = torch.cat([torch.sigmoid(model.logits(c)) for c in x.split(4096)]).reshape(g, k, t)
     mine, oracle = leaf_scores(v, labels), leaf_scores(labels, labels)
-    rhos = [spearman(mine[i], oracle[i]) for i in range(g)]
-    rhos = torch.tensor([r for r in rhos if r == r])  # roots whose children all tie: none
+    rhos = rank_correlation(mine, oracle)
+    rhos = rhos[~rhos.isnan()]  # roots whose children all tie have no ranking
     same = (mine.argmax(-1) == oracle.argmax(-1)).double().mean()
     return {
         "val_roots": g,

@@ -67,7 +67,7 @@ from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
 from .corrections import direction_corrections, kde_corrections
 from .horizon_checks import check_disagreement, check_rollout_policy
-from .horizon_state import HorizonSearchState as _HorizonState
+from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
 
@@ -232,7 +232,7 @@ class HorizonPlanner(RootPlannerBase):
                 self._backward(state, e, *expanded)
         return self._summarize(state)
 
-    def _init_search(self, roots: TensorDictBase, start: float) -> _HorizonState:
+    def _init_search(self, roots: TensorDictBase, start: float) -> HorizonSearchState:
         """The roots' tree (the previous correction at the root), task, streams, masks."""
         cfg = self.config
         batch = roots.batch_size[0]
@@ -273,7 +273,7 @@ class HorizonPlanner(RootPlannerBase):
             key: strings(roots.get(key), batch) for key in self.non_tensor_keys if key in keys
         }
         active = torch.isfinite(proposal).all(-1) & torch.isfinite(previous).all(-1)
-        return _HorizonState(
+        return HorizonSearchState(
             tree=tree,
             proposal=proposal,
             task=task,
@@ -290,7 +290,7 @@ class HorizonPlanner(RootPlannerBase):
             start=start,
         )
 
-    def _simulate(self, state: _HorizonState) -> tuple[torch.Tensor, torch.Tensor]:
+    def _simulate(self, state: HorizonSearchState) -> tuple[torch.Tensor, torch.Tensor]:
         """Selection (eq. 5) from the root: ``(rows, leaf_rows)`` of the roots to expand; a
         simulation that ends on a terminal or deepest leaf backs its value up again."""
         cfg, tree, all_rows = self.config, state.tree, state.all_rows
@@ -309,7 +309,7 @@ class HorizonPlanner(RootPlannerBase):
         rows = all_rows[expandable]
         return rows, leaf[rows]
 
-    def _expand(self, state: _HorizonState, rows, leaf_rows, e: int):
+    def _expand(self, state: HorizonSearchState, rows, leaf_rows, e: int):
         """The k corrections of each leaf (:meth:`_candidates`), held H steps and continued
         R steps by the base in one batched rollout (:func:`~.imagine.imagine`), scored.
 
@@ -371,7 +371,7 @@ class HorizonPlanner(RootPlannerBase):
 
     def _backward(
         self,
-        state: _HorizonState,
+        state: HorizonSearchState,
         e: int,
         rows,
         leaf_rows,
@@ -400,7 +400,7 @@ class HorizonPlanner(RootPlannerBase):
         phases.backup(state.tree, leaf_rows, rows)
         state.expansions[rows] += 1
 
-    def _summarize(self, state: _HorizonState) -> tuple[torch.Tensor, TensorDict]:
+    def _summarize(self, state: HorizonSearchState) -> tuple[torch.Tensor, TensorDict]:
         """The root's choice (child 0, the base's, unless another beats it by
         ``min_improvement``), the correction (0 on fallback) and the statistics."""
         cfg, tree, all_rows, root = self.config, state.tree, state.all_rows, state.root
