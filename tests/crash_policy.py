@@ -4,7 +4,7 @@
 the OOM killer or a segfault would) at the first step of the episode of layout seed ``s``,
 once: the marker file records that it happened, so the retry runs normally.
 ``raise_seed=s`` raises an exception at every attempt of that episode, as a simulator
-that fails on one layout would.
+that fails on one layout would; ``fail_build=True`` fails the factory itself.
 """
 
 from __future__ import annotations
@@ -37,5 +37,9 @@ class CrashingExpert(TensorDictModuleBase):
         return self.expert(tensordict)
 
 
-def make_policy(task, env, kill_seed: int = -1, raise_seed: int = -1, marker: str = ""):
+def make_policy(
+    task, env, kill_seed: int = -1, raise_seed: int = -1, marker: str = "", fail_build=False
+):
+    if fail_build:  # as a factory whose saved model cannot be loaded fails, in its job
+        raise RuntimeError("simulated failure of the policy factory (fail_build)")
     return CrashingExpert(task, kill_seed, raise_seed, marker)

@@ -117,8 +117,8 @@ def test_ctrl_c_of_a_parallel_env_run_ends_without_a_traceback(tmp_path, delay):
 # ------------------------------------------------------------------ 2. a failed start
 def test_a_run_that_finished_no_episode_does_not_block_its_correction(tmp_path, capsys):
     out = tmp_path / "run"
-    bad = _cfg(out, policy="crash_policy:make_policy", policy_args='{"no_such_option": 1}')
-    with pytest.raises(TypeError, match="no_such_option"):  # fails in its first job
+    bad = _cfg(out, policy="crash_policy:make_policy", policy_args='{"fail_build": true}')
+    with pytest.raises(RuntimeError, match="fail_build"):  # fails in its first job
         evaluate(bad, progress=False)
     assert (out / "config.json").exists() and read_episodes(out / "eval.mcap") == []
     (out / "eval.mcap.tmp").write_bytes(b"partial")  # as a kill during a rewrite leaves
@@ -135,6 +135,57 @@ def test_a_run_that_finished_no_episode_does_not_block_its_correction(tmp_path, 
     # with finished episodes, another configuration is still refused
     with pytest.raises(FileExistsError, match="different configuration.*seed"):
         evaluate(_cfg(out, policy="crash_policy:make_policy", seed=3), progress=False)
+
+
+@pytest.mark.parametrize(
+    "policy, args, message",
+    [
+        (
+            "drifting-expert",
+            {"foo": 1},
+            "unknown option 'foo' of policy 'drifting-expert': "
+            "the valid ones are drift, noise_std, seed, position_drift",
+        ),
+        (
+            "expert",
+            {"noise_std": "x"},
+            "policy 'expert': option 'noise_std' must be a number, got 'x'",
+        ),
+        ("drifting-expert", {"drift": "big"}, "option 'drift' must be a number"),
+        ("reasoner", {"alpha": "high"}, "option 'alpha' must be a number or null"),
+        ("reasoner", {"base_args": {"foo": 1}}, "unknown option 'foo' of policy 'drifting-expert'"),
+        (
+            "crash_policy:make_policy",
+            {"no_such_option": 1},
+            "unknown option "
+            "'no_such_option' of policy 'crash_policy:make_policy': the valid ones are "
+            "kill_seed, raise_seed, marker, fail_build",
+        ),
+    ],
+)
+def test_bad_policy_args_are_named_before_any_run_starts(tmp_path, capsys, policy, args, message):
+    """An unknown key or a wrong type in --policy-args, of any policy (the scripted ones,
+    the reasoner's base, a factory by import path), is one line naming it, exit 2, and
+    nothing is written: it used to be a traceback from inside the first job."""
+    out = tmp_path / "run"
+    code = main(
+        [
+            "eval",
+            "--policy",
+            policy,
+            "--policy-args",
+            json.dumps(args),
+            "--suite",
+            "reach",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert not out.exists()
 
 
 # ------------------------------------------------------------------ 3. NaN

@@ -336,7 +336,8 @@ def policy_factory(benchmark: Benchmark, spec: str) -> Callable:
     :func:`~vlar_torchrl.policies.load_policy_factory` (a registered name or an import
     path)."""
     if spec == "expert":
-        if benchmark.expert(benchmark.resolve_tasks(benchmark.default_suite)[0]) is None:
+        sample = benchmark.expert(benchmark.resolve_tasks(benchmark.default_suite)[0])
+        if sample is None:
             raise ValueError(
                 f"benchmark {benchmark.name!r} has no scripted expert: choose another --policy"
             )
@@ -345,6 +346,7 @@ def policy_factory(benchmark: Benchmark, spec: str) -> Callable:
             return benchmark.expert(task, **options)
 
         expert.__name__ = f"{benchmark.name}_expert"
+        expert.forwards_to = type(sample)  # its options are the expert class's
         return expert
     from vlar_torchrl.policies import load_policy_factory
 

@@ -61,7 +61,7 @@ from vlar_torchrl.benchmarks import (
     policy_factory,
 )
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
-from vlar_torchrl.policies.registry import parse_json_object
+from vlar_torchrl.policies.registry import check_policy_args, parse_json_object
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
 from .mcap_log import (
@@ -157,8 +157,7 @@ class EvalConfig:
             )
         bench.resolve_tasks(self.suite)
         self.env.validate()
-        policy_factory(bench, self.policy)
-        self.policy_kwargs()
+        check_policy_args(policy_factory(bench, self.policy), self.policy_kwargs(), self.policy)
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.num_envs < 1:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import typing
 from pathlib import Path
 from typing import Callable
 
@@ -27,6 +28,7 @@ __all__ = [
     "POLICIES",
     "PolicyFactory",
     "check_factory_signature",
+    "check_policy_args",
     "load_policy_factory",
     "parse_json_object",
     "reads_frames",
@@ -48,6 +50,9 @@ def _drifting_expert(task: str, env=None, **kwargs):
     from .drifting import DriftingExpert
 
     return DriftingExpert(task, **kwargs)
+
+
+_drifting_expert.forwards_to = "vlar_torchrl.policies.drifting:DriftingExpert"
 
 
 #: the ``reasoner`` policy's factory, as an import path: it builds its base policy
@@ -129,7 +134,17 @@ def reasoner_env_requirements(kwargs: dict) -> dict:
     return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
 
 
+def _check_reasoner_args(kwargs: dict) -> None:
+    """The reasoner's options (:class:`~vlar_torchrl.components.ReasonerPolicyArgs`),
+    and its base policy's arguments against the base's factory."""
+    args = import_attribute(
+        "vlar_torchrl.components.policy_args:ReasonerPolicyArgs", "the reasoner's options"
+    ).from_dict(kwargs)
+    check_policy_args(load_policy_factory(args.base), args.base_args or {}, args.base)
+
+
 _reasoner.env_requirements = reasoner_env_requirements
+_reasoner.check_args = _check_reasoner_args
 
 POLICIES: dict[str, PolicyFactory] = {
     "expert": _expert,
@@ -192,3 +207,61 @@ def check_factory_signature(factory: PolicyFactory, spec: str) -> None:
             "factory(task: str, env: EnvBase, **policy_args) and returns the policy, "
             "e.g. def make_policy(task, env=None, **options)"
         ) from None
+
+
+#: parameters of a factory (or of what it forwards its options to) that are not options
+_NOT_OPTIONS = ("self", "task", "env")
+
+
+def check_policy_args(factory: PolicyFactory, kwargs: dict, spec: str) -> None:
+    """Refuse, before any env is built, ``--policy-args`` that ``factory`` cannot take: an
+    unknown key (listing the valid ones) or a value of the wrong type for an annotated
+    parameter, a ``ValueError`` naming the policy and the key.
+
+    The options checked are the keyword parameters of ``factory.forwards_to`` (a callable
+    or an import path: the class a factory passes its ``**kwargs`` to) or else of
+    ``factory`` itself, less ``task`` and ``env``; a factory with ``check_args`` (the
+    reasoner's) checks them itself. A factory taking ``**kwargs`` without saying where
+    they go accepts any key.
+
+    Examples:
+        >>> check_policy_args(load_policy_factory("expert"), {"noise_std": 0.1}, "expert")
+        >>> check_policy_args(load_policy_factory("expert"), {"noise_std": "x"}, "expert")
+        Traceback (most recent call last):
+        ...
+        ValueError: policy 'expert': option 'noise_std' must be a number, got 'x'
+    """
+    check = getattr(factory, "check_args", None)
+    if check is not None:
+        check(kwargs)
+        return
+    target = getattr(factory, "forwards_to", factory)
+    if isinstance(target, str):
+        target = import_attribute(target, f"the options of policy {spec!r}")
+    try:
+        signature = inspect.signature(target)
+    except (TypeError, ValueError):  # a builtin: its call says what is wrong
+        return
+    params = [p for name, p in signature.parameters.items() if name not in _NOT_OPTIONS]
+    if not any(p.kind is p.VAR_KEYWORD for p in params):
+        valid = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        unknown = [key for key in kwargs if key not in valid]
+        if unknown:
+            raise ValueError(
+                f"unknown option {unknown[0]!r} of policy {spec!r}: the valid ones are "
+                f"{', '.join(valid) or 'none'}"
+            )
+    try:
+        hints = typing.get_type_hints(target.__init__ if inspect.isclass(target) else target)
+    except Exception:  # annotations this Python cannot resolve: the call checks them
+        return
+    from vlar_torchrl.components.base import decode
+
+    for key, value in kwargs.items():
+        if key in hints:
+            try:
+                decode(hints[key], value, key)
+            except TypeError:  # a type JSON cannot hold (a device, a module): not checked
+                continue
+            except ValueError as err:
+                raise ValueError(f"policy {spec!r}: {err}") from None
