@@ -188,6 +188,80 @@ def test_bad_policy_args_are_named_before_any_run_starts(tmp_path, capsys, polic
     assert not out.exists()
 
 
+def test_policy_args_from_a_yaml_or_json_file(tmp_path, capsys):
+    """``--policy-args FILE`` (JSON or YAML) gives the options of the inline JSON: the run
+    stores the options themselves, so the inline form resumes it; a missing or broken
+    file is named."""
+    options = {"drift": 0.2, "noise_std": 0.05, "seed": 3}
+    (tmp_path / "drift.yaml").write_text("drift: 0.2\nnoise_std: 0.05\nseed: 3\n")
+    (tmp_path / "drift.json").write_text(json.dumps(options))
+    common = ["--suite", "reach", "--env.max-steps", "20", "--env.image-size", "32"]
+    out = tmp_path / "run"
+    for episodes, args in ((1, str(tmp_path / "drift.yaml")), (2, json.dumps(options))):
+        code = main(
+            [
+                "eval",
+                "--policy",
+                "drifting-expert",
+                "--policy-args",
+                args,
+                "--episodes",
+                str(episodes),
+                "--out",
+                str(out),
+                *common,
+            ]
+        )
+        assert code == 0, capsys.readouterr().err
+    saved = json.loads((out / "config.json").read_text())
+    assert json.loads(saved["policy_args"]) == options
+    assert len(read_episodes(out / "eval.mcap")) == 2  # the inline form extended it
+    again = tmp_path / "again"
+    code = main(
+        [
+            "eval",
+            "--policy",
+            "drifting-expert",
+            "--policy-args",
+            "@" + str(tmp_path / "drift.json"),
+            "--episodes",
+            "2",
+            "--out",
+            str(again),
+            *common,
+        ]
+    )
+    assert code == 0
+
+    def outcomes(run):
+        return [(e["episode"], e["length"], e["return"]) for e in read_episodes(run / "eval.mcap")]
+
+    assert outcomes(out) == outcomes(again)  # the same drift, noise and seed
+    (tmp_path / "bad.yaml").write_text("alpha: [1, 2\n")
+    for path, message in (
+        (tmp_path / "missing.yaml", "cannot read the options file"),
+        (tmp_path / "bad.yaml", "is not valid YAML"),
+    ):
+        capsys.readouterr()
+        code = main(
+            [
+                "eval",
+                "--policy",
+                "drifting-expert",
+                "--policy-args",
+                str(path),
+                "--episodes",
+                "1",
+                "--out",
+                str(tmp_path / "x"),
+                *common,
+            ]
+        )
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and str(path) in err and "Traceback" not in err
+        assert not (tmp_path / "x").exists()
+
+
 # ------------------------------------------------------------------ 3. NaN
 def test_results_json_is_strict_json(tmp_path):
     out = tmp_path / "run"

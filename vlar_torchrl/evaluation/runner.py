@@ -61,7 +61,11 @@ from vlar_torchrl.benchmarks import (
     policy_factory,
 )
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
-from vlar_torchrl.policies.registry import check_policy_args, parse_json_object
+from vlar_torchrl.policies.registry import (
+    check_policy_args,
+    inline_options,
+    parse_json_object,
+)
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
 from .mcap_log import (
@@ -94,7 +98,9 @@ class EvalConfig:
         policy: a registered policy name, ``expert`` (the benchmark's scripted expert), or
             an import path ``module:factory`` of a factory
             ``factory(task, env, **policy_args) -> TensorDict policy``.
-        policy_args: keyword arguments of the factory, as a JSON object string.
+        policy_args: keyword arguments of the factory, as a JSON object string, or the
+            path of a JSON or YAML file holding them (read once: the run's
+            ``config.json`` stores the options themselves).
         suite: a suite (``mw-dev``, ``mt50``, ``easy``...), a task, or a comma-separated
             list, of the benchmark; the default ``mw-dev`` stands for the benchmark's
             ``default_suite`` when the benchmark has no suite of that name.
@@ -157,6 +163,7 @@ class EvalConfig:
             )
         bench.resolve_tasks(self.suite)
         self.env.validate()
+        self.policy_args = inline_options(self.policy_args, "policy_args")
         check_policy_args(policy_factory(bench, self.policy), self.policy_kwargs(), self.policy)
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")

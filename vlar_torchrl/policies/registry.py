@@ -29,6 +29,7 @@ __all__ = [
     "PolicyFactory",
     "check_factory_signature",
     "check_policy_args",
+    "inline_options",
     "load_policy_factory",
     "parse_json_object",
     "reads_frames",
@@ -155,8 +156,59 @@ POLICIES: dict[str, PolicyFactory] = {
 }
 
 
+#: the suffixes of a file of options (``--policy-args reasoner.yaml``)
+OPTION_FILE_SUFFIXES = (".json", ".yaml", ".yml")
+
+
+def _options_file(text: str) -> Path | None:
+    """The file ``text`` names, when it is one of options rather than inline JSON."""
+    text = text.strip()
+    if text.startswith("@"):
+        return Path(text[1:])
+    if text.startswith(("{", "[")) or not text.lower().endswith(OPTION_FILE_SUFFIXES):
+        return None
+    return Path(text)
+
+
 def parse_json_object(text: str, name: str = "policy_args") -> dict:
-    """The JSON object of an option such as ``--policy-args``, or a clear error naming it."""
+    r"""The JSON object of an option such as ``--policy-args``, or a clear error naming it.
+
+    ``text`` is the object itself, or the path of a JSON or YAML file holding it
+    (``reasoner.yaml``, ``@options.txt``), e.g. a reasoner's options written once and
+    reused.
+
+    Examples:
+        >>> import tempfile
+        >>> path = tempfile.mkdtemp() + "/reasoner.yaml"
+        >>> _ = open(path, "w").write("alpha: 0.5\nhorizon:\n  continuation: 24\n")
+        >>> parse_json_object(path) == parse_json_object('{"alpha": 0.5, "horizon": '
+        ...     '{"continuation": 24}}')
+        True
+    """
+    path = _options_file(text)
+    if path is not None:
+        try:
+            content = path.read_text()
+        except OSError as err:
+            raise ValueError(
+                f"{name}: cannot read the options file {path} ({err.strerror or err}); give "
+                "the options as a JSON object, or the path of a JSON or YAML file"
+            ) from None
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            try:
+                value = yaml.safe_load(content)
+            except yaml.YAMLError as err:
+                raise ValueError(f"{name}: {path} is not valid YAML ({err})") from None
+        else:
+            try:
+                value = json.loads(content)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{name}: {path} is not valid JSON ({err})") from None
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}: {path} must hold one object of options, got {value!r}")
+        return value
     try:
         value = json.loads(text)
     except json.JSONDecodeError as err:
@@ -164,6 +216,14 @@ def parse_json_object(text: str, name: str = "policy_args") -> dict:
     if not isinstance(value, dict):
         raise ValueError(f"{name} must be a JSON object, got {text!r}")
     return value
+
+
+def inline_options(text: str, name: str = "policy_args") -> str:
+    """``text`` as an inline JSON object: a file of options is read (and checked) once, so
+    a run's saved configuration holds the options themselves, not a path that may change."""
+    if _options_file(text) is None:
+        return text
+    return json.dumps(parse_json_object(text, name), sort_keys=True)
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:
