@@ -240,3 +240,47 @@ def test_the_registry_names_the_reasoner_factory_by_its_import_path():
     assert needs({}) == {"return_sim_state": True}
     visuomotor = {"base": {"policy": "visuomotor", "args": {"path": "runs/policy"}}}
     assert needs(visuomotor) == {"render": True, "return_sim_state": True}
+
+
+# ------------------------------------------------------------- the reasoner's typed flags
+def test_reasoner_flags_are_the_json_options(tmp_path, capsys):
+    """``--reasoner.FIELD`` and ``--reasoner.horizon.FIELD`` flags give the run of the same
+    options in ``--policy-args`` (merged over them, a flag winning), saved as one JSON
+    object; a flag of the wrong type is refused by the parser, and a flag for another
+    policy is refused before any env starts."""
+    from vlar_torchrl.cli import main
+    from vlar_torchrl.evaluation import read_episodes
+
+    common = ["--suite", "reach", "--episodes", "1", "--env.max-steps", "12", "--num-envs", "1"]
+    inline = {"alpha": 0.3, "horizon": {**TINY_HORIZON, "continuation": 3}}
+    flagged = tmp_path / "flags"
+    code = main(
+        ["eval", "--policy", "reasoner", "--out", str(flagged), *common,
+         "--policy-args", json.dumps({"horizon": TINY_HORIZON}),
+         "--reasoner.alpha", "0.3", "--reasoner.horizon.continuation", "3"]
+    )  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    saved = json.loads((flagged / "config.json").read_text())
+    assert json.loads(saved["policy_args"]) == inline and "reasoner" not in saved
+    plain = tmp_path / "json"
+    code = main(["eval", "--policy", "reasoner", "--out", str(plain), *common,
+                 "--policy-args", json.dumps(inline)])  # fmt: skip
+    assert code == 0
+
+    def outcome(run):
+        return [(e["length"], e["return"], e["searches"]) for e in read_episodes(run / "eval.mcap")]
+
+    assert outcome(flagged) == outcome(plain) and outcome(plain)[0][2] > 0
+    # the flags resume the run of the same options given as JSON
+    code = main(["eval", "--policy", "reasoner", "--out", str(plain), *common,
+                 "--reasoner.alpha", "0.3", "--policy-args",
+                 json.dumps({"horizon": inline["horizon"]})])  # fmt: skip
+    assert code == 0 and "different configuration" not in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # tyro checks the type
+        main(["eval", "--policy", "reasoner", "--reasoner.alpha", "high", *common])
+    assert exit_info.value.code == 2
+    code = main(["eval", "--policy", "expert", "--reasoner.horizon.horizon", "4",
+                 "--out", str(tmp_path / "expert"), *common])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "--reasoner.* options (horizon) are the reasoner policy's" in err
+    assert not (tmp_path / "expert").exists()

@@ -60,6 +60,7 @@ from vlar_torchrl.benchmarks import (
     get_benchmark,
     policy_factory,
 )
+from vlar_torchrl.components.flags import ReasonerFlags, flag_options, merge_options
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
 from vlar_torchrl.policies.registry import (
     check_policy_args,
@@ -124,6 +125,11 @@ class EvalConfig:
         env: environment options: the benchmark's env config (``--env.max-steps``...); a
             Meta-World config given for another benchmark is converted (its changed fields
             carried over, see :func:`~vlar_torchrl.benchmarks.env_config_for`).
+        reasoner: the ``reasoner`` policy's options as typed flags
+            (``--reasoner.alpha 0.3 --reasoner.horizon.continuation 24``, see
+            :class:`~vlar_torchrl.components.flags.ReasonerFlags`), merged over
+            ``policy_args`` (a flag wins) when the run is checked; ``config.json`` then
+            holds the merged options in ``policy_args``.
     """
 
     policy: str = "expert"
@@ -140,6 +146,7 @@ class EvalConfig:
     out: Path = Path("runs/eval")
     benchmark: str = DEFAULT_BENCHMARK
     env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+    reasoner: ReasonerFlags = field(default_factory=ReasonerFlags)
 
     def __post_init__(self) -> None:
         try:
@@ -164,6 +171,17 @@ class EvalConfig:
         bench.resolve_tasks(self.suite)
         self.env.validate()
         self.policy_args = inline_options(self.policy_args, "policy_args")
+        flags = flag_options(self.reasoner)
+        if flags:
+            if self.policy != "reasoner":
+                raise ValueError(
+                    f"--reasoner.* options ({', '.join(sorted(flags))}) are the reasoner "
+                    f"policy's, but the policy is {self.policy!r}: add --policy reasoner, "
+                    "or give this policy's options in --policy-args"
+                )
+            merged = merge_options(self.policy_kwargs(), flags)
+            self.policy_args = json.dumps(merged, sort_keys=True)
+            self.reasoner = ReasonerFlags()  # merged: the run is its policy_args
         check_policy_args(policy_factory(bench, self.policy), self.policy_kwargs(), self.policy)
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
@@ -184,6 +202,8 @@ class EvalConfig:
         data["out"] = str(self.out)
         if data["benchmark"] == DEFAULT_BENCHMARK:  # as before benchmarks: runs resume
             del data["benchmark"]
+        if not flag_options(self.reasoner):  # merged into policy_args by validate()
+            del data["reasoner"]
         return data
 
 
