@@ -24,7 +24,7 @@ from vlar_torchrl.cli import main
 from vlar_torchrl.evaluation import EvalConfig, evaluate, inspect_mcap, read_episodes
 from vlar_torchrl.evaluation.mcap_log import DamagedLogError, check_log
 from vlar_torchrl.evaluation.runner import RunInProgressError, output_lock
-from vlar_torchrl.policies import ScriptedExpert
+from vlar_torchrl.policies import DriftingExpert, ScriptedExpert
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
 
@@ -398,5 +398,52 @@ def test_transforms_and_serial_env_honour_seeded_resets():
     transformed.set_seed(0)
     run = transformed.rollout(60, ScriptedExpert("push"), break_when_any_done=False)
     assert len(set(run["episode_seed"].reshape(-1).tolist())) >= 2
+    for env in (bare, transformed, serial):
+        env.close()
+
+
+def test_the_reasoner_through_transforms_and_serial_env_matches_the_bare_env():
+    """The reasoner (horizon search on the simulator world model, oracle value) driven
+    through ``TransformedEnv(InitTracker, StepCounter, RewardSum)`` and through
+    ``SerialEnv`` + ``InitTracker`` runs the seeded layouts of the bare env, action for
+    action."""
+    from vlar_torchrl.components import make_reasoner_policy
+
+    kw = dict(render=False, max_steps=20, return_sim_state=True)
+    tiny = {"horizon": 2, "continuation": 2, "num_children": 3, "num_expansions": 1}
+    options = {"horizon": {**tiny, "max_depth": 1}}
+
+    def episode(env, seed, batch=None):
+        reasoner = make_reasoner_policy("push", env, **options)
+        bs = [] if batch is None else [batch]
+        seeds = torch.tensor([seed]) if batch is None else torch.arange(seed, seed + batch)
+        seeds = seeds.reshape(*bs, 1) if batch is not None else seeds
+        start = env.reset(TensorDict({"episode_seed": seeds}, batch_size=bs))
+        return env.rollout(12, reasoner, tensordict=start, auto_reset=False)
+
+    bare = make_env("push", **kw)
+    reference = [episode(bare, s) for s in (3, 4)]
+    transformed = TransformedEnv(
+        make_env("push", **kw), Compose(InitTracker(), StepCounter(), RewardSum())
+    )
+    serial = TransformedEnv(SerialEnv(2, lambda: make_env("push", **kw)), InitTracker())
+    got = [episode(transformed, 3), episode(transformed, 4)]
+    batched = episode(serial, 3, batch=2)
+    got += [batched[0], batched[1]]
+    for ep, ref in zip(got, reference + reference):
+        assert (ep["episode_seed"] == ref["episode_seed"]).all()
+        assert torch.equal(ep["action"], ref["action"])  # action for action
+        assert torch.equal(ep["next", "observation", "state"], ref["next", "observation", "state"])
+    # the search ran, and moved the actions off its base's (the drifting expert alone)
+    alone = bare.rollout(
+        12,
+        DriftingExpert("push"),
+        tensordict=bare.reset(TensorDict({"episode_seed": torch.tensor([3])})),
+        auto_reset=False,
+    )
+    assert not torch.equal(reference[0]["action"], alone["action"])
+    assert torch.allclose(
+        got[0]["next", "episode_reward"][-1], reference[0]["next", "reward"].sum(0)
+    )
     for env in (bare, transformed, serial):
         env.close()
