@@ -48,9 +48,6 @@ from vlar_torchrl.evaluation.stats import rank_correlation  # noqa: E402
 from vlar_torchrl.policies.registry import reads_frames  # noqa: E402
 from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
-#: Spearman's correlation along the last dim, ties at their average rank
-rank_corr = rank_correlation
-
 
 @dataclass
 class SiblingSetup:
@@ -113,8 +110,8 @@ def compare(oracle, learned) -> dict:
         raise RuntimeError("the two searches expanded different root children")
     q_o, q_l = oracle.get("child_q").float(), learned.get("child_q").float()
     return {
-        "q_rho": rank_corr(q_l, q_o),
-        "leaf_rho": rank_corr(learned.get("child_value"), oracle.get("child_value")),
+        "q_rho": rank_correlation(q_l, q_o),
+        "leaf_rho": rank_correlation(learned.get("child_value"), oracle.get("child_value")),
         "same_choice": (oracle.get("chosen") == learned.get("chosen")).double(),
         "oracle_spread": q_o.std(-1).double(),
         "value_spread": q_l.std(-1).double(),

@@ -15,7 +15,7 @@ stores one object of options, whichever way they were given. The free-form
 ``base_args`` and ``rollout_policy_args`` stay JSON only.
 
 Examples:
-    >>> flags = ReasonerFlags(alpha=0.3, horizon=ReasonerFlags.horizon_type(continuation=24))
+    >>> flags = ReasonerFlags(alpha=0.3, horizon=HorizonFlags(continuation=24))
     >>> flag_options(flags)
     {'alpha': 0.3, 'horizon': {'continuation': 24}}
     >>> merge_options({"prior": "runs/prior", "horizon": {"horizon": 4}}, flag_options(flags))
@@ -40,7 +40,14 @@ from vlar_torchrl.search.mpc import MPCConfig
 
 from .policy_args import ReasonerPolicyArgs
 
-__all__ = ["ReasonerFlags", "flag_options", "merge_options"]
+__all__ = [
+    "HorizonFlags",
+    "MPCFlags",
+    "ReasonerFlags",
+    "SearchFlags",
+    "flag_options",
+    "merge_options",
+]
 
 #: the nested option objects, and the config whose fields they hold
 NESTED = {"search": MCTSConfig, "horizon": HorizonConfig, "mpc": MPCConfig}
@@ -82,8 +89,8 @@ def _optional_fields(config: type, skip: tuple = ()) -> list:
     ]
 
 
-def _flags_class(name: str, config: type, doc: str, skip: tuple = ()) -> type:
-    cls = dataclasses.make_dataclass(name, _optional_fields(config, skip))
+def _flags_class(name: str, config: type, doc: str) -> type:
+    cls = dataclasses.make_dataclass(name, _optional_fields(config))
     cls.__doc__ = doc
     cls.__module__ = __name__
     return cls
@@ -108,27 +115,21 @@ ReasonerFlags.__doc__ = (
     "The reasoner policy's options as flags (``--reasoner.FIELD``); unset ones are None."
 )
 ReasonerFlags.__module__ = __name__
-ReasonerFlags.horizon_type = HorizonFlags
-ReasonerFlags.search_type = SearchFlags
-ReasonerFlags.mpc_type = MPCFlags
 
 
-def _given(flags) -> dict[str, Any]:
+def flag_options(flags) -> dict[str, Any]:
+    """The options set in ``flags`` (a :class:`ReasonerFlags`, or one of its nested
+    flags), as a JSON object."""
     found = {}
     for f in dataclasses.fields(flags):
         value = getattr(flags, f.name)
         if dataclasses.is_dataclass(value):
-            value = _given(value) or None
+            value = flag_options(value) or None
         elif isinstance(value, tuple):
             value = list(value)  # as JSON holds it
         if value is not None:
             found[f.name] = value
     return found
-
-
-def flag_options(flags) -> dict[str, Any]:
-    """The options set in ``flags`` (a :class:`ReasonerFlags`), as a JSON object."""
-    return _given(flags)
 
 
 def merge_options(options: dict, flags: dict) -> dict:
