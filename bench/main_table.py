@@ -24,11 +24,14 @@ layouts (the trained parts are kept).
 
     python bench/main_table.py --episodes 50 [--out bench_runs/main-table]
         [--max-steps 300] [--backend process --workers 2]
-        [--reasoner-args '{}'] [--oracle]
+        [--reasoner-args '{}'] [--oracle] [--bases bc,act] [--skip eval-reasoner,...]
 
 ``--reasoner-args`` sets the reasoner of every column (the pipeline's default: the
 ``paper`` preset; ``'{}'``: the horizon search at its defaults); ``--oracle`` adds each
 base's reasoner on the simulator with the oracle value (the search's ceiling there).
+``--bases`` runs some bases only (``bc``, ``act``; ACT is trained only when it runs) and
+``--skip`` leaves evaluation columns out of this run (the pipeline's ``skip``); the same
+command without them adds what they left out, on the same layouts.
 """
 
 from __future__ import annotations
@@ -115,7 +118,9 @@ def run(args: argparse.Namespace) -> None:
             )
         )
         print(f"[demos] {info['episodes']} episodes, {info['frames']} frames -> {demos}")
-    if (act / "pretrained_model").exists():
+    if "act" not in args.bases:
+        print("[act] not in --bases, not trained")
+    elif (act / "pretrained_model").exists():
         print(f"[act] {act} exists, skipping")
     else:
         info = train_lerobot(
@@ -134,11 +139,14 @@ def run(args: argparse.Namespace) -> None:
         rollouts_per_task=args.rollouts_per_task,
         reasoner_args=args.reasoner_args,
         eval_oracle=args.oracle,
+        skip=tuple(args.skip),
     )
     for name, policy, base_args, expert in (
         ("bc", "visuomotor", {}, True),
         ("act-eval", "lerobot", {"path": str(act)}, False),
     ):
+        if name.removesuffix("-eval") not in args.bases:
+            continue
         print(f"[{name}] the pipeline around {policy}")
         run_pipeline(
             PipelineConfig(
@@ -191,7 +199,21 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="also run each base's reasoner on the simulator with the oracle value",
     )
+    p.add_argument("--bases", default="bc,act", help="the bases to run, of bc,act")
+    p.add_argument(
+        "--skip",
+        default="",
+        help="evaluation columns left out of this run, e.g. eval-expert,eval-reasoner",
+    )
     args = p.parse_args(argv)
+    args.bases = [b for b in args.bases.split(",") if b]
+    args.skip = [s for s in args.skip.split(",") if s]
+    if not args.bases or set(args.bases) - {"bc", "act"}:
+        p.error(f"--bases {','.join(args.bases)}: choose among bc,act")
+    try:
+        PipelineConfig(skip=tuple(args.skip), eval_oracle=args.oracle)
+    except ValueError as err:
+        p.error(f"--skip: {err}")
     if args.episodes < 1 or args.demos_per_task < 1:
         p.error("--episodes and --demos-per-task must be >= 1")
     return args

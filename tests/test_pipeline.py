@@ -77,7 +77,8 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert again["eval-base"] == report["eval-base"]
 
     # a second run on the first one's demonstrations (one dataset for several base
-    # policies), without the expert's reference row, with the oracle column
+    # policies), without the expert's reference row, with the oracle column run first:
+    # the other two reasoner columns are skipped, then added by a run without skip
     second = tmp_path / "second"
     shared = replace(
         cfg,
@@ -86,17 +87,28 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         base_policy="drifting-expert",
         out=second,
         eval_oracle=True,
+        skip=("eval-reasoner", "eval-reasoner-learned"),
     )
-    assert shared.stages[-1] == "eval-reasoner-oracle" and cfg.stages[-1] != shared.stages[-1]
-    result = run_pipeline(shared, progress=False)
+    assert shared.stages[-2:] == ("eval-base", "eval-reasoner-oracle")
+    assert cfg.stages[-1] != shared.stages[-1]
+    first = run_pipeline(shared, progress=False)
+    assert not (second / "eval-reasoner").exists() and "eval-reasoner-learned" not in first
+    oracle_first = json.loads((second / "eval-reasoner-oracle" / "results.json").read_text())
+    result = run_pipeline(replace(shared, skip=()), progress=False)
+    assert (second / "eval-reasoner" / "results.json").is_file()
+    assert (second / "eval-reasoner-learned" / "results.json").is_file()
     assert not (second / "demos").exists() and not (second / "eval-expert").exists()
     assert "eval-expert" not in result and result["eval-base"]["episodes"] == 1
     oracle = json.loads((second / "eval-reasoner-oracle" / "results.json").read_text())
     oracle_args = json.loads(oracle["config"]["policy_args"])
     assert oracle_args["value"] == "oracle" and "world_model" not in oracle_args
-    assert result["eval-reasoner-oracle"] == oracle["overall"]
+    assert result["eval-reasoner-oracle"] == oracle["overall"] == oracle_first["overall"]
     assert "paired eval-reasoner-oracle" in result
     assert "simulator+oracle" in (second / "report" / "report.md").read_text()
     assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
+    with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):
+        replace(cfg, skip=("eval-base",))
+    with pytest.raises(ValueError, match="eval-reasoner-oracle.*cannot be skipped"):
+        replace(cfg, skip=("eval-reasoner-oracle",))  # not a column of this config
     with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
         run_pipeline(replace(cfg, demos=tmp_path / "nothing", out=tmp_path / "x"), progress=False)

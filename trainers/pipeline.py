@@ -92,6 +92,10 @@ class PipelineConfig:
             (``eval-reasoner-oracle``): what the search can do around this base when
             neither the world model nor the value is learned, the ceiling of the other
             two reasoner columns.
+        skip: evaluation stages left out of this run (``"eval-expert"``,
+            ``"eval-reasoner"``...), to run the columns in the order they are needed; a
+            later run without them adds them, on the same layouts. ``eval-base`` always
+            runs: every reasoner column is paired with it.
     """
 
     suite: str = "mw-dev"
@@ -118,9 +122,24 @@ class PipelineConfig:
     eval_expert: bool = True
     benchmark: str = DEFAULT_BENCHMARK
     eval_oracle: bool = False
+    skip: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        evaluations = [s for s in self.all_stages() if s.startswith("eval-")]
+        unknown = [s for s in self.skip if s not in evaluations or s == "eval-base"]
+        if unknown:
+            raise ValueError(
+                f"skip={list(self.skip)}: {unknown} cannot be skipped; the evaluations that "
+                f"can are {[s for s in evaluations if s != 'eval-base']}"
+            )
 
     @property
     def stages(self) -> tuple[str, ...]:
+        """The stages this config runs, in order."""
+        return tuple(s for s in self.all_stages() if s not in self.skip)
+
+    def all_stages(self) -> tuple[str, ...]:
+        """Every stage of the pipeline, ``skip`` aside."""
         return (
             "collect",
             "eval-expert",
@@ -241,7 +260,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         )
         report["collect"] = info
 
-    if cfg.eval_expert:
+    if "eval-expert" in cfg.skip:
+        print("[eval-expert] skipped this run (skip)")
+    elif cfg.eval_expert:
         report["eval-expert"] = _eval_expert(cfg, out, progress)
     else:
         print("[eval-expert] off (eval_expert=False)")
@@ -369,6 +390,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             ("eval-reasoner-oracle", "reasoner", {**common, "value": "oracle", **reasoner_args})
         )
     for stage, policy, args in evaluations:
+        if stage in cfg.skip:
+            print(f"[{stage}] skipped this run (skip)")
+            continue
         runs[stage] = evaluate(
             EvalConfig(
                 policy=policy,
