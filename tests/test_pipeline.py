@@ -112,3 +112,12 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         replace(cfg, skip=("eval-reasoner-oracle",))  # not a column of this config
     with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
         run_pipeline(replace(cfg, demos=tmp_path / "nothing", out=tmp_path / "x"), progress=False)
+
+
+def test_the_bases_that_see_the_camera_get_a_rollout_policy():
+    # neither world model renders, so under the horizon search a base that reads the
+    # camera (the visuomotor BC, LeRobot's ACT) needs a distilled state policy inside it
+    from vlar_torchrl.trainers.pipeline import _reads_frames
+
+    assert _reads_frames("visuomotor", {"path": "x"}) and _reads_frames("lerobot", {"path": "x"})
+    assert not _reads_frames("drifting-expert", {}) and not _reads_frames("expert", {})

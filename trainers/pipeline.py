@@ -32,7 +32,7 @@ from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
-from vlar_torchrl.policies.registry import parse_json_object
+from vlar_torchrl.policies.registry import load_policy_factory, parse_json_object
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 from vlar_torchrl.prior import KDEPriorConfig
 
@@ -66,10 +66,11 @@ class PipelineConfig:
             collector) for the world model's failures, the value's AUROC and the rollout
             policy.
         rollout_policy_steps: training steps of the rollout policy: a state policy
-            distilled from the visuomotor base's own rollouts (their actions are the
-            base's), which acts inside the world models in the base's place when the
-            reasoner runs the horizon search (neither world model renders the images
-            the base reads). Trained only for a visuomotor base and the horizon search.
+            distilled from the base's own rollouts (their actions are the base's), which
+            acts inside the world models in the base's place when the reasoner runs the
+            horizon search (neither world model renders the images the base reads).
+            Trained only for a base that sees the camera (the visuomotor BC, LeRobot's
+            ACT) and the horizon search.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -188,12 +189,24 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     return result["overall"]
 
 
-def _rollout_policy(cfg, rollouts: Path, folder: Path, reasoner_args: dict, progress) -> dict:
-    """Train (or keep) the state rollout policy of a visuomotor base under the horizon
-    search; returns the reasoner options that use it (``{}`` when none is needed)."""
+def _reads_frames(policy: str, base_args: dict) -> bool:
+    """Whether the base policy sees the camera (its factory asks the env to render)."""
+    required = getattr(load_policy_factory(policy), "env_requirements", None) or {}
+    if callable(required):
+        required = required(base_args)
+    return bool(required.get("render"))
+
+
+def _rollout_policy(
+    cfg, base_args: dict, rollouts: Path, folder: Path, reasoner_args: dict, progress
+) -> dict:
+    """Train (or keep) the state rollout policy of a base that sees the camera (the
+    visuomotor BC, LeRobot's ACT) under the horizon search; returns the reasoner options
+    that use it (``{}`` when none is needed)."""
     planner = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).planner_name()
-    if cfg.base_policy != "visuomotor" or planner != "horizon":
-        why = "the base reads no images" if cfg.base_policy != "visuomotor" else planner
+    frames = _reads_frames(cfg.base_policy, base_args)
+    if not frames or planner != "horizon":
+        why = planner if frames else "the base reads no images"
         print(f"[train-rollout-policy] not needed ({why})")
         return {}
     if (folder / "model.safetensors").exists():
@@ -314,7 +327,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         split_by_outcome(rollouts, split)
     failures = split / "failures"
     report["collect-rollouts"] = {"out": str(rollouts), "failures": failures.exists()}
-    rollout_args = _rollout_policy(cfg, rollouts, out / "rollout-policy", reasoner_args, progress)
+    rollout_args = _rollout_policy(
+        cfg, base_args, rollouts, out / "rollout-policy", reasoner_args, progress
+    )
 
     prior = out / "prior"
     if (prior / "prior.safetensors").exists():
