@@ -28,11 +28,12 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
+from vlar_torchrl.components.base_policy import BasePolicySpec
 from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
-from vlar_torchrl.policies.registry import load_policy_factory, parse_json_object
+from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 from vlar_torchrl.prior import KDEPriorConfig
 
@@ -191,10 +192,7 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
 
 def _reads_frames(policy: str, base_args: dict) -> bool:
     """Whether the base policy sees the camera (its factory asks the env to render)."""
-    required = getattr(load_policy_factory(policy), "env_requirements", None) or {}
-    if callable(required):
-        required = required(base_args)
-    return bool(required.get("render"))
+    return bool(BasePolicySpec(policy=policy, args=base_args).env_requirements().get("render"))
 
 
 def _rollout_policy(
