@@ -51,7 +51,7 @@ def _actions(env, policy, steps=4, seed=3):
 def test_the_registry_lists_each_kinds_names():
     assert components.choices() == {
         "world_model": ("image", "simulator", "state-ensemble"),
-        "value": ("latent", "oracle", "progress"),
+        "value": ("latent", "oracle", "progress", "success"),
         "planner": ("best-of-n", "cem", "horizon", "mppi", "paper"),
         "proposal": ("gaussian", "kde"),
         "base_policy": ("drifting-expert", "expert", "lerobot", "reasoner", "visuomotor"),

@@ -148,3 +148,40 @@ def test_resnet34_backbone_loads_a_local_file_and_stays_frozen(tmp_path):
     assert all(p.requires_grad for p in value.head.parameters())
     td = TensorDict({("observation", "image"): torch.zeros(2, 3, 64, 64, dtype=torch.uint8)}, [2])
     assert value(td)["state_value"].shape == (2, 1)
+
+
+def test_the_success_value_scores_only_what_the_world_model_predicts_to_succeed():
+    from vlar_torchrl.envs import make_env
+
+    from vlar_torchrl.components import ReasonerSpec
+    from vlar_torchrl.policies import ScriptedExpert
+    from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+    from vlar_torchrl.values import OracleRewardValue, PredictedSuccessValue
+    from vlar_torchrl.world_models import SimulatorWorldModel
+
+    def env():
+        return make_env("reach", render=False, return_sim_state=True, seed=5)
+
+    model = SimulatorWorldModel(env())
+    real = env()
+    td = real.rollout(20, ScriptedExpert("reach"), break_when_any_done=False)[-1]
+    root = td.get("next").clone().unsqueeze(0)
+    root["reasoner", "proposal"] = torch.zeros(1, 4)
+    root["reasoner", "rng_key"] = torch.tensor([3])
+    cfg = HorizonConfig(horizon=4, continuation=8, num_children=6, scales=(0.3,))
+    stats = {}
+    for name, value in (("oracle", OracleRewardValue()), ("success", PredictedSuccessValue())):
+        planner = HorizonPlanner(model, ScriptedExpert("reach"), value, cfg)
+        stats[name] = planner.search(root.clone())[1]
+    # the same children (the corrections do not read the value) ...
+    assert torch.equal(stats["oracle"]["child_correction"], stats["success"]["child_correction"])
+    q_oracle, q_success = stats["oracle"]["child_q"][0], stats["success"]["child_q"][0]
+    # ... scored 1 exactly where the simulator reached success, 0 elsewhere
+    assert set(q_success.tolist()) <= {0.0, 1.0}
+    assert torch.equal(q_success == 1.0, q_oracle == 1.0)
+    assert 0 < int((q_success == 1.0).sum()) < 6  # some children succeed, not all
+    # the reasoner's option builds it, and it refuses a tensordict without success
+    spec = ReasonerSpec.from_dict({"value": "success"})
+    assert isinstance(spec.value.build(model), PredictedSuccessValue)
+    with pytest.raises(KeyError, match="reads 'success', which this tensordict lacks"):
+        PredictedSuccessValue()(TensorDict({"reward": torch.zeros(2, 1)}, batch_size=[2]))

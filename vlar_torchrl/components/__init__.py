@@ -6,7 +6,7 @@ JSON strictly (an unknown key or a wrong type is a ``ValueError`` naming it):
 
 * world model (:class:`WorldModelSpec`): ``simulator``, ``state-ensemble`` (folder),
   ``image`` (folder);
-* value (:class:`ValueSpec`): ``oracle``, ``progress`` (folder), ``latent``;
+* value (:class:`ValueSpec`): ``oracle``, ``progress`` (folder), ``latent``, ``success``;
 * planner (:class:`PlannerSpec`): ``horizon`` (the default), ``paper`` (Algorithm 1),
   ``best-of-n``, ``cem``, ``mppi``;
 * proposal (:class:`ProposalSpec`, of ``paper`` and ``best-of-n``): ``kde``, ``gaussian``;
@@ -44,7 +44,13 @@ from .policy_args import ReasonerPolicyArgs, make_reasoner_policy
 from .prior import PriorSpec, load_prior
 from .proposal import GaussianProposalSpec, KDEProposalSpec, ProposalSpec
 from .spec import ReasonerSpec, make_reasoner_from_spec
-from .value import LatentValueSpec, OracleValueSpec, ProgressValueSpec, ValueSpec
+from .value import (
+    LatentValueSpec,
+    OracleValueSpec,
+    ProgressValueSpec,
+    SuccessValueSpec,
+    ValueSpec,
+)
 from .world_model import (
     ImageWorldModelSpec,
     SimulatorWorldModelSpec,
@@ -69,6 +75,7 @@ __all__ = [
     "PlannerSpec",
     "PriorSpec",
     "ProgressValueSpec",
+    "SuccessValueSpec",
     "ProposalSpec",
     "ReasonerPolicyArgs",
     "ReasonerSpec",

@@ -50,7 +50,13 @@ from .planner import (
 from .prior import PriorSpec
 from .proposal import GaussianProposalSpec, KDEProposalSpec
 from .spec import ReasonerSpec
-from .value import LatentValueSpec, OracleValueSpec, ProgressValueSpec, ValueSpec
+from .value import (
+    LatentValueSpec,
+    OracleValueSpec,
+    ProgressValueSpec,
+    SuccessValueSpec,
+    ValueSpec,
+)
 from .world_model import world_model_spec_for
 
 __all__ = ["ReasonerPolicyArgs", "make_reasoner_policy"]
@@ -81,7 +87,9 @@ class ReasonerPolicyArgs:
             image), or ``"latent"``: the image world model's own progress head on its
             latent (:class:`~vlar_torchrl.values.LatentProgressValue`, the paper's
             reward head; needs an image world model trained with
-            ``--model.progress-head``).
+            ``--model.progress-head``), or ``"success"``: 1 where the world model predicts
+            success, else 0 (:class:`~vlar_torchrl.values.PredictedSuccessValue`, the
+            ablation of the value).
         world_model: ``"simulator"`` (exact Meta-World branches) or the folder of a
             trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
             (``vlar train world-model``) or
@@ -205,6 +213,8 @@ class ReasonerPolicyArgs:
             return OracleValueSpec(reward_scale=10.0)
         if self.value == "latent":
             return LatentValueSpec()
+        if self.value == "success":
+            return SuccessValueSpec()
         return ProgressValueSpec(path=self.value)
 
     def to_spec(self) -> ReasonerSpec:

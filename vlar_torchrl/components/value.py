@@ -1,10 +1,10 @@
-"""Values of the reasoner: the simulator's reward, a trained progress value, or the image
-world model's own progress head.
+"""Values of the reasoner: the simulator's reward, a trained progress value, the image
+world model's own progress head, or the world model's predicted success alone.
 
 Examples:
     >>> from vlar_torchrl.components import ValueSpec
     >>> ValueSpec.choices()
-    ('latent', 'oracle', 'progress')
+    ('latent', 'oracle', 'progress', 'success')
     >>> ValueSpec.from_dict("oracle")
     OracleValueSpec(type='oracle', reward_scale=10.0)
 """
@@ -14,12 +14,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from vlar_torchrl.policies.registry import reads_frames
-from vlar_torchrl.values import LatentProgressValue, OracleRewardValue, ProgressValue
+from vlar_torchrl.values import (
+    LatentProgressValue,
+    OracleRewardValue,
+    PredictedSuccessValue,
+    ProgressValue,
+)
 from vlar_torchrl.world_models import ImageWorldModel
 
 from .base import ComponentSpec
 
-__all__ = ["LatentValueSpec", "OracleValueSpec", "ProgressValueSpec", "ValueSpec"]
+__all__ = [
+    "LatentValueSpec",
+    "OracleValueSpec",
+    "ProgressValueSpec",
+    "SuccessValueSpec",
+    "ValueSpec",
+]
 
 
 @dataclass
@@ -96,3 +107,14 @@ class LatentValueSpec(ValueSpec):
                 "--model.progress-head`"
             )
         return LatentProgressValue(world_model).eval()
+
+
+@ValueSpec.register_subclass("success")
+@dataclass
+class SuccessValueSpec(ValueSpec):
+    """The world model's predicted success alone
+    (:class:`~vlar_torchrl.values.PredictedSuccessValue`): the search's ablation of its
+    value, on any world model that predicts success (all of them do)."""
+
+    def build(self, world_model, world_model_spec=None):
+        return PredictedSuccessValue()
