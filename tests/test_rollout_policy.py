@@ -110,3 +110,27 @@ def test_rollout_policy_is_refused_for_a_planner_that_runs_no_policy_in_the_mode
     options.pop("horizon")
     with pytest.raises(ValueError, match="rollout_policy is the horizon search's"):
         _eval(root, tmp_path / "run", options)
+
+
+def test_a_state_only_policy_runs_and_is_collected_without_rendering(parts, tmp_path):
+    from vlar_torchrl.policies.registry import POLICIES
+
+    root, _ = parts
+    needs = POLICIES["visuomotor"].env_requirements
+    assert needs({"path": str(root / "base")}) == {"render": True}  # it reads the image
+    assert needs({"path": str(root / "distilled")}) == {"render": False}  # the state alone
+    assert needs({"path": str(tmp_path / "missing")}) == {"render": True}
+    # the distilled policy's own rollouts, on an env that does not render (this failed
+    # with a frame/feature mismatch while every visuomotor folder asked for the camera)
+    info = collect(
+        CollectConfig(
+            suite="reach", policy="visuomotor",
+            policy_args=json.dumps({"path": str(root / "distilled")}), keep="all",
+            episodes_per_task=1, max_attempts=1, num_envs=1, out=tmp_path / "rollouts",
+            env=MetaWorldConfig(render=False, max_steps=5),
+        ),
+        progress=False,
+    )  # fmt: skip
+    assert info["episodes"] == 1
+    features = json.loads((tmp_path / "rollouts" / "meta" / "info.json").read_text())["features"]
+    assert "observation.state" in features and "observation.image" not in features

@@ -85,7 +85,19 @@ def _visuomotor(task: str, env=None, *, path: str, device=None):
     return policy
 
 
-_visuomotor.env_requirements = {"render": True}  # it sees the camera image
+def _visuomotor_env_requirements(kwargs: dict) -> dict:
+    """The camera image, unless the saved policy reads the state alone (``use_image``
+    false in its ``config.json``: a rollout policy distilled for the horizon search);
+    an unreadable folder asks for the image (the factory then reports the folder)."""
+    try:
+        meta = json.loads((Path(kwargs.get("path")) / "config.json").read_text())
+        use_image = meta["config"]["use_image"]
+    except (OSError, ValueError, TypeError, KeyError):
+        use_image = True
+    return {"render": use_image is not False}
+
+
+_visuomotor.env_requirements = _visuomotor_env_requirements
 
 
 def _lerobot(task: str, env=None, *, path: str | None = None, **options):
