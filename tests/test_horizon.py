@@ -234,6 +234,7 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
         ({"leaf_score": "mean"}, "leaf_score must be one of"),
         ({"continue_with": "expert"}, "continue_with must be"),
         ({"correction_dims": (5,)}, "correction_dims"),
+        ({"value_weight": 1.5}, r"value_weight must be a number in \[0, 1\]"),
     ],
 )
 def test_bad_options_name_the_option(options, match):

@@ -170,8 +170,14 @@ def test_the_success_value_scores_only_what_the_world_model_predicts_to_succeed(
     root["reasoner", "rng_key"] = torch.tensor([3])
     cfg = HorizonConfig(horizon=4, continuation=8, num_children=6, scales=(0.3,))
     stats = {}
-    for name, value in (("oracle", OracleRewardValue()), ("success", PredictedSuccessValue())):
-        planner = HorizonPlanner(model, ScriptedExpert("reach"), value, cfg)
+    runs = {
+        "oracle": (OracleRewardValue(), cfg),
+        "success": (PredictedSuccessValue(), cfg),
+        "weighted": (OracleRewardValue(), replace(cfg, value_weight=0.25)),
+        "weight 0": (OracleRewardValue(), replace(cfg, value_weight=0.0)),
+    }
+    for name, (value, config) in runs.items():
+        planner = HorizonPlanner(model, ScriptedExpert("reach"), value, config)
         stats[name] = planner.search(root.clone())[1]
     # the same children (the corrections do not read the value) ...
     assert torch.equal(stats["oracle"]["child_correction"], stats["success"]["child_correction"])
@@ -180,6 +186,12 @@ def test_the_success_value_scores_only_what_the_world_model_predicts_to_succeed(
     assert set(q_success.tolist()) <= {0.0, 1.0}
     assert torch.equal(q_success == 1.0, q_oracle == 1.0)
     assert 0 < int((q_success == 1.0).sum()) < 6  # some children succeed, not all
+    # value_weight w: a predicted success keeps its 1, every other leaf scores w x value;
+    # at 0 the oracle value scores as the success value does
+    hit = q_oracle == 1.0
+    expected = torch.where(hit, q_oracle, 0.25 * q_oracle)
+    torch.testing.assert_close(stats["weighted"]["child_q"][0], expected)
+    assert torch.equal(stats["weight 0"]["child_q"][0], q_success)
     # the reasoner's option builds it, and it refuses a tensordict without success
     spec = ReasonerSpec.from_dict({"value": "success"})
     assert isinstance(spec.value.build(model), PredictedSuccessValue)

@@ -147,6 +147,12 @@ class HorizonConfig:
         visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
         min_improvement: the root child with the highest Q replaces the base policy's
             (child 0) only if its Q is higher by more than this.
+        value_weight: w: a leaf the world model predicts to succeed scores 1, any other
+            w times its value. At 1 (the default) the value and predicted success share
+            one scale; below 1 a predicted success outranks every value, and with
+            ``min_improvement`` m a correction that reaches no success replaces the base's
+            only where its value is higher by more than m / w (a learned value's noise
+            then moves nothing; 0: predicted success alone).
         disagreement_penalty: beta: a leaf's score is lowered by beta times the world
             model's disagreement along its rollout (the mean over steps of the mean over
             state dims of ``("observation", "state_std")``, the state ensemble's spread, in
@@ -171,6 +177,7 @@ class HorizonConfig:
     q_normalization: str = "minmax"
     visit_prior: str = "uniform"
     min_improvement: float = 0.0
+    value_weight: float = 1.0
     disagreement_penalty: float = 0.0
     seed: int = 0
 
@@ -201,6 +208,9 @@ class HorizonConfig:
             raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
         if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
             raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
+        weight = self.value_weight
+        if isinstance(weight, bool) or not (0.0 <= weight <= 1.0):
+            raise ValueError(f"value_weight must be a number in [0, 1], got {weight!r}")
         penalty = self.disagreement_penalty
         if isinstance(penalty, bool) or not (penalty >= 0 and math.isfinite(penalty)):
             raise ValueError(f"disagreement_penalty must be a finite number >= 0, got {penalty!r}")

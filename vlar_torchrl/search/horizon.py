@@ -348,7 +348,8 @@ class HorizonPlanner(RootPlannerBase):
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
-        score = out.score
+        # a predicted success keeps its 1, any other leaf's value is weighted
+        score = torch.where(out.success, out.score, cfg.value_weight * out.score)
         if out.disagreement is not None:  # leaves the model is unsure of score lower
             score = score - cfg.disagreement_penalty * out.disagreement
         score = score.reshape(r, k)
