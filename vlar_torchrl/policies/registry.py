@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 from vlar_torchrl.import_path import import_attribute
+from vlar_torchrl.pretrained import read_pretrained_config
 
 __all__ = [
     "POLICIES",
@@ -85,16 +86,23 @@ def _visuomotor(task: str, env=None, *, path: str, device=None):
     return policy
 
 
+def _saved_config(folder) -> tuple[dict, dict]:
+    """The ``config.json`` of a saved folder and its ``"config"`` entry; both empty for a
+    name, a missing or a corrupt folder (whatever loads it then reports the folder)."""
+    try:
+        meta = read_pretrained_config(folder)
+    except (OSError, ValueError, TypeError):
+        return {}, {}
+    config = meta.get("config")
+    return meta, config if isinstance(config, dict) else {}
+
+
 def _visuomotor_env_requirements(kwargs: dict) -> dict:
     """The camera image, unless the saved policy reads the state alone (``use_image``
     false in its ``config.json``: a rollout policy distilled for the horizon search);
     an unreadable folder asks for the image (the factory then reports the folder)."""
-    try:
-        meta = json.loads((Path(kwargs.get("path")) / "config.json").read_text())
-        use_image = meta["config"]["use_image"]
-    except (OSError, ValueError, TypeError, KeyError):
-        use_image = True
-    return {"render": use_image is not False}
+    _, config = _saved_config(kwargs.get("path"))
+    return {"render": config.get("use_image", True) is not False}
 
 
 _visuomotor.env_requirements = _visuomotor_env_requirements
@@ -126,13 +134,7 @@ def reads_frames(folder) -> bool:
     """Whether the saved world model or value in ``folder`` starts from camera frames
     (an image world model, an image value); ``False`` for names and unreadable folders
     (the factory then reports them)."""
-    try:
-        meta = json.loads((Path(folder) / "config.json").read_text())
-    except (OSError, ValueError, TypeError):
-        return False
-    if not isinstance(meta, dict):
-        return False
-    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    meta, config = _saved_config(folder)
     return meta.get("format") == "vlar_torchrl.ImageWorldModel" or config.get("input") == "image"
 
 
