@@ -10,7 +10,8 @@ Stages, each skipped (or resumed) when run again, all under ``--out``:
 3. ``bc`` and ``act-eval``: the main job's pipeline (:mod:`vlar_torchrl.trainers.pipeline`)
    once per base policy, on the shared demonstrations: the behaviour-cloned visuomotor
    policy (trained there), then ACT; each fits the prior, trains the progress value and
-   the state world model (on the demonstrations and its base policy's failures), and
+   the state world model (on the demonstrations, its base policy's rollouts and the
+   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes), and
    evaluates the base policy, the reasoner on the simulator world model with the learned
    value, and the reasoner on the learned world model and value, on the same
    ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
@@ -137,6 +138,7 @@ def run(args: argparse.Namespace) -> None:
         policy_steps=args.policy_steps,
         world_model_steps=args.world_model_steps,
         rollouts_per_task=args.rollouts_per_task,
+        rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
         reasoner_args=args.reasoner_args,
         eval_oracle=args.oracle,
         skip=tuple(args.skip),
@@ -186,6 +188,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--policy-steps", type=int, default=5000, help="BC steps")
     p.add_argument("--world-model-steps", type=int, default=10_000)
     p.add_argument("--rollouts-per-task", type=int, default=5)
+    p.add_argument(
+        "--rollout-policy-episodes-per-task",
+        type=int,
+        default=25,
+        help="the rollout policy's episodes per task, for the world model",
+    )
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))
     p.add_argument("--workers", type=int, default=defaults.workers)

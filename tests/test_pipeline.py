@@ -24,6 +24,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         world_model_steps=50,
         max_steps=30,
         rollout_policy_steps=30,
+        rollout_policy_episodes_per_task=2,
         # the horizon search, tiny: the visuomotor base reads images no world model here
         # renders, so a state policy distilled from its rollouts acts in its place
         reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
@@ -50,6 +51,14 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert args["rollout_policy_args"] == {"path": str(out / "rollout-policy")}
     distilled = VisuomotorPolicy.from_pretrained(out / "rollout-policy")
     assert not distilled.config.use_image and ("observation", "image") not in distilled.in_keys
+    # the rollout policy's own episodes, collected without rendering, train the world model
+    imagined = read_columns(out / "rollout-policy-episodes", ["action"])
+    assert imagined["episode_index"].unique().numel() == 2
+    info = json.loads((out / "rollout-policy-episodes" / "meta" / "info.json").read_text())
+    assert "observation.image" not in info["features"]
+    trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
+    names = ("demos", "rollouts", "rollout-policy-episodes")
+    assert trained_on["data"] == [str(out / name) for name in names]
     # every evaluation, the expert's reference row included, ran the same layouts
     stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
     seeds = {json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in stages}
@@ -70,11 +79,16 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         "train-policy",
         "collect-rollouts",
         "train-rollout-policy",
+        "collect-rollout-policy-episodes",
         "fit-prior",
         "train-value",
+        "train-world-model",
     ):
         assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
     assert again["eval-base"] == report["eval-base"]
+    # a world model trained on other data is not silently reused: the run names it
+    with pytest.raises(FileExistsError, match="world-model was trained on .*move"):
+        run_pipeline(replace(cfg, rollout_policy_episodes_per_task=0), progress=False)
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:
@@ -117,7 +131,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
 def test_the_bases_that_see_the_camera_get_a_rollout_policy():
     # neither world model renders, so under the horizon search a base that reads the
     # camera (the visuomotor BC, LeRobot's ACT) needs a distilled state policy inside it
-    from vlar_torchrl.trainers.pipeline import _reads_frames
+    from vlar_torchrl.trainers.imagination import reads_frames
 
-    assert _reads_frames("visuomotor", {"path": "x"}) and _reads_frames("lerobot", {"path": "x"})
-    assert not _reads_frames("drifting-expert", {}) and not _reads_frames("expert", {})
+    assert reads_frames("visuomotor", {"path": "x"}) and reads_frames("lerobot", {"path": "x"})
+    assert not reads_frames("drifting-expert", {}) and not reads_frames("expert", {})

@@ -5,18 +5,19 @@ scripted expert; train the visuomotor base policy on the demonstrations by behav
 cloning; collect the base policy's own episodes with a TorchRL collector and split them
 into failures and successes; fit the KDE action prior, train the state progress value
 (scored by AUROC on the base policy's final states) and the state world model (on the
-demonstrations plus the base policy's failures); evaluate the base policy, the reasoner
-around it on the simulator world model with the learned value, and the reasoner on the
-learned world model and learned value, all on the same layouts; print them side by side
-with paired outcomes. Every stage writes into its own folder under ``out`` and is
-skipped, or resumed, when run again.
+demonstrations, the base policy's episodes and, under the horizon search around a base
+that sees the camera, the episodes of the state rollout policy distilled from it);
+evaluate the base policy, the reasoner around it on the simulator world model with the
+learned value, and the reasoner on the learned world model and learned value, all on the
+same layouts; print them side by side with paired outcomes. Every stage writes into its
+own folder under ``out`` and is skipped, or resumed, when run again.
 
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
     >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
     ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'train-rollout-policy',
-     'fit-prior', 'train-value', 'train-world-model', 'eval-base', 'eval-reasoner',
-     'eval-reasoner-learned')
+     'collect-rollout-policy-episodes', 'fit-prior', 'train-value', 'train-world-model',
+     'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -28,16 +29,14 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
-from vlar_torchrl.components.base_policy import BasePolicySpec
-from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
 from vlar_torchrl.policies.registry import parse_json_object
-from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect, split_by_outcome
+from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .value import TrainValueConfig, train_value
@@ -64,7 +63,7 @@ class PipelineConfig:
         value_steps: training steps of the progress value.
         world_model_steps: training steps of the state world model.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
-            collector) for the world model's failures, the value's AUROC and the rollout
+            collector) for the world model, the value's AUROC and the rollout
             policy.
         rollout_policy_steps: training steps of the rollout policy: a state policy
             distilled from the base's own rollouts (their actions are the base's), which
@@ -72,6 +71,10 @@ class PipelineConfig:
             horizon search (neither world model renders the images the base reads).
             Trained only for a base that sees the camera (the visuomotor BC, LeRobot's
             ACT) and the horizon search.
+        rollout_policy_episodes_per_task: episodes of that rollout policy collected per
+            task in the simulator (it reads the state alone: the env does not render),
+            added to the world model's training data: the states the search's
+            look-ahead visits (:mod:`vlar_torchrl.trainers.imagination`). 0: none.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -112,6 +115,7 @@ class PipelineConfig:
     world_model_steps: int = 5000
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
+    rollout_policy_episodes_per_task: int = 10
     value_target: Literal["progress", "outcome"] = "progress"
     # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
     # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
@@ -148,6 +152,7 @@ class PipelineConfig:
             "train-policy",
             "collect-rollouts",
             "train-rollout-policy",
+            "collect-rollout-policy-episodes",
             "fit-prior",
             "train-value",
             "train-world-model",
@@ -190,49 +195,18 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     return result["overall"]
 
 
-def _reads_frames(policy: str, base_args: dict) -> bool:
-    """Whether the base policy sees the camera (its factory asks the env to render)."""
-    return bool(BasePolicySpec(policy=policy, args=base_args).env_requirements().get("render"))
-
-
-def _rollout_policy(
-    cfg, base_args: dict, rollouts: Path, folder: Path, reasoner_args: dict, progress
-) -> dict:
-    """Train (or keep) the state rollout policy of a base that sees the camera (the
-    visuomotor BC, LeRobot's ACT) under the horizon search; returns the reasoner options
-    that use it (``{}`` when none is needed)."""
-    planner = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).planner_name()
-    frames = _reads_frames(cfg.base_policy, base_args)
-    if not frames or planner != "horizon":
-        why = planner if frames else "the base reads no images"
-        print(f"[train-rollout-policy] not needed ({why})")
-        return {}
-    if (folder / "model.safetensors").exists():
-        print(f"[train-rollout-policy] {folder} exists, skipping")
-    else:
-        try:
-            info = train_policy(
-                TrainPolicyConfig(
-                    data=(rollouts,),
-                    out=folder,
-                    steps=cfg.rollout_policy_steps,
-                    seed=cfg.seed,
-                    policy=VisuomotorConfig(use_image=False, chunk_size=1),
-                ),
-                progress=progress,
-            )
-        except ValueError as err:  # too few rollouts to hold any out
-            raise ValueError(
-                f"[train-rollout-policy] {err} (the base's rollouts in {rollouts}): raise "
-                "rollouts_per_task, or run the paper preset (reasoner_args "
-                '\'{"planner": "paper"}\')'
-            ) from err
-        print(
-            f"[train-rollout-policy] held-out error against the base's own actions "
-            f"{info['val_action_mse']:.4f} (their mean {info['val_action_mse_mean_baseline']:.4f})"
-            f" -> {folder}"
+def _check_trained_on(world_model: Path, data: tuple) -> None:
+    """Refuse to reuse a world model trained on other data than this run would use."""
+    saved = world_model / "train_world_model_config.json"
+    if not saved.exists():
+        return
+    used = [str(Path(p)) for p in json.loads(saved.read_text()).get("data", [])]
+    if used != [str(Path(p)) for p in data]:
+        raise FileExistsError(
+            f"[train-world-model] {world_model} was trained on {used}, and this run's world "
+            f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
+            "it) to train it again, or rerun with the options that made it"
         )
-    return {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(folder)}}
 
 
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
@@ -325,9 +299,13 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         split_by_outcome(rollouts, split)
     failures = split / "failures"
     report["collect-rollouts"] = {"out": str(rollouts), "failures": failures.exists()}
-    rollout_args = _rollout_policy(
+    rollout_args = train_rollout_policy(
         cfg, base_args, rollouts, out / "rollout-policy", reasoner_args, progress
     )
+    imagined = collect_rollout_policy_episodes(
+        cfg, rollout_args, out / "rollout-policy-episodes", progress
+    )
+    report["collect-rollout-policy-episodes"] = {"out": None if imagined is None else str(imagined)}
 
     prior = out / "prior"
     if (prior / "prior.safetensors").exists():
@@ -359,12 +337,14 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             f"states of {scored['episodes']} base-policy episodes ({scored['successes']} "
             f"successful) {scored['auroc']:.3f} -> {value}"
         )
+    world_model_data = (demos, rollouts) + ((imagined,) if imagined is not None else ())
     if (world_model / "model.safetensors").exists():
+        _check_trained_on(world_model, world_model_data)
         print(f"[train-world-model] {world_model} exists, skipping")
     else:
         info = train_world_model(
             TrainWorldModelConfig(
-                data=(demos, failures) if failures.exists() else (demos,),
+                data=world_model_data,
                 out=world_model,
                 steps=cfg.world_model_steps,
             ),

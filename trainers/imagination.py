@@ -1,0 +1,130 @@
+"""The pipeline's stages for the horizon search's imagination around a base that sees
+the camera (the visuomotor BC, LeRobot's ACT).
+
+Neither world model renders the images such a base reads, so inside them a state policy
+distilled from the base's own rollouts acts in its place (``train-rollout-policy``). The
+search's look-ahead then runs that rollout policy for ``R`` steps in the learned world
+model, and the model's success head says whether a correction reaches success. The
+states the rollout policy visits are not the demonstrations' nor quite the base's:
+``collect-rollout-policy-episodes`` collects the rollout policy's own episodes in the
+simulator (it reads the state alone, so the env does not render and the episodes are
+cheap), and the world model trains on them as well. On the main table's development
+layouts (BENCHMARKS.md section 5, "Around BC") the world model that also saw 200 such
+episodes fixed 7 and broke 1 of 40 layouts with predicted success, against 4 / 1 without.
+
+Example:
+    >>> from vlar_torchrl.trainers.imagination import rollout_policy_options
+    >>> rollout_policy_options("runs/main/rollout-policy")
+    {'rollout_policy': 'visuomotor', 'rollout_policy_args': {'path': 'runs/main/rollout-policy'}}
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from vlar_torchrl.components.base_policy import BasePolicySpec
+from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
+from vlar_torchrl.policies.visuomotor import VisuomotorConfig
+
+from .collect import CollectConfig, collect
+from .policy import TrainPolicyConfig, train_policy
+
+__all__ = [
+    "ROLLOUT_POLICY_SEED_OFFSET",
+    "collect_rollout_policy_episodes",
+    "reads_frames",
+    "rollout_policy_options",
+    "train_rollout_policy",
+]
+
+#: the rollout policy's episodes are on layouts ``seed + 32000`` on: unseen in the
+#: demonstrations (``seed`` on), the base's rollouts (``seed + 30000`` on) and the
+#: evaluations (``seed + 20000`` on, 50 per task in the main table)
+ROLLOUT_POLICY_SEED_OFFSET = 32_000
+
+
+def reads_frames(policy: str, base_args: dict) -> bool:
+    """Whether the base policy sees the camera (its factory asks the env to render)."""
+    return bool(BasePolicySpec(policy=policy, args=base_args).env_requirements().get("render"))
+
+
+def rollout_policy_options(folder) -> dict:
+    """The reasoner options that run the rollout policy saved in ``folder``."""
+    return {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(folder)}}
+
+
+def train_rollout_policy(
+    cfg, base_args: dict, rollouts: Path, folder: Path, reasoner_args: dict, progress
+) -> dict:
+    """Train (or keep) the state rollout policy of a base that sees the camera under the
+    horizon search; returns the reasoner options that use it (``{}`` when none is
+    needed). ``cfg`` is the :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`."""
+    planner = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).planner_name()
+    frames = reads_frames(cfg.base_policy, base_args)
+    if not frames or planner != "horizon":
+        why = planner if frames else "the base reads no images"
+        print(f"[train-rollout-policy] not needed ({why})")
+        return {}
+    if (folder / "model.safetensors").exists():
+        print(f"[train-rollout-policy] {folder} exists, skipping")
+        return rollout_policy_options(folder)
+    try:
+        info = train_policy(
+            TrainPolicyConfig(
+                data=(rollouts,),
+                out=folder,
+                steps=cfg.rollout_policy_steps,
+                seed=cfg.seed,
+                policy=VisuomotorConfig(use_image=False, chunk_size=1),
+            ),
+            progress=progress,
+        )
+    except ValueError as err:  # too few rollouts to hold any out
+        raise ValueError(
+            f"[train-rollout-policy] {err} (the base's rollouts in {rollouts}): raise "
+            "rollouts_per_task, or run the paper preset (reasoner_args "
+            '\'{"planner": "paper"}\')'
+        ) from err
+    print(
+        f"[train-rollout-policy] held-out error against the base's own actions "
+        f"{info['val_action_mse']:.4f} (their mean {info['val_action_mse_mean_baseline']:.4f})"
+        f" -> {folder}"
+    )
+    return rollout_policy_options(folder)
+
+
+def collect_rollout_policy_episodes(cfg, rollout_args: dict, out: Path, progress) -> Path | None:
+    """Collect (or keep) ``cfg.rollout_policy_episodes_per_task`` episodes per task of the
+    rollout policy in ``rollout_args`` into ``out``, on an env that does not render; the
+    dataset's folder, or ``None`` when there is no rollout policy or none are asked for."""
+    if not rollout_args or cfg.rollout_policy_episodes_per_task == 0:
+        why = "no rollout policy" if not rollout_args else "rollout_policy_episodes_per_task 0"
+        print(f"[collect-rollout-policy-episodes] not needed ({why})")
+        return None
+    if (out / "meta" / "info.json").exists():
+        print(f"[collect-rollout-policy-episodes] {out} exists, skipping")
+        return out
+    info = collect(
+        CollectConfig(
+            suite=cfg.suite,
+            policy=rollout_args["rollout_policy"],
+            policy_args=json.dumps(rollout_args["rollout_policy_args"], sort_keys=True),
+            keep="all",
+            episodes_per_task=cfg.rollout_policy_episodes_per_task,
+            max_attempts=1,
+            out=out,
+            seed=cfg.seed + ROLLOUT_POLICY_SEED_OFFSET,
+            num_envs=cfg.num_envs,
+            benchmark=cfg.benchmark,
+            env=cfg.env_config(render=False),
+        ),
+        progress=progress,
+    )
+    tried = sum(t["tried"] for t in info["tasks"])
+    rate = sum(t["success_rate"] * t["tried"] for t in info["tasks"]) / max(1, tried)
+    print(
+        f"[collect-rollout-policy-episodes] {info['episodes']} episodes of the rollout policy "
+        f"({rate:.0%} successful), {info['frames']} frames -> {out}"
+    )
+    return out
