@@ -125,6 +125,46 @@ def _lerobot(task: str, env=None, *, path: str | None = None, **options):
 
 _lerobot.env_requirements = {"render": True}  # LeRobot's visuomotor policies see the camera
 
+
+def _held_correction(task: str, env=None, *, policy: str, policy_args: dict | None = None, **opts):
+    """The registered ``policy`` (built with ``policy_args``) with the horizon search's
+    held corrections added (``scale``, ``hold``, ``period``, ``rate``, ``dims``,
+    ``seed``: :class:`~vlar_torchrl.policies.held_correction.HeldCorrection`): episodes
+    of the search's branches, for a world model to learn them."""
+    from .held_correction import HeldCorrection
+
+    inner = load_policy_factory(policy)
+    check_policy_args(inner, policy_args or {}, policy)
+    return HeldCorrection(inner(task, env, **(policy_args or {})), **opts)
+
+
+def _held_correction_env_requirements(kwargs: dict) -> dict:
+    """What the wrapped policy needs."""
+    required = getattr(load_policy_factory(kwargs.get("policy", "expert")), "env_requirements", {})
+    return (required(kwargs.get("policy_args") or {}) if callable(required) else required) or {}
+
+
+def _check_held_correction_args(kwargs: dict) -> None:
+    """The wrapped policy (``policy``, ``policy_args``) and the corrections' options."""
+    import types
+
+    if "policy" not in kwargs:
+        raise ValueError(
+            "policy 'held-correction' needs 'policy': the registered policy it corrects "
+            '(e.g. {"policy": "visuomotor", "policy_args": {"path": ...}})'
+        )
+    inner = load_policy_factory(kwargs["policy"])
+    check_policy_args(inner, kwargs.get("policy_args") or {}, kwargs["policy"])
+    options = {k: v for k, v in kwargs.items() if k not in ("policy", "policy_args")}
+    corrections = types.SimpleNamespace(
+        forwards_to="vlar_torchrl.policies.held_correction:HeldCorrection"
+    )
+    check_policy_args(corrections, options, "held-correction")
+
+
+_held_correction.env_requirements = _held_correction_env_requirements
+_held_correction.check_args = _check_held_correction_args
+
 #: what the reasoner needs from the evaluation env (the runner switches it on): exact
 #: states for its simulator world model
 REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
@@ -167,6 +207,7 @@ POLICIES: dict[str, PolicyFactory] = {
     "reasoner": _reasoner,
     "visuomotor": _visuomotor,
     "lerobot": _lerobot,
+    "held-correction": _held_correction,
 }
 
 
