@@ -6,7 +6,10 @@ search has something to correct), feeds it the actions really taken, and prints 
 episode outcome (failed, succeeded) and per ``k`` in (1, H, H + R) of the horizon search's
 defaults: the open-loop MSE of the state, the MSE of copying the start state, their
 ratio (below 1: the model is worth having), the ensemble's mean disagreement and the
-Spearman correlation of disagreement with error over the starts (its calibration).
+Spearman correlation of disagreement with error over the starts (its calibration), and
+whether the model's success head says what really happened: the share of starts whose
+episode reached success within k steps (``reach``), the share the model said did
+(``said``), its recall and precision.
 See :func:`vlar_torchrl.world_models.kstep.kstep_errors`.
 
     python bench/world_model_kstep.py --world-model runs/main/world_model \\
@@ -45,12 +48,17 @@ def padded_episodes(cols: dict, success: torch.Tensor | None = None):
     state_dim, action_dim = cols["observation.state"].shape[1], cols["action"].shape[1]
     states, actions = torch.zeros(len(rows), t, state_dim), torch.zeros(len(rows), t, action_dim)
     outcome = torch.zeros(len(rows), dtype=torch.bool)
+    reached = torch.zeros(len(rows), t, dtype=torch.bool)
     for i, r in enumerate(rows):
         states[i, : len(r)] = cols["observation.state"][r]
         actions[i, : len(r)] = cols["action"][r]
         if success is not None:
             outcome[i] = bool(success[r].any())
-    trajectories = TensorDict({STATE: states, "action": actions}, [len(rows), t])
+            reached[i, : len(r)] = success[r]
+    data = {STATE: states, "action": actions}
+    if success is not None:
+        data["success"] = reached  # after each step's action, for the success agreement
+    trajectories = TensorDict(data, [len(rows), t])
     return trajectories, lengths, outcome
 
 
@@ -70,6 +78,14 @@ def parse_dims(text: str | None) -> list[int] | None:
             raise SystemExit(f"--dims: {part!r} is not a START:STOP range (e.g. 0:7)")
         dims.extend(range(int(start), int(stop)))
     return dims
+
+
+def _success_columns(success: dict | None) -> str:
+    """Real and predicted success within k, the model's recall and precision."""
+    if success is None:
+        return ""
+    cells = [success[key] for key in ("real", "predicted", "recall", "precision")]
+    return "".join(" " + ("-" if x is None else format(x, ">6.2f")) for x in cells)
 
 
 def main() -> None:
@@ -98,7 +114,9 @@ def main() -> None:
         f"k = {ks}; at most {args.max_starts} starts per group"
     )
     header = f"{'episodes':>9} {'k':>4} {'starts':>7} {'mse':>10} {'copy mse':>10} {'ratio':>7}"
-    print(header + f" {'spread':>8} {'calib':>6}")
+    print(
+        header + f" {'spread':>8} {'calib':>6} {'reach':>6} {'said':>6} {'recall':>6} {'prec':>6}"
+    )
     table = []
     for name, pick in (("failed", ~outcome), ("succeeded", outcome)):
         if not bool(pick.any()):
@@ -120,6 +138,7 @@ def main() -> None:
                 f"{name:>9} {k:>4} {row['starts']:>7} {row['mse']:>10.3g} "
                 f"{row['copy_last_mse']:>10.3g} {fmt(row['ratio'], '>7.3f')} "
                 f"{fmt(row['spread'], '>8.3g')} {fmt(row['calibration'], '>6.2f')}"
+                + _success_columns(row["success"])
             )
     if args.out:
         with open(args.out, "w") as f:

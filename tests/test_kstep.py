@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from vlar_torchrl.world_models.kstep import kstep_errors, spearman
@@ -81,3 +81,48 @@ def test_spearman():
     assert spearman(torch.tensor([1.0, 1.0, 2.0]), torch.tensor([1.0, 2.0, 3.0])) == pytest.approx(
         0.8660254, rel=1e-6
     )
+
+
+class _ShiftWithSuccess(_Shift):
+    """The shift model, saying success wherever the first state dim passes 1."""
+
+    out_keys = _Shift.out_keys + ["success"]
+
+    def forward(self, td):
+        td = super().forward(td)
+        return td.set("success", td.get(STATE)[..., :1] > 1.0)
+
+
+class _SuccessModel(_ShiftModel):
+    def __init__(self):
+        super().__init__()
+        self.world_model = _ShiftWithSuccess()
+        self.observation_spec["success"] = Categorical(2, shape=(1,), dtype=torch.bool)
+
+
+def test_success_agreement_counts_what_the_model_said_against_what_happened():
+    # one episode climbs past 1 in dim 0 (really: drift 0.1 per step), one stays below
+    n, t = 2, 10
+    states = torch.zeros(n, t, 3)
+    states[0, :, 0] = torch.arange(t) * DRIFT + 0.55  # passes 1 after step 4 (state 5)
+    states[1, :, 0] = -5.0
+    actions = torch.zeros(n, t, 3)
+    actions[1, :, 0] = 1.0  # the model thinks episode 1 climbs by 1 per step: it never does
+    real = states[..., 0] > 1.0
+    success = torch.zeros(n, t, dtype=torch.bool)
+    success[:, :-1] = real[:, 1:]  # the success after each step's action
+    trajectories = TensorDict({STATE: states, "action": actions, "success": success}, [n, t])
+    rows = kstep_errors(_SuccessModel(), trajectories, ks=(1, 3))
+    # starts 0..6 of each episode; within 3 steps episode 0 really succeeds from starts 2..6
+    # (5 of 7); the model (no drift, no action) keeps the start state, past 1 from start 5
+    # on (2 of them); episode 1 never really succeeds, and the model (+1 per step from -5)
+    # does not reach 1 within 3 steps either
+    three = rows[3]["success"]
+    assert three["real"] == pytest.approx(5 / 14) and three["predicted"] == pytest.approx(2 / 14)
+    assert three["recall"] == pytest.approx(2 / 5) and three["precision"] == 1.0
+    assert three["agreement"] == pytest.approx(11 / 14)
+    assert rows[1]["success"]["real"] == pytest.approx(3 / 14)  # starts 4, 5, 6 of episode 0
+    # a model or trajectories without success: no success row
+    assert kstep_errors(_ShiftModel(), trajectories, ks=(1,))[1]["success"] is None
+    plain = kstep_errors(_SuccessModel(), trajectories.exclude("success"), ks=(1,))
+    assert plain[1]["success"] is None

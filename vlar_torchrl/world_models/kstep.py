@@ -13,7 +13,13 @@ For each ``k`` it reports the mean squared error over the starts and state dims
 a model worth its cost beats it), and, where the model writes a per-dim spread of its
 prediction (the state ensemble's ``("observation", "state_std")``), the mean spread and
 the Spearman correlation between spread and error over the starts (``calibration``: a
-disagreement that ranks the starts by their error the way it should is near 1).
+disagreement that ranks the starts by their error the way it should is near 1). Where
+the trajectories hold the real ``"success"`` after each step and the model predicts one,
+it also reports whether the model's imagined outcome matches the real one: from each
+start, did the episode reach success within ``k`` steps, and did the model say so
+(``success``: the share of starts that really did, that the model said did, the model's
+recall and precision, and their agreement). That is what the horizon search reads from
+a world model when its value is predicted success.
 
 Examples:
     >>> import torch
@@ -55,6 +61,19 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 @torch.no_grad()
+def _agreement(real: torch.Tensor, predicted: torch.Tensor) -> dict:
+    """Shares of ``real`` and ``predicted`` successes, recall, precision and agreement."""
+    both = float((real & predicted).sum())
+    return {
+        "real": float(real.float().mean()),
+        "predicted": float(predicted.float().mean()),
+        "recall": both / float(real.sum()) if bool(real.any()) else None,
+        "precision": both / float(predicted.sum()) if bool(predicted.any()) else None,
+        "agreement": float((real == predicted).float().mean()),
+    }
+
+
+@torch.no_grad()
 def kstep_errors(
     world_model: ModelBasedEnvBase,
     trajectories: TensorDictBase,
@@ -63,6 +82,7 @@ def kstep_errors(
     lengths: torch.Tensor | None = None,
     state_key: NestedKey = STATE,
     std_key: NestedKey = STATE_STD,
+    success_key: NestedKey = "success",
     reset_keys: Sequence[NestedKey] | None = None,
     dims: Sequence[int] | None = None,
     max_starts: int | None = None,
@@ -80,14 +100,19 @@ def kstep_errors(
             ``None``: all ``T``.
         state_key: the state compared (and given to ``reset`` with the ``reset_keys``).
         std_key: the model's per-dim spread of its prediction, if it writes one.
+        success_key: the real success after each step in ``trajectories`` (``[N, T]`` or
+            ``[N, T, 1]``) and the model's predicted one; compared where both exist.
         reset_keys: what ``reset`` reads at a start (default: ``state_key`` only).
         dims: the state dims compared (``None``: all).
         max_starts: at most this many starts, drawn with ``seed`` (``None``: all).
         progress: a progress bar over the steps.
 
     Returns:
-        ``{k: {"mse", "copy_last_mse", "ratio", "starts", "spread", "calibration"}}``
-        (``spread`` and ``calibration`` are ``None`` without ``std_key``).
+        ``{k: {"mse", "copy_last_mse", "ratio", "starts", "spread", "calibration",
+        "success"}}`` (``spread`` and ``calibration`` are ``None`` without ``std_key``;
+        ``success`` is ``None`` without a real or a predicted success, else ``{"real",
+        "predicted", "recall", "precision", "agreement"}``, recall and precision ``None``
+        where nothing really, or nothing predicted, reached success).
     """
     ks = sorted({int(k) for k in ks})
     if not ks or ks[0] < 1:
@@ -120,10 +145,19 @@ def kstep_errors(
     keys = list(reset_keys or [state_key])
     roots = trajectories[episode, step].select(*keys).clone()
     td = world_model.reset(roots)
+    real_success = None
+    if success_key in trajectories.keys(True):
+        real_success = trajectories.get(success_key).reshape(n, t).bool()
+    real_hit = torch.zeros(len(starts), dtype=torch.bool)
+    predicted_hit = torch.zeros(len(starts), dtype=torch.bool)
     out = {}
     for j in tqdm(range(1, horizon + 1), desc="k-step", disable=not progress):
         td.set("action", trajectories.get("action")[episode, step + j - 1])
         td = world_model.step(td)["next"]
+        predicts = success_key in td.keys(True)
+        if real_success is not None and predicts:
+            real_hit |= real_success[episode, step + j - 1]
+            predicted_hit |= td.get(success_key).reshape(-1).bool().cpu()
         if j not in ks:
             continue
         real = states[episode, step + j][:, select]
@@ -142,5 +176,8 @@ def kstep_errors(
             spread = td.get(std_key).double()[:, select].mean(-1)
             row["spread"] = float(spread.mean())
             row["calibration"] = spearman(spread, error)
+        row["success"] = (
+            _agreement(real_hit, predicted_hit) if real_success is not None and predicts else None
+        )
         out[j] = row
     return out
