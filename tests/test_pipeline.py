@@ -56,6 +56,14 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert imagined["episode_index"].unique().numel() == 2
     info = json.loads((out / "rollout-policy-episodes" / "meta" / "info.json").read_text())
     assert "observation.image" not in info["features"]
+    # with the search's own held corrections: its scale, H = 2 of every H + R = 4 steps
+    collected = json.loads(
+        (out / "rollout-policy-episodes" / "vlar" / "collect-000.json").read_text()
+    )
+    assert collected["config"]["policy"] == "held-correction"
+    held = json.loads(collected["config"]["policy_args"])
+    assert held["policy_args"] == {"path": str(out / "rollout-policy")}
+    assert (held["hold"], held["period"], held["rate"], held["scale"]) == (2, 4, 0.5, 0.5)
     trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
     names = ("demos", "rollouts", "rollout-policy-episodes")
     assert trained_on["data"] == [str(out / name) for name in names]
@@ -120,6 +128,8 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert "paired eval-reasoner-oracle" in result
     assert "simulator+oracle" in (second / "report" / "report.md").read_text()
     assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
+    with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
+        replace(cfg, rollout_policy_correction_rate=1.5)
     with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):
         replace(cfg, skip=("eval-base",))
     with pytest.raises(ValueError, match="eval-reasoner-oracle.*cannot be skipped"):

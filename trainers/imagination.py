@@ -8,9 +8,12 @@ model, and the model's success head says whether a correction reaches success. T
 states the rollout policy visits are not the demonstrations' nor quite the base's:
 ``collect-rollout-policy-episodes`` collects the rollout policy's own episodes in the
 simulator (it reads the state alone, so the env does not render and the episodes are
-cheap), and the world model trains on them as well. On the main table's development
-layouts (BENCHMARKS.md section 5, "Around BC") the world model that also saw 200 such
-episodes fixed 7 and broke 1 of 40 layouts with predicted success, against 4 / 1 without.
+cheap), with the search's own held corrections added on a share of its periods
+(:class:`~vlar_torchrl.policies.held_correction.HeldCorrection`: the branches the search
+imagines, played in the simulator), and the world model trains on them as well.
+On the main table's development layouts (BENCHMARKS.md section 5, "Around BC") the world
+model that also saw 200 episodes of the rollout policy fixed 7 and broke 1 of 40 layouts
+with predicted success, against 4 / 1 without.
 
 Example:
     >>> from vlar_torchrl.trainers.imagination import rollout_policy_options
@@ -33,6 +36,7 @@ from .policy import TrainPolicyConfig, train_policy
 __all__ = [
     "ROLLOUT_POLICY_SEED_OFFSET",
     "collect_rollout_policy_episodes",
+    "correction_options",
     "reads_frames",
     "rollout_policy_options",
     "train_rollout_policy",
@@ -94,10 +98,28 @@ def train_rollout_policy(
     return rollout_policy_options(folder)
 
 
-def collect_rollout_policy_episodes(cfg, rollout_args: dict, out: Path, progress) -> Path | None:
+def correction_options(reasoner_args: dict, rate: float) -> dict:
+    """The :class:`~vlar_torchrl.policies.held_correction.HeldCorrection` options that
+    mimic the horizon search of ``reasoner_args``: its first scale, held ``horizon``
+    steps of every ``horizon + continuation``, in its corrected dims, at ``rate``."""
+    _, horizon, _ = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).options()
+    return {
+        "scale": float(horizon.scales[0]),
+        "hold": int(horizon.horizon),
+        "period": int(horizon.horizon + horizon.continuation),
+        "rate": float(rate),
+        "dims": list(horizon.correction_dims),
+    }
+
+
+def collect_rollout_policy_episodes(
+    cfg, rollout_args: dict, reasoner_args: dict, out: Path, progress
+) -> Path | None:
     """Collect (or keep) ``cfg.rollout_policy_episodes_per_task`` episodes per task of the
-    rollout policy in ``rollout_args`` into ``out``, on an env that does not render; the
-    dataset's folder, or ``None`` when there is no rollout policy or none are asked for."""
+    rollout policy in ``rollout_args`` into ``out``, on an env that does not render, with
+    the search's held corrections on a ``cfg.rollout_policy_correction_rate`` share of
+    its periods; the dataset's folder, or ``None`` when there is no rollout policy or
+    none are asked for."""
     if not rollout_args or cfg.rollout_policy_episodes_per_task == 0:
         why = "no rollout policy" if not rollout_args else "rollout_policy_episodes_per_task 0"
         print(f"[collect-rollout-policy-episodes] not needed ({why})")
@@ -105,11 +127,16 @@ def collect_rollout_policy_episodes(cfg, rollout_args: dict, out: Path, progress
     if (out / "meta" / "info.json").exists():
         print(f"[collect-rollout-policy-episodes] {out} exists, skipping")
         return out
+    policy, policy_args = rollout_args["rollout_policy"], rollout_args["rollout_policy_args"]
+    if cfg.rollout_policy_correction_rate > 0:
+        options = correction_options(reasoner_args, cfg.rollout_policy_correction_rate)
+        policy_args = {"policy": policy, "policy_args": policy_args, **options}
+        policy = "held-correction"
     info = collect(
         CollectConfig(
             suite=cfg.suite,
-            policy=rollout_args["rollout_policy"],
-            policy_args=json.dumps(rollout_args["rollout_policy_args"], sort_keys=True),
+            policy=policy,
+            policy_args=json.dumps(policy_args, sort_keys=True),
             keep="all",
             episodes_per_task=cfg.rollout_policy_episodes_per_task,
             max_attempts=1,

@@ -75,6 +75,11 @@ class PipelineConfig:
             task in the simulator (it reads the state alone: the env does not render),
             added to the world model's training data: the states the search's
             look-ahead visits (:mod:`vlar_torchrl.trainers.imagination`). 0: none.
+        rollout_policy_correction_rate: the share of those episodes' periods (``horizon
+            + continuation`` steps of the reasoner's horizon search) that get one of the
+            search's held corrections (its first scale, in its corrected dims, held
+            ``horizon`` steps): the branches it compares, played in the simulator. 0:
+            the rollout policy alone.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -116,6 +121,7 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
+    rollout_policy_correction_rate: float = 0.5
     value_target: Literal["progress", "outcome"] = "progress"
     # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
     # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
@@ -131,6 +137,16 @@ class PipelineConfig:
     skip: tuple[str, ...] = ()
 
     def __post_init__(self):
+        if self.rollout_policy_episodes_per_task < 0:
+            raise ValueError(
+                "rollout_policy_episodes_per_task must be >= 0, got "
+                f"{self.rollout_policy_episodes_per_task}"
+            )
+        if not 0.0 <= self.rollout_policy_correction_rate <= 1.0:
+            raise ValueError(
+                "rollout_policy_correction_rate must be in [0, 1], got "
+                f"{self.rollout_policy_correction_rate}"
+            )
         evaluations = [s for s in self.all_stages() if s.startswith("eval-")]
         unknown = [s for s in self.skip if s not in evaluations or s == "eval-base"]
         if unknown:
@@ -303,7 +319,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         cfg, base_args, rollouts, out / "rollout-policy", reasoner_args, progress
     )
     imagined = collect_rollout_policy_episodes(
-        cfg, rollout_args, out / "rollout-policy-episodes", progress
+        cfg, rollout_args, reasoner_args, out / "rollout-policy-episodes", progress
     )
     report["collect-rollout-policy-episodes"] = {"out": None if imagined is None else str(imagined)}
 
