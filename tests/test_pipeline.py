@@ -25,6 +25,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         max_steps=30,
         rollout_policy_steps=30,
         rollout_policy_episodes_per_task=2,
+        rollout_policy_correction_rate=0.5,
         # the horizon search, tiny: the visuomotor base reads images no world model here
         # renders, so a state policy distilled from its rollouts acts in its place
         reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),

@@ -121,7 +121,9 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
-    rollout_policy_correction_rate: float = 0.5
+    # 0.5 lowered the world model's success recall and broke more than it fixed on the
+    # development layouts (BENCHMARKS.md section 5): off by default
+    rollout_policy_correction_rate: float = 0.0
     value_target: Literal["progress", "outcome"] = "progress"
     # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
     # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
