@@ -54,7 +54,14 @@ def test_the_registry_lists_each_kinds_names():
         "value": ("latent", "oracle", "progress", "success"),
         "planner": ("best-of-n", "cem", "horizon", "mppi", "paper"),
         "proposal": ("gaussian", "kde"),
-        "base_policy": ("drifting-expert", "expert", "lerobot", "reasoner", "visuomotor"),
+        "base_policy": (
+            "drifting-expert",
+            "expert",
+            "held-correction",
+            "lerobot",
+            "reasoner",
+            "visuomotor",
+        ),
     }
     assert PlannerSpec.get_choice_class("horizon") is HorizonPlannerSpec
     with pytest.raises(ValueError, match="unknown planner 'mcst': choose one of best-of-n"):
