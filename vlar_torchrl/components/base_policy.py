@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from vlar_torchrl.policies.registry import POLICIES, load_policy_factory
+from vlar_torchrl.policies.registry import POLICIES, factory_env_requirements, load_policy_factory
 
 __all__ = ["BasePolicySpec"]
 
@@ -42,10 +42,7 @@ class BasePolicySpec:
 
     def env_requirements(self) -> dict:
         """What the base policy's factory declares it needs from the env."""
-        required = getattr(self.factory(), "env_requirements", None) or {}
-        if callable(required):
-            required = required(self.args)
-        return dict(required)
+        return factory_env_requirements(self.factory(), self.args)
 
     def build(self, task: str, env=None):
         return self.factory()(task, env, **self.args)

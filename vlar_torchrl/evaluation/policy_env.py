@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from vlar_torchrl.policies.registry import factory_env_requirements
+
 __all__ = ["policy_env_config"]
 
 
@@ -26,9 +28,7 @@ def policy_env_config(env, factory, kwargs: dict | None = None):
     ``factory.env_requirements`` is a dict of env config fields, or a function of the
     factory's ``kwargs`` returning one (a wrapper whose needs depend on the policy it
     wraps); a field the env config lacks is a ``ValueError`` naming it."""
-    required = getattr(factory, "env_requirements", None) or {}
-    if callable(required):
-        required = required(kwargs or {})
+    required = factory_env_requirements(factory, kwargs)
     unknown = set(required) - {f.name for f in dataclasses.fields(env)}
     if unknown:
         raise ValueError(

@@ -41,6 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from vlar_torchrl.search import counter_rng
+from vlar_torchrl.search.corrections import direction_corrections
 
 __all__ = ["HeldCorrection"]
 
@@ -108,15 +109,16 @@ class HeldCorrection(TensorDictModuleBase):
         """``[N, width]`` corrections of episodes ``episode_seed`` ``[N]`` at steps ``[N]``."""
         if max(self.dims) >= width:
             raise ValueError(f"dims {self.dims} do not fit an action of width {width}")
-        draw = step // self.period
-        keys = counter_rng.stream_key(episode_seed, self.seed, draw)
-        u = counter_rng.normal(keys, (len(self.dims),))
-        u = u / u.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        keys = counter_rng.stream_key(episode_seed, self.seed, step // self.period)
+        mask = torch.zeros(width, dtype=torch.bool)
+        mask[list(self.dims)] = True
+        # the search's own draw: child 1 of direction_corrections around no correction
+        c = direction_corrections(
+            keys, torch.zeros(keys.shape[0], width), 2, dims=mask, scales=(self.scale,)
+        )[:, 1]
         on = counter_rng.uniform(counter_rng.stream_key(keys, 1), (1,))[:, 0] < self.rate
         on = on & (step % self.period < self.hold)
-        out = torch.zeros(episode_seed.shape[0], width)
-        out[:, list(self.dims)] = u * self.scale * on[:, None].float()
-        return out
+        return c * on[:, None].float()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         for key in (EPISODE_SEED, STEP_COUNT):

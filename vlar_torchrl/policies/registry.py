@@ -30,6 +30,7 @@ __all__ = [
     "PolicyFactory",
     "check_factory_signature",
     "check_policy_args",
+    "factory_env_requirements",
     "inline_options",
     "load_policy_factory",
     "parse_json_object",
@@ -138,10 +139,20 @@ def _held_correction(task: str, env=None, *, policy: str, policy_args: dict | No
     return HeldCorrection(inner(task, env, **(policy_args or {})), **opts)
 
 
+def factory_env_requirements(factory: PolicyFactory, kwargs: dict | None = None) -> dict:
+    """What ``factory`` declares it needs from the env: its ``env_requirements``, a dict
+    of env config fields or a function of the factory's ``kwargs`` returning one (a
+    wrapper whose needs depend on the policy it wraps); ``{}`` when it declares none."""
+    required = getattr(factory, "env_requirements", None) or {}
+    if callable(required):
+        required = required(kwargs or {})
+    return dict(required or {})
+
+
 def _held_correction_env_requirements(kwargs: dict) -> dict:
     """What the wrapped policy needs."""
-    required = getattr(load_policy_factory(kwargs.get("policy", "expert")), "env_requirements", {})
-    return (required(kwargs.get("policy_args") or {}) if callable(required) else required) or {}
+    inner = load_policy_factory(kwargs.get("policy", "expert"))
+    return factory_env_requirements(inner, kwargs.get("policy_args"))
 
 
 def _check_held_correction_args(kwargs: dict) -> None:
@@ -182,9 +193,7 @@ def reasoner_env_requirements(kwargs: dict) -> dict:
     """What the reasoner needs (exact states, and camera frames when its world model or
     value reads them) and what its base policy needs."""
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
-    required = getattr(base, "env_requirements", None) or {}
-    if callable(required):
-        required = required(kwargs.get("base_args") or {})
+    required = factory_env_requirements(base, kwargs.get("base_args"))
     frames = any(reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
     return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
 

@@ -60,7 +60,6 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((ra * rb).sum()) / denominator if denominator > 0 else float("nan")
 
 
-@torch.no_grad()
 def _agreement(real: torch.Tensor, predicted: torch.Tensor) -> dict:
     """Shares of ``real`` and ``predicted`` successes, recall, precision and agreement."""
     both = float((real & predicted).sum())
