@@ -30,17 +30,19 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+from tensordict import NonTensorStack, TensorDict  # noqa: E402
 
 from vlar_torchrl.data import read_columns  # noqa: E402
 from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 from vlar_torchrl.world_models import StateEnsembleWorldModel  # noqa: E402
 from vlar_torchrl.world_models.kstep import STATE, kstep_errors  # noqa: E402
+from vlar_torchrl.world_models.state_ensemble import INSTRUCTION  # noqa: E402
 
 
 def padded_episodes(cols: dict, success: torch.Tensor | None = None):
-    """``[N, T]`` trajectories of states and actions from the rows of ``read_columns``,
-    their lengths, and each episode's outcome (any ``next.success``)."""
+    """``[N, T]`` trajectories of states, actions and each episode's instruction (under
+    ``"language_instruction"``, which a task-conditioned model reads) from the rows of
+    ``read_columns``, their lengths, and each episode's outcome (any ``next.success``)."""
     episodes = torch.unique(cols["episode_index"])
     rows = [torch.nonzero(cols["episode_index"] == e).flatten() for e in episodes]
     lengths = torch.tensor([len(r) for r in rows])
@@ -59,6 +61,8 @@ def padded_episodes(cols: dict, success: torch.Tensor | None = None):
     if success is not None:
         data["success"] = reached  # after each step's action, for the success agreement
     trajectories = TensorDict(data, [len(rows), t])
+    names = [cols["tasks"][int(cols["task_index"][r[0]])] for r in rows]
+    trajectories[INSTRUCTION] = NonTensorStack.from_list([[name] * t for name in names])
     return trajectories, lengths, outcome
 
 
@@ -97,6 +101,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dims", default=None, help='"positions" or START:STOP,... ranges')
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument(
+        "--by-task", action="store_true", help="one group per task and outcome (not per outcome)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     defaults = HorizonConfig()
@@ -109,16 +116,28 @@ def main() -> None:
     model = StateEnsembleWorldModel.from_pretrained(args.world_model)
     cols = read_columns(args.rollouts, ["observation.state", "action", "next.success"])
     trajectories, lengths, outcome = padded_episodes(cols, cols["next.success"].flatten() > 0)
+    # a task-conditioned model reads each episode's instruction at reset
+    reset_keys = [STATE] + ([INSTRUCTION] if model.config.tasks is not None else [])
+    groups = [("failed", ~outcome), ("succeeded", outcome)]
+    if args.by_task:
+        names = trajectories[:, 0].get(INSTRUCTION).tolist()
+        groups = [
+            (f"{task[:24]} {label}", torch.tensor([n == task for n in names]) & pick)
+            for task in dict.fromkeys(names)
+            for label, pick in groups
+        ]
+    width = max(9, *(len(name) for name, _ in groups))
     print(
         f"{len(lengths)} episodes ({int(outcome.sum())} succeeded), {int(lengths.sum())} steps; "
         f"k = {ks}; at most {args.max_starts} starts per group"
     )
-    header = f"{'episodes':>9} {'k':>4} {'starts':>7} {'mse':>10} {'copy mse':>10} {'ratio':>7}"
+    header = f"{'episodes':>{width}} {'k':>4} {'starts':>7} {'mse':>10} {'copy mse':>10}"
+    header += f" {'ratio':>7}"
     print(
         header + f" {'spread':>8} {'calib':>6} {'reach':>6} {'said':>6} {'recall':>6} {'prec':>6}"
     )
     table = []
-    for name, pick in (("failed", ~outcome), ("succeeded", outcome)):
+    for name, pick in groups:
         if not bool(pick.any()):
             continue
         rows = kstep_errors(
@@ -130,12 +149,13 @@ def main() -> None:
             dims=dims,
             seed=args.seed,
             progress=True,
+            reset_keys=reset_keys,
         )
         for k, row in rows.items():
             table.append({"episodes": name, "k": k, **row})
             fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
             print(
-                f"{name:>9} {k:>4} {row['starts']:>7} {row['mse']:>10.3g} "
+                f"{name:>{width}} {k:>4} {row['starts']:>7} {row['mse']:>10.3g} "
                 f"{row['copy_last_mse']:>10.3g} {fmt(row['ratio'], '>7.3f')} "
                 f"{fmt(row['spread'], '>8.3g')} {fmt(row['calibration'], '>6.2f')}"
                 + _success_columns(row["success"])

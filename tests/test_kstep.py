@@ -126,3 +126,27 @@ def test_success_agreement_counts_what_the_model_said_against_what_happened():
     assert kstep_errors(_ShiftModel(), trajectories, ks=(1,))[1]["success"] is None
     plain = kstep_errors(_SuccessModel(), trajectories.exclude("success"), ks=(1,))
     assert plain[1]["success"] is None
+
+
+def test_kstep_of_a_task_conditioned_model_reads_each_starts_instruction():
+    from tensordict import NonTensorStack
+
+    from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+
+    torch.manual_seed(0)
+    cfg = StateEnsembleConfig(state_dim=3, action_dim=3, hidden=8, tasks=("left", "right"))
+    model = StateEnsembleWorldModel(cfg)
+    trajectories, _, _ = _trajectories()
+    names = ["left", "right", "right", "left"]
+    keys = [STATE, "language_instruction"]
+    with pytest.raises(KeyError, match="language_instruction"):
+        kstep_errors(model, trajectories, [1, 2], reset_keys=keys)
+    trajectories["language_instruction"] = NonTensorStack.from_list([[n] * 12 for n in names])
+    rows = kstep_errors(model, trajectories, [1, 2], reset_keys=keys)
+    # the same starts under the other task's instruction: another model output, other errors
+    swapped = trajectories.clone()
+    other = ["right", "left", "left", "right"]
+    swapped["language_instruction"] = NonTensorStack.from_list([[n] * 12 for n in other])
+    again = kstep_errors(model, swapped, [1, 2], reset_keys=keys)
+    assert rows[1]["copy_last_mse"] == again[1]["copy_last_mse"]
+    assert rows[1]["mse"] != again[1]["mse"]

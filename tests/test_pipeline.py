@@ -68,6 +68,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
     names = ("demos", "rollouts", "rollout-policy-episodes")
     assert trained_on["data"] == [str(out / name) for name in names]
+    assert trained_on["per_task"] is True  # conditioned on the task
     # every evaluation, the expert's reference row included, ran the same layouts
     stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
     seeds = {json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in stages}
@@ -98,6 +99,12 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     # a world model trained on other data is not silently reused: the run names it
     with pytest.raises(FileExistsError, match="world-model was trained on .*move"):
         run_pipeline(replace(cfg, rollout_policy_episodes_per_task=0), progress=False)
+    # nor one trained task-blind (as before the option) where this run's is per task
+    saved = out / "world-model" / "train_world_model_config.json"
+    saved.write_text(json.dumps({k: v for k, v in trained_on.items() if k != "per_task"}))
+    with pytest.raises(FileExistsError, match="trained task-blind"):
+        run_pipeline(cfg, progress=False)
+    saved.write_text(json.dumps(trained_on))
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
+from tensordict import NonTensorStack, TensorDict
+from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
@@ -27,13 +28,14 @@ def demos(tmp_path_factory):
 
 
 def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
-    cfg = TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm", steps=400)
+    cfg = TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm", steps=400, per_task=False)
     info = train_world_model(cfg, progress=False)
     assert info["val_mse_1"] < info["val_mse_1_copy_last"]
     assert info["val_mse_5"] < info["val_mse_5_copy_last"]
     model = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
     again = train_world_model(
-        TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm2", steps=400), progress=False
+        TrainWorldModelConfig(data=(demos,), out=tmp_path / "wm2", steps=400, per_task=False),
+        progress=False,
     )
     assert again["val_mse_1"] == info["val_mse_1"]  # seeded
     td = TensorDict(
@@ -49,7 +51,11 @@ def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
 
 def test_chunked_model_and_bad_input(demos, tmp_path):
     cfg = TrainWorldModelConfig(
-        data=(demos,), out=tmp_path / "c", steps=100, model=StateEnsembleConfig(chunk_size=3)
+        data=(demos,),
+        out=tmp_path / "c",
+        steps=100,
+        model=StateEnsembleConfig(chunk_size=3),
+        per_task=False,
     )
     info = train_world_model(cfg, progress=False)
     model = StateEnsembleWorldModel.from_pretrained(info["out"])
@@ -64,6 +70,63 @@ def test_chunked_model_and_bad_input(demos, tmp_path):
     )
     with pytest.raises(ValueError, match="state-dim"):
         train_world_model(bad, progress=False)
+
+
+def _instructions(*names):
+    return NonTensorStack(*names)
+
+
+def test_task_conditioned_model_reads_the_instruction(demos, tmp_path):
+    info = train_world_model(
+        TrainWorldModelConfig(data=(demos,), out=tmp_path / "task", steps=200), progress=False
+    )
+    assert info["val_mse_1"] < info["val_mse_1_copy_last"]
+    model = StateEnsembleWorldModel.from_pretrained(info["out"])
+    tasks = model.config.tasks
+    assert len(tasks) == 2 and all(isinstance(t, str) for t in tasks)  # reach and push
+    state = torch.randn(3, 39) * 0.1 + torch.tensor([0.0, 0.6, 0.2] * 13)
+    td = TensorDict({("observation", "state"): state, "action": torch.rand(3, 4) * 2 - 1}, [3])
+    with pytest.raises(KeyError, match="language_instruction"):
+        model.step(td.clone())
+    with pytest.raises(KeyError, match="language_instruction"):
+        model.reset(td.select(("observation", "state")))
+    first, second = td.clone(), td.clone()
+    first["language_instruction"] = _instructions(tasks[0], tasks[0], tasks[1])
+    second["language_instruction"] = _instructions(tasks[1], tasks[0], tasks[1])
+    a, b = model.step(first)["next"], model.step(second)["next"]
+    # the one-hot is an input: the row whose task changed predicts another next state
+    diff = (a["observation", "state"] - b["observation", "state"]).abs().sum(-1)
+    assert diff[0] > 0 and diff[1:].eq(0).all()
+    assert list(a["language_instruction"]) == [tasks[0], tasks[0], tasks[1]]
+    bad = td.clone()
+    bad["language_instruction"] = _instructions(tasks[0], "Fly to the moon", tasks[1])
+    with pytest.raises(ValueError, match="Fly to the moon"):
+        model.step(bad)
+    # reset passes the instruction through, and TorchRL's own checks and rollouts run
+    roots = first.select(("observation", "state"), "language_instruction")
+    assert list(model.reset(roots)["language_instruction"]) == list(first["language_instruction"])
+    model.set_initial_states(roots)
+    check_env_specs(model)
+    assert model.rollout(3).batch_size == (3,)
+    # the same trained as task-blind reads no instruction
+    blind = train_world_model(
+        TrainWorldModelConfig(data=(demos,), out=tmp_path / "blind", steps=50, per_task=False),
+        progress=False,
+    )
+    blind = StateEnsembleWorldModel.from_pretrained(blind["out"])
+    assert blind.config.tasks is None
+    assert model.ensemble.config.input_dim == blind.ensemble.config.input_dim + 2
+    # given tasks must hold the data's
+    with pytest.raises(ValueError, match="model.tasks"):
+        train_world_model(
+            TrainWorldModelConfig(
+                data=(demos,), out=tmp_path / "few", model=StateEnsembleConfig(tasks=(tasks[0],))
+            ),
+            progress=False,
+        )
+    assert not (tmp_path / "few").exists()
+    with pytest.raises(ValueError, match="distinct"):
+        StateEnsembleConfig(tasks=("a", "a")).validate()
 
 
 def test_reasoner_runs_on_learned_world_model_and_value(demos, tmp_path):

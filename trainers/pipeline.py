@@ -62,6 +62,8 @@ class PipelineConfig:
         policy_steps: behaviour-cloning steps of the visuomotor base policy.
         value_steps: training steps of the progress value.
         world_model_steps: training steps of the state world model.
+        world_model_per_task: the state world model is conditioned on the task (the
+            instruction's one-hot; ``False``: task-blind, as before).
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -118,6 +120,7 @@ class PipelineConfig:
     policy_steps: int = 3000
     value_steps: int = 3000
     world_model_steps: int = 5000
+    world_model_per_task: bool = True
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
@@ -213,17 +216,26 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     return result["overall"]
 
 
-def _check_trained_on(world_model: Path, data: tuple) -> None:
-    """Refuse to reuse a world model trained on other data than this run would use."""
+def _check_trained_on(world_model: Path, data: tuple, per_task: bool = True) -> None:
+    """Refuse to reuse a world model trained on other data than this run would use, or
+    task-blind where this run's is conditioned on the task (or the other way round)."""
     saved = world_model / "train_world_model_config.json"
     if not saved.exists():
         return
-    used = [str(Path(p)) for p in json.loads(saved.read_text()).get("data", [])]
+    trained = json.loads(saved.read_text())
+    used = [str(Path(p)) for p in trained.get("data", [])]
     if used != [str(Path(p)) for p in data]:
         raise FileExistsError(
             f"[train-world-model] {world_model} was trained on {used}, and this run's world "
             f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
             "it) to train it again, or rerun with the options that made it"
+        )
+    # models trained before the option existed are task-blind
+    if bool(trained.get("per_task", False)) != per_task:
+        made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
+        raise FileExistsError(
+            f"[train-world-model] {world_model} was trained {made}, and this run's world "
+            f"model is {wanted}: move {world_model} aside (or delete it) to train it again"
         )
 
 
@@ -357,7 +369,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         )
     world_model_data = (demos, rollouts) + ((imagined,) if imagined is not None else ())
     if (world_model / "model.safetensors").exists():
-        _check_trained_on(world_model, world_model_data)
+        _check_trained_on(world_model, world_model_data, cfg.world_model_per_task)
         print(f"[train-world-model] {world_model} exists, skipping")
     else:
         info = train_world_model(
@@ -365,6 +377,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 data=world_model_data,
                 out=world_model,
                 steps=cfg.world_model_steps,
+                per_task=cfg.world_model_per_task,
             ),
             progress=progress,
         )

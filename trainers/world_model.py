@@ -1,8 +1,9 @@
 """Train the state world model (an MLP ensemble) on LeRobot demonstrations, and score it.
 
 Transitions ``(s_t, a_t .. a_{t+H-1}) -> (s_{t+H}, success_{t+H})`` are cut inside each
-episode; episodes are split into train and held-out sets (seeded). Each member sees its
-own bootstrap of the training batch. Held-out 1-step and 5-step (open loop, the model
+episode (with ``per_task``, each with its episode's task, one-hot in the input);
+episodes are split into train and held-out sets (seeded). Each member sees its own
+bootstrap of the training batch. Held-out 1-step and 5-step (open loop, the model
 fed its own predictions) state errors are reported next to the copy-the-last-state
 baseline. Runs write into ``<out>.partial``, checkpoint, and resume (see
 :mod:`vlar_torchrl.trainers.run_dir`).
@@ -16,7 +17,7 @@ Examples:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -43,12 +44,18 @@ class TrainWorldModelConfig(TrainingOptions):
         out: the folder of the trained model (must not exist, unless resuming).
         model: the ensemble's architecture (its ``chunk_size`` is the H of a step).
         steps: optimiser steps.
+        per_task: condition the model on the task: ``model.tasks`` becomes the datasets'
+            instructions (or, when given, must hold all of them). On the main table's data
+            this cuts the world model's error where the search uses it, e.g. 11.6x to
+            0.26x copying's 24-step error on button-press (BENCHMARKS.md, section 5).
+            ``False``: a task-blind model.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
     out: Path = Path("runs/world-model")
     model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
     steps: int = 5000
+    per_task: bool = True
 
     def validate(self) -> None:
         self.model.validate()
@@ -65,19 +72,34 @@ def _transitions(state, action, episode, horizon: int):
 
 
 def rollout_errors(
-    model: StateEnsembleWorldModel, state, action, episode, steps: int
+    model: StateEnsembleWorldModel, state, action, episode, steps: int, task=None
 ) -> tuple[float, float]:
     """Mean squared error of the model's ``steps``-step open-loop prediction, and of
-    copying the last state, over every start with ``steps`` actions left in its episode."""
+    copying the last state, over every start with ``steps`` actions left in its episode
+    (``task``: each row's task index, for a task-conditioned model)."""
     h = model.config.chunk_size or 1
     t, _ = _transitions(state, action, episode, steps * h)
     s = state[t]
     with torch.no_grad():
         for i in range(steps):
             a = torch.stack([action[t + i * h + j] for j in range(h)], 1)
-            s, _, _ = model.ensemble(s, a)
+            s, _, _ = model.ensemble(s, a, None if task is None else task[t])
     target = state[t + steps * h]
     return float(((s - target) ** 2).mean()), float(((state[t] - target) ** 2).mean())
+
+
+def _with_tasks(mc: StateEnsembleConfig, cols: dict):
+    """The model config conditioned on the data's tasks, and each row's index in them."""
+    names = list(cols["tasks"])
+    tasks = tuple(mc.tasks) if mc.tasks is not None else tuple(names)
+    missing = [name for name in names if name not in tasks]
+    if missing:
+        raise ValueError(
+            f"the data has tasks {missing} that --model.tasks does not list {list(tasks)}: "
+            "leave --model.tasks unset (the data's tasks are used) or add them"
+        )
+    index = torch.tensor([tasks.index(name) for name in names], dtype=torch.long)
+    return replace(mc, tasks=tasks), index[cols["task_index"].long().reshape(-1)]
 
 
 def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
@@ -89,6 +111,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     state, action = cols["observation.state"], cols["action"]
     success, episode = cols["next.success"].reshape(-1) > 0.5, cols["episode_index"]
     mc = cfg.model
+    task = None
+    if cfg.per_task:
+        mc, task = _with_tasks(mc, cols)
     if state.shape[1] != mc.state_dim or action.shape[1] != mc.action_dim:
         raise ValueError(
             f"the dataset has states of {state.shape[1]} and actions of {action.shape[1]} "
@@ -107,7 +132,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     torch.manual_seed(cfg.seed)
     model = StateEnsembleWorldModel(mc)
     ens = model.ensemble
-    inputs = torch.cat([state[t_train], a_train.reshape(a_train.shape[0], -1)], -1)
+    inputs = ens.inputs(state[t_train], a_train, None if task is None else task[t_train])
     ens.input_mean.copy_(inputs.mean(0))
     ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
     ens.delta_mean.copy_(delta.mean(0))
@@ -137,8 +162,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
 
     def errors(rows: torch.Tensor) -> dict:
         sv, av, ev = state[rows], action[rows], episode[rows]
-        m1, c1 = rollout_errors(model, sv, av, ev, 1)
-        m5, c5 = rollout_errors(model, sv, av, ev, 5)
+        tv = None if task is None else task[rows]
+        m1, c1 = rollout_errors(model, sv, av, ev, 1, tv)
+        m5, c5 = rollout_errors(model, sv, av, ev, 5, tv)
         return {
             "val_mse_1": m1,
             "val_mse_1_copy_last": c1,

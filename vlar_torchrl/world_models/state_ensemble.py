@@ -6,6 +6,12 @@ their disagreement is kept as ``("observation", "state_std")`` (a measure of how
 query is from the training data). Members are evaluated together as batched matrix
 products over an ensemble dim, never one by one.
 
+With ``tasks`` (the instructions it was trained on), the model is conditioned on the
+task: a one-hot of the step's ``"language_instruction"`` joins its input. Meta-World's
+reach, push and pick-place share one arena and one state layout, and whether a state is a
+success depends on the task (the hand at the goal, or the puck): a task-blind success head
+cannot tell them apart (BENCHMARKS.md, section 5).
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -24,10 +30,10 @@ import math
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from vlar_torchrl.checks import check_device
@@ -39,6 +45,9 @@ __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
 STATE = ("observation", "state")
 STATE_STD = ("observation", "state_std")
+#: the key of the instruction a task-conditioned model reads (the envs' and the LeRobot
+#: policies' key for the task string)
+INSTRUCTION = "language_instruction"
 
 
 @dataclass
@@ -53,6 +62,8 @@ class StateEnsembleConfig:
         hidden: width of each member's hidden layers.
         layers: hidden layers per member.
         success_threshold: predicted success probability at which a branch ends.
+        tasks: the instructions the model is conditioned on, in the order of its one-hot
+            input (``None``: task-blind, no instruction read).
     """
 
     state_dim: int = 39
@@ -62,6 +73,11 @@ class StateEnsembleConfig:
     hidden: int = 256
     layers: int = 2
     success_threshold: float = 0.5
+    tasks: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.tasks is not None and not isinstance(self.tasks, str):
+            self.tasks = tuple(self.tasks)  # a JSON list when loaded
 
     def validate(self) -> None:
         for name in ("state_dim", "action_dim", "members", "hidden", "layers"):
@@ -71,10 +87,26 @@ class StateEnsembleConfig:
             raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
         if not 0.0 < self.success_threshold < 1.0:
             raise ValueError(f"success_threshold must be in (0, 1), got {self.success_threshold}")
+        if self.tasks is not None:
+            tasks = self.tasks
+            if (
+                isinstance(tasks, str)
+                or not tasks
+                or not all(isinstance(t, str) and t for t in tasks)
+                or len(set(tasks)) != len(tasks)
+            ):
+                raise ValueError(
+                    f"tasks must be a non-empty list of distinct instruction strings (or None "
+                    f"for a task-blind model), got {tasks!r}"
+                )
+
+    @property
+    def num_tasks(self) -> int:
+        return 0 if self.tasks is None else len(self.tasks)
 
     @property
     def input_dim(self) -> int:
-        return self.state_dim + self.action_dim * (self.chunk_size or 1)
+        return self.state_dim + self.action_dim * (self.chunk_size or 1) + self.num_tasks
 
 
 class _EnsembleLinear(nn.Module):
@@ -117,13 +149,75 @@ class StateEnsemble(nn.Module):
         out = self.out(x)
         return out[..., :-1], out[..., -1]
 
-    def members_forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
-        """:meth:`member_outputs` of ``state`` ``[N, S]`` and ``action`` ``[N, ...]``."""
-        return self.member_outputs(torch.cat([state, action.reshape(action.shape[0], -1)], -1))
+    def task_index(self, instructions) -> torch.LongTensor:
+        """The index in ``config.tasks`` of each of ``instructions`` (a list of strings,
+        or a tensordict ``NonTensorData`` / ``NonTensorStack``), as ``[N]``."""
+        tasks = self.config.tasks
+        if tasks is None:
+            raise ValueError("this world model is task-blind (config.tasks is None)")
+        if isinstance(instructions, NonTensorData):
+            instructions = [instructions.data]
+        elif isinstance(instructions, NonTensorStack):
+            instructions = instructions.tolist()
+        elif isinstance(instructions, str):
+            instructions = [instructions]
+        flat = []
 
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple:
+        def walk(x):
+            if isinstance(x, (list, tuple)):
+                for y in x:
+                    walk(y)
+            else:
+                flat.append(x)
+
+        walk(instructions)
+        lookup = self._task_ids
+        unknown = sorted({str(x) for x in flat if x not in lookup})
+        if unknown:
+            known = "\n  ".join(tasks)
+            raise ValueError(
+                f"unknown instruction(s) {unknown}; this world model was trained on "
+                f"{len(tasks)} task(s):\n  {known}\ntrain it on data of the task (vlar train "
+                "world-model --data ...), or train a task-blind one (--no-per-task)"
+            )
+        return torch.tensor([lookup[x] for x in flat], dtype=torch.long)
+
+    @property
+    def _task_ids(self) -> dict:
+        return {t: i for i, t in enumerate(self.config.tasks or ())}
+
+    def inputs(
+        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The raw input ``[N, in]``: the state, the flat action and, for a task-conditioned
+        model, the one-hot of ``task`` ``[N]`` (indices in ``config.tasks``)."""
+        parts = [state, action.reshape(action.shape[0], -1)]
+        if self.config.tasks is not None:
+            if task is None:
+                raise ValueError(
+                    "this world model is conditioned on the task: pass each row's task index "
+                    f"(of {list(self.config.tasks)}), or give the step its {INSTRUCTION!r}"
+                )
+            task = torch.as_tensor(task, device=state.device).reshape(-1).long()
+            if task.shape[0] == 1 and state.shape[0] != 1:
+                task = task.expand(state.shape[0])
+            if task.shape[0] != state.shape[0]:
+                raise ValueError(f"{task.shape[0]} task indices for {state.shape[0]} states")
+            parts.append(nn.functional.one_hot(task, self.config.num_tasks).to(state.dtype))
+        return torch.cat(parts, -1)
+
+    def members_forward(
+        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+    ) -> tuple:
+        """:meth:`member_outputs` of ``state`` ``[N, S]``, ``action`` ``[N, ...]`` and, for
+        a task-conditioned model, ``task`` ``[N]``."""
+        return self.member_outputs(self.inputs(state, action, task))
+
+    def forward(
+        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+    ) -> tuple:
         """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``."""
-        delta, logit = self.members_forward(state, action)
+        delta, logit = self.members_forward(state, action, task)
         nxt = state + delta * self.delta_std + self.delta_mean
         return nxt.mean(0), nxt.std(0, correction=0), torch.sigmoid(logit).mean(0)
 
@@ -132,7 +226,7 @@ class _Transition(TensorDictModuleBase):
     def __init__(self, ensemble: StateEnsemble):
         super().__init__()
         self.ensemble = ensemble
-        self.in_keys = [STATE, "action"]
+        self.in_keys = [STATE, "action"] + ([INSTRUCTION] if ensemble.config.tasks else [])
         self.out_keys = [STATE, STATE_STD, "success", "reward", "done", "terminated", "truncated"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -148,7 +242,17 @@ class _Transition(TensorDictModuleBase):
                 f"'action' must have shape [*batch, {', '.join(map(str, shape))}], got "
                 f"{tuple(td.get('action').shape)}"
             )
-        nxt, std, p_success = self.ensemble(state, action)
+        task = None
+        if cfg.tasks is not None:
+            instruction = td.get(INSTRUCTION, None)
+            if instruction is None:
+                raise KeyError(
+                    f"this world model is conditioned on the task: the step needs "
+                    f"{INSTRUCTION!r} (one of {list(cfg.tasks)}); reset it from states that "
+                    "hold it"
+                )
+            task = self.ensemble.task_index(instruction)
+        nxt, std, p_success = self.ensemble(state, action, task)
         success = (p_success >= cfg.success_threshold).reshape(*batch, 1)
         td.set(STATE, nxt.reshape(*batch, cfg.state_dim))
         td.set(STATE_STD, std.reshape(*batch, cfg.state_dim))
@@ -174,6 +278,10 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     :class:`~vlar_torchrl.world_models.initial_states.InitialStates`; also
     :meth:`set_initial_states` on a loaded model), seeded by ``set_seed``, so that
     ``check_env_specs`` and ``rollout`` work as on any TorchRL env.
+
+    A task-conditioned model (``config.tasks``) also reads ``"language_instruction"`` at
+    reset and at every step, and passes it through unchanged (an observation the search
+    carries along a branch, as it does for the rollout policy).
     """
 
     pretrained_format = "vlar_torchrl.StateEnsembleWorldModel"
@@ -196,6 +304,8 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
             ),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
+        if config.tasks is not None:  # passed through unchanged, as the envs give it
+            self.observation_spec[INSTRUCTION] = NonTensor(shape=(), example_data=config.tasks[0])
         shape = (
             (config.action_dim,)
             if config.chunk_size is None
@@ -217,7 +327,14 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
 
     def _reset(self, tensordict=None, **kwargs):
         tensordict = self._roots(tensordict, STATE, "the states to start from under " + str(STATE))
-        out = tensordict.select(STATE).clone()
+        keys = [STATE] + ([INSTRUCTION] if self.config.tasks is not None else [])
+        missing = [key for key in keys if key not in tensordict.keys(True, True)]
+        if missing:
+            raise KeyError(
+                f"this world model is conditioned on the task: reset needs {missing} besides "
+                f"the states (one of {list(self.config.tasks)})"
+            )
+        out = tensordict.select(*keys).clone()
         out.set(STATE_STD, torch.zeros_like(out.get(STATE)))
         out.set("success", torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool))
         out.update(self.full_done_spec.zero(tensordict.batch_size))
