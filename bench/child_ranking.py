@@ -26,7 +26,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+from tensordict import NonTensorStack, TensorDict  # noqa: E402
 from torchrl.data import NonTensor  # noqa: E402
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env, resolve_tasks  # noqa
 
@@ -110,6 +110,9 @@ def measure(task, args) -> dict:
         v_sim = value(sim_next.clone())["state_value"].reshape(r, k)
         wm_in = roots_td.select(STATE).unsqueeze(1).expand(r, k).clone()
         wm_in.set("action", children)
+        if learned.config.tasks is not None:  # a task-conditioned model reads the instruction
+            names = instruction.tolist() if hasattr(instruction, "tolist") else [instruction] * r
+            wm_in["language_instruction"] = NonTensorStack.from_list([[n] * k for n in names])
         wm_next = learned.step(wm_in).get("next")
         v_wm = value(wm_next.clone())["state_value"].reshape(r, k)
         true_state, pred_state = sim_next.get(STATE), wm_next.get(STATE)

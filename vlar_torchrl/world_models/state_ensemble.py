@@ -9,8 +9,8 @@ products over an ensemble dim, never one by one.
 With ``tasks`` (the instructions it was trained on), the model is conditioned on the
 task: a one-hot of the step's ``"language_instruction"`` joins its input. Meta-World's
 reach, push and pick-place share one arena and one state layout, and whether a state is a
-success depends on the task (the hand at the goal, or the puck): a task-blind success head
-cannot tell them apart (BENCHMARKS.md, section 5).
+success depends on the task (the hand at the goal, or the puck), which the state alone
+does not say.
 
 Examples:
     >>> import torch
