@@ -129,6 +129,8 @@ class StateEnsemble(nn.Module):
         super().__init__()
         config.validate()
         self.config = config
+        #: instruction -> index in ``config.tasks`` (built once: every step looks it up)
+        self._task_ids = {t: i for i, t in enumerate(config.tasks or ())}
         e, width = config.members, config.hidden
         dims = [config.input_dim] + [width] * config.layers
         self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
@@ -181,10 +183,6 @@ class StateEnsemble(nn.Module):
                 "world-model --data ...), or train a task-blind one (--no-per-task)"
             )
         return torch.tensor([lookup[x] for x in flat], dtype=torch.long)
-
-    @property
-    def _task_ids(self) -> dict:
-        return {t: i for i, t in enumerate(self.config.tasks or ())}
 
     def inputs(
         self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
