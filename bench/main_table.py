@@ -139,6 +139,7 @@ def run(args: argparse.Namespace) -> None:
         world_model_steps=args.world_model_steps,
         rollouts_per_task=args.rollouts_per_task,
         rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
+        search_episodes_per_task=args.search_episodes_per_task,
         reasoner_args=args.reasoner_args,
         eval_oracle=args.oracle,
         skip=tuple(args.skip),
@@ -193,6 +194,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=int,
         default=25,
         help="the rollout policy's episodes per task, for the world model",
+    )
+    p.add_argument(
+        "--search-episodes-per-task",
+        type=int,
+        default=0,
+        help="the reasoner's own episodes per task (learned world model), for the world "
+        "model's second training (the pipeline's search_episodes_per_task)",
     )
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))

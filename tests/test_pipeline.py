@@ -118,8 +118,11 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         out=second,
         eval_oracle=True,
         skip=("eval-reasoner", "eval-reasoner-learned"),
+        search_episodes_per_task=1,  # the search's own episodes train the world model too
     )
     assert shared.stages[-2:] == ("eval-base", "eval-reasoner-oracle")
+    assert "collect-search-episodes" in shared.stages and "retrain-world-model" in shared.stages
+    assert "retrain-world-model" not in cfg.stages
     assert cfg.stages[-1] != shared.stages[-1]
     first = run_pipeline(shared, progress=False)
     assert not (second / "eval-reasoner").exists() and "eval-reasoner-learned" not in first
@@ -128,6 +131,21 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert (second / "eval-reasoner" / "results.json").is_file()
     assert (second / "eval-reasoner-learned" / "results.json").is_file()
     assert not (second / "demos").exists() and not (second / "eval-expert").exists()
+    # the reasoner's own episode, searched with the first world model, on layouts of its own
+    searched = json.loads((second / "search-episodes" / "vlar" / "collect-000.json").read_text())
+    assert searched["config"]["policy"] == "reasoner" and searched["config"]["seed"] == 38000
+    assert json.loads(searched["config"]["policy_args"])["world_model"] == str(
+        second / "world-model-first"
+    )
+    assert read_columns(second / "search-episodes", ["action"])["episode_index"].numel() == 30
+    retrained = json.loads((second / "world-model" / "train_world_model_config.json").read_text())
+    first_data = json.loads(
+        (second / "world-model-first" / "train_world_model_config.json").read_text()
+    )["data"]
+    assert retrained["data"] == [*first_data, str(second / "search-episodes")]
+    learned = json.loads((second / "eval-reasoner-learned" / "results.json").read_text())
+    learned_args = json.loads(learned["config"]["policy_args"])
+    assert learned_args["world_model"] == str(second / "world-model")
     assert "eval-expert" not in result and result["eval-base"]["episodes"] == 1
     oracle = json.loads((second / "eval-reasoner-oracle" / "results.json").read_text())
     oracle_args = json.loads(oracle["config"]["policy_args"])
@@ -136,6 +154,8 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert "paired eval-reasoner-oracle" in result
     assert "simulator+oracle" in (second / "report" / "report.md").read_text()
     assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
+    with pytest.raises(ValueError, match="search_episodes_per_task must be >= 0"):
+        replace(cfg, search_episodes_per_task=-1)
     with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
         replace(cfg, rollout_policy_correction_rate=1.5)
     with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):

@@ -8,7 +8,11 @@ from tensordict import NonTensorStack, TensorDict
 from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
 from vlar_torchrl.trainers.collect import CollectConfig, collect
-from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
+from vlar_torchrl.trainers.world_model import (
+    TrainWorldModelConfig,
+    _labelled_steps,
+    train_world_model,
+)
 
 from vlar_torchrl.policies import ScriptedExpert
 from vlar_torchrl.prior import KDEPrior
@@ -47,6 +51,39 @@ def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
     assert out["observation", "state_std"].shape == (3, 8, 39)
     with pytest.raises(FileExistsError):
         train_world_model(cfg, progress=False)
+    # the success head also learns from each episode's last step (no next state there):
+    # one more success label than transitions per training episode
+    train_episodes = 10 - info["val_episodes"]
+    assert info["train_success_labels"] == info["train_transitions"] + train_episodes
+    assert info["train_successes"] >= train_episodes
+
+
+def test_labelled_steps_keep_the_last_step_of_each_episode():
+    episode = torch.tensor([0, 0, 0, 1, 1, 2])
+    t, has_next = _labelled_steps(episode, 1)
+    assert t.tolist() == [0, 1, 2, 3, 4, 5]
+    assert has_next.tolist() == [True, True, False, True, False, False]
+    # a chunk of 2 actions: t and t + 1 in one episode; the next state t + 2 as well
+    t, has_next = _labelled_steps(episode, 2)
+    assert t.tolist() == [0, 1, 3]
+    assert has_next.tolist() == [True, False, False]
+
+
+def test_min_success_rule_takes_the_least_confident_member():
+    torch.manual_seed(0)
+    mean = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=5, action_dim=2))
+    least = StateEnsembleWorldModel(
+        StateEnsembleConfig(state_dim=5, action_dim=2, success_rule="min")
+    )
+    least.ensemble.load_state_dict(mean.ensemble.state_dict())
+    state, action = torch.randn(64, 5), torch.randn(64, 2)
+    _, _, p_mean = mean.ensemble(state, action)
+    _, _, p_min = least.ensemble(state, action)
+    logits = mean.ensemble.members_forward(state, action)[1]
+    assert torch.allclose(p_min, torch.sigmoid(logits).amin(0))
+    assert bool((p_min <= p_mean + 1e-7).all()) and bool((p_min < p_mean - 1e-4).any())
+    with pytest.raises(ValueError, match="success_rule"):
+        StateEnsembleConfig(success_rule="max").validate()
 
 
 def test_chunked_model_and_bad_input(demos, tmp_path):

@@ -39,6 +39,7 @@ from .collect import CollectConfig, collect, split_by_outcome
 from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
+from .search_episodes import collect_search_episodes
 from .value import TrainValueConfig, train_value
 from .world_model import TrainWorldModelConfig, train_world_model
 
@@ -82,6 +83,12 @@ class PipelineConfig:
             search's held corrections (its first scale, in its corrected dims, held
             ``horizon`` steps): the branches it compares, played in the simulator. 0:
             the rollout policy alone.
+        search_episodes_per_task: episodes of the reasoner itself, searching with the
+            learned world model and value (``reasoner_args``), collected per task on
+            training layouts (``seed + 38000`` on) once the world model is trained; the
+            world model is then trained again with them (``world-model``; the first one
+            stays in ``world-model-first``): the corrections the search chose, labelled by
+            what really followed (:mod:`vlar_torchrl.trainers.search_episodes`). 0: none.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -127,6 +134,7 @@ class PipelineConfig:
     # 0.5 lowered the world model's success recall and broke more than it fixed on the
     # development layouts (BENCHMARKS.md section 5): off by default
     rollout_policy_correction_rate: float = 0.0
+    search_episodes_per_task: int = 0
     value_target: Literal["progress", "outcome"] = "progress"
     # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
     # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
@@ -146,6 +154,10 @@ class PipelineConfig:
             raise ValueError(
                 "rollout_policy_episodes_per_task must be >= 0, got "
                 f"{self.rollout_policy_episodes_per_task}"
+            )
+        if self.search_episodes_per_task < 0:
+            raise ValueError(
+                f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
             )
         if not 0.0 <= self.rollout_policy_correction_rate <= 1.0:
             raise ValueError(
@@ -167,7 +179,7 @@ class PipelineConfig:
 
     def all_stages(self) -> tuple[str, ...]:
         """Every stage of the pipeline, ``skip`` aside."""
-        return (
+        learn = (
             "collect",
             "eval-expert",
             "train-policy",
@@ -177,10 +189,11 @@ class PipelineConfig:
             "fit-prior",
             "train-value",
             "train-world-model",
-            "eval-base",
-            "eval-reasoner",
-            "eval-reasoner-learned",
-        ) + (("eval-reasoner-oracle",) if self.eval_oracle else ())
+        )
+        if self.search_episodes_per_task:
+            learn += ("collect-search-episodes", "retrain-world-model")
+        evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
+        return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 
     def json_args(self, name: str) -> dict:
         return parse_json_object(getattr(self, name), name)
@@ -216,7 +229,9 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     return result["overall"]
 
 
-def _check_trained_on(world_model: Path, data: tuple, per_task: bool = True) -> None:
+def _check_trained_on(
+    world_model: Path, data: tuple, per_task: bool = True, stage: str = "train-world-model"
+) -> None:
     """Refuse to reuse a world model trained on other data than this run would use, or
     task-blind where this run's is conditioned on the task (or the other way round)."""
     saved = world_model / "train_world_model_config.json"
@@ -226,7 +241,7 @@ def _check_trained_on(world_model: Path, data: tuple, per_task: bool = True) -> 
     used = [str(Path(p)) for p in trained.get("data", [])]
     if used != [str(Path(p)) for p in data]:
         raise FileExistsError(
-            f"[train-world-model] {world_model} was trained on {used}, and this run's world "
+            f"[{stage}] {world_model} was trained on {used}, and this run's world "
             f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
             "it) to train it again, or rerun with the options that made it"
         )
@@ -234,8 +249,35 @@ def _check_trained_on(world_model: Path, data: tuple, per_task: bool = True) -> 
     if bool(trained.get("per_task", False)) != per_task:
         made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
         raise FileExistsError(
-            f"[train-world-model] {world_model} was trained {made}, and this run's world "
+            f"[{stage}] {world_model} was trained {made}, and this run's world "
             f"model is {wanted}: move {world_model} aside (or delete it) to train it again"
+        )
+
+
+def _train_world_model(
+    cfg: PipelineConfig, folder: Path, data: tuple, stage: str, progress: bool
+) -> None:
+    """Train the state world model on ``data`` into ``folder``, or keep the one there (if
+    it was trained on the same data, per task as this run asks)."""
+    if (folder / "model.safetensors").exists():
+        _check_trained_on(folder, data, cfg.world_model_per_task, stage)
+        print(f"[{stage}] {folder} exists, skipping")
+        return
+    info = train_world_model(
+        TrainWorldModelConfig(
+            data=data, out=folder, steps=cfg.world_model_steps, per_task=cfg.world_model_per_task
+        ),
+        progress=progress,
+    )
+    print(
+        f"[{stage}] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
+        f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} success labels of "
+        f"{info['train_success_labels']} -> {folder}"
+    )
+    for root, e in info.get("val_by_data", {}).items():
+        print(
+            f"[{stage}]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
+            f"(copy last {e['val_mse_5_copy_last']:.3g})"
         )
 
 
@@ -368,31 +410,6 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             f"successful) {scored['auroc']:.3f} -> {value}"
         )
     world_model_data = (demos, rollouts) + ((imagined,) if imagined is not None else ())
-    if (world_model / "model.safetensors").exists():
-        _check_trained_on(world_model, world_model_data, cfg.world_model_per_task)
-        print(f"[train-world-model] {world_model} exists, skipping")
-    else:
-        info = train_world_model(
-            TrainWorldModelConfig(
-                data=world_model_data,
-                out=world_model,
-                steps=cfg.world_model_steps,
-                per_task=cfg.world_model_per_task,
-            ),
-            progress=progress,
-        )
-        print(
-            f"[train-world-model] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
-            f"{info['val_mse_5_copy_last']:.3g}) -> {world_model}"
-        )
-        for root, e in info.get("val_by_data", {}).items():
-            print(
-                f"[train-world-model]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
-                f"(copy last {e['val_mse_5_copy_last']:.3g})"
-            )
-
-    # the base policy and the reasoners see the same layouts, unseen in the demonstrations
-    runs = {}
     common = {
         "prior": str(prior),
         "base": cfg.base_policy,
@@ -400,6 +417,22 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         "value": str(value),
         **rollout_args,
     }
+    if cfg.search_episodes_per_task:
+        first = out / "world-model-first"
+        _train_world_model(cfg, first, world_model_data, "train-world-model", progress)
+        searched = collect_search_episodes(
+            cfg,
+            {**common, "world_model": str(first), **reasoner_args},
+            out / "search-episodes",
+            progress,
+        )
+        world_model_data = world_model_data + (searched,)
+        _train_world_model(cfg, world_model, world_model_data, "retrain-world-model", progress)
+    else:
+        _train_world_model(cfg, world_model, world_model_data, "train-world-model", progress)
+
+    # the base policy and the reasoners see the same layouts, unseen in the demonstrations
+    runs = {}
     evaluations = [
         ("eval-base", cfg.base_policy, base_args),
         ("eval-reasoner", "reasoner", {**common, **reasoner_args}),

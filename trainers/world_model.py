@@ -1,7 +1,10 @@
 """Train the state world model (an MLP ensemble) on LeRobot demonstrations, and score it.
 
 Transitions ``(s_t, a_t .. a_{t+H-1}) -> (s_{t+H}, success_{t+H})`` are cut inside each
-episode (with ``per_task``, each with its episode's task, one-hot in the input);
+episode (with ``per_task``, each with its episode's task, one-hot in the input). The
+success head also learns from an episode's last step, whose next state the dataset does
+not hold but whose ``next.success`` it does: a rollout that ends at its first success
+(``steps_after_success`` 0) has its only success there.
 episodes are split into train and held-out sets (seeded). Each member sees its own
 bootstrap of the training batch. Held-out 1-step and 5-step (open loop, the model
 fed its own predictions) state errors are reported next to the copy-the-last-state
@@ -71,6 +74,18 @@ def _transitions(state, action, episode, horizon: int):
     return t, actions
 
 
+def _labelled_steps(episode, horizon: int):
+    """Indices t whose H actions ``t .. t+H-1`` lie in one episode (the success of the
+    step is known), and whether ``s_{t+H}`` does too (the state delta is known)."""
+    n = episode.shape[0]
+    t = torch.arange(max(0, n - horizon + 1))
+    t = t[episode[t] == episode[t + horizon - 1]]
+    nxt = t + horizon
+    has_next = nxt < n
+    has_next[has_next.clone()] = episode[nxt[has_next]] == episode[t[has_next]]
+    return t, has_next
+
+
 def rollout_errors(
     model: StateEnsembleWorldModel, state, action, episode, steps: int, task=None
 ) -> tuple[float, float]:
@@ -123,11 +138,20 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     h = mc.chunk_size or 1
     held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     train_rows = ~torch.isin(episode, held)
-    t, actions = _transitions(state, action, episode, h)
-    t_train, a_train = t[train_rows[t]], actions[train_rows[t]]
+    t, has_next = _labelled_steps(episode, h)
+    keep = train_rows[t]
+    t_train, has_next = t[keep], has_next[keep]
+    a_train = torch.stack([action[t_train + i] for i in range(h)], 1)
     # success of the step: any success among the H frames the chunk runs through
     hit = torch.stack([success[t_train + i] for i in range(h)], 1).any(1).float()
-    delta = state[t_train + h] - state[t_train]
+    # the state delta where the next state is in the episode (0 and masked out elsewhere)
+    nxt = torch.where(has_next, t_train + h, t_train)
+    delta = state[nxt] - state[t_train]
+    if not bool(has_next.any()):
+        raise ValueError(
+            f"no training episode has {h + 1} frames: nothing to learn the dynamics from "
+            "(collect longer episodes, or lower --model.chunk-size)"
+        )
 
     torch.manual_seed(cfg.seed)
     model = StateEnsembleWorldModel(mc)
@@ -135,9 +159,10 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     inputs = ens.inputs(state[t_train], a_train, None if task is None else task[t_train])
     ens.input_mean.copy_(inputs.mean(0))
     ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
-    ens.delta_mean.copy_(delta.mean(0))
-    ens.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+    ens.delta_mean.copy_(delta[has_next].mean(0))
+    ens.delta_std.copy_(delta[has_next].std(0).clamp_min(1e-6))
     target = (delta - ens.delta_mean) / ens.delta_std
+    weight = has_next.float()
     optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
 
@@ -145,7 +170,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         # one bootstrap batch per member: [E, batch]
         idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
         delta_pred, logit = ens.member_outputs(inputs[idx])
-        loss = torch.nn.functional.mse_loss(delta_pred, target[idx])
+        w = weight[idx]
+        squared = ((delta_pred - target[idx]) ** 2).mean(-1)
+        loss = (squared * w).sum() / w.sum().clamp_min(1.0)
         return loss + torch.nn.functional.binary_cross_entropy_with_logits(logit, hit[idx])
 
     run.fit(
@@ -174,7 +201,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
 
     metrics = {
         **errors(val),
-        "train_transitions": int(t_train.shape[0]),
+        "train_transitions": int(has_next.sum()),
+        "train_success_labels": int(t_train.shape[0]),
+        "train_successes": int(hit.sum()),
         "val_episodes": int(held.numel()),
         "seconds": time.perf_counter() - t0,
     }

@@ -48,6 +48,8 @@ STATE_STD = ("observation", "state_std")
 #: the key of the instruction a task-conditioned model reads (the envs' and the LeRobot
 #: policies' key for the task string)
 INSTRUCTION = "language_instruction"
+#: how the members' success probabilities combine (:attr:`StateEnsembleConfig.success_rule`)
+SUCCESS_RULES = ("mean", "min")
 
 
 @dataclass
@@ -62,6 +64,11 @@ class StateEnsembleConfig:
         hidden: width of each member's hidden layers.
         layers: hidden layers per member.
         success_threshold: predicted success probability at which a branch ends.
+        success_rule: how the members' success probabilities combine: ``"mean"`` (their
+            mean), or ``"min"`` (the least confident member's: success only where every
+            member predicts it). A search takes the best of many imagined branches, so
+            a head that is wrong on a few percent of them is wrong on the one it picks;
+            ``"min"`` trades recall for fewer false successes.
         tasks: the instructions the model is conditioned on, in the order of its one-hot
             input (``None``: task-blind, no instruction read).
     """
@@ -74,6 +81,7 @@ class StateEnsembleConfig:
     layers: int = 2
     success_threshold: float = 0.5
     tasks: tuple[str, ...] | None = None
+    success_rule: str = "mean"
 
     def __post_init__(self):
         if self.tasks is not None and not isinstance(self.tasks, str):
@@ -87,6 +95,10 @@ class StateEnsembleConfig:
             raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
         if not 0.0 < self.success_threshold < 1.0:
             raise ValueError(f"success_threshold must be in (0, 1), got {self.success_threshold}")
+        if self.success_rule not in SUCCESS_RULES:
+            raise ValueError(
+                f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
+            )
         if self.tasks is not None:
             tasks = self.tasks
             if (
@@ -214,10 +226,13 @@ class StateEnsemble(nn.Module):
     def forward(
         self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
     ) -> tuple:
-        """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``."""
+        """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``
+        (the members' mean, or their least, by ``config.success_rule``)."""
         delta, logit = self.members_forward(state, action, task)
         nxt = state + delta * self.delta_std + self.delta_mean
-        return nxt.mean(0), nxt.std(0, correction=0), torch.sigmoid(logit).mean(0)
+        p = torch.sigmoid(logit)
+        p = p.amin(0) if self.config.success_rule == "min" else p.mean(0)
+        return nxt.mean(0), nxt.std(0, correction=0), p
 
 
 class _Transition(TensorDictModuleBase):
