@@ -173,3 +173,16 @@ def test_the_bases_that_see_the_camera_get_a_rollout_policy():
 
     assert reads_frames("visuomotor", {"path": "x"}) and reads_frames("lerobot", {"path": "x"})
     assert not reads_frames("drifting-expert", {}) and not reads_frames("expert", {})
+
+
+def test_search_episodes_need_a_learned_world_model(tmp_path):
+    from types import SimpleNamespace
+
+    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
+
+    none = SimpleNamespace(search_episodes_per_task=0)
+    assert collect_search_episodes(none, {}, tmp_path / "s", progress=False) is None
+    some = SimpleNamespace(search_episodes_per_task=2)
+    with pytest.raises(ValueError, match="name no world_model"):
+        collect_search_episodes(some, {"prior": "p"}, tmp_path / "s", progress=False)
+    assert not (tmp_path / "s").exists()
