@@ -271,8 +271,8 @@ def _train_world_model(
     )
     print(
         f"[{stage}] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
-        f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} success labels of "
-        f"{info['train_success_labels']} -> {folder}"
+        f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} of "
+        f"{info['train_success_labels']} training steps end in success -> {folder}"
     )
     for root, e in info.get("val_by_data", {}).items():
         print(
