@@ -11,7 +11,9 @@ Stages, each skipped (or resumed) when run again, all under ``--out``:
    once per base policy, on the shared demonstrations: the behaviour-cloned visuomotor
    policy (trained there), then ACT; each fits the prior, trains the progress value and
    the state world model (on the demonstrations, its base policy's rollouts and the
-   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes), and
+   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes; then
+   again with ``--search-episodes-per-task`` episodes of the reasoner searching with the
+   first model, the pipeline's ``search_episodes_per_task``; 0: no second training), and
    evaluates the base policy, the reasoner on the simulator world model with the learned
    value, and the reasoner on the learned world model and value, on the same
    ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
@@ -198,7 +200,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--search-episodes-per-task",
         type=int,
-        default=0,
+        default=15,
         help="the reasoner's own episodes per task (learned world model), for the world "
         "model's second training (the pipeline's search_episodes_per_task)",
     )
