@@ -4,12 +4,11 @@ Transitions ``(s_t, a_t .. a_{t+H-1}) -> (s_{t+H}, success_{t+H})`` are cut insi
 episode (with ``per_task``, each with its episode's task, one-hot in the input). The
 success head also learns from an episode's last step, whose next state the dataset does
 not hold but whose ``next.success`` it does: a rollout that ends at its first success
-(``steps_after_success`` 0) has its only success there.
-episodes are split into train and held-out sets (seeded). Each member sees its own
-bootstrap of the training batch. Held-out 1-step and 5-step (open loop, the model
-fed its own predictions) state errors are reported next to the copy-the-last-state
-baseline. Runs write into ``<out>.partial``, checkpoint, and resume (see
-:mod:`vlar_torchrl.trainers.run_dir`).
+(``steps_after_success`` 0) has its only success there. Episodes are split into train
+and held-out sets (seeded). Each member sees its own bootstrap of the training batch.
+Held-out 1-step and 5-step (open loop, the model fed its own predictions) state errors
+are reported next to the copy-the-last-state baseline. Runs write into ``<out>.partial``,
+checkpoint, and resume (see :mod:`vlar_torchrl.trainers.run_dir`).
 
 Examples:
     >>> from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
