@@ -378,8 +378,14 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
     merged.rename(out)
     shutil.rmtree(staging)
     new_frames = sum(s["frames"] for s in stats)
+    tried = sum(s["tried"] for s in stats)
+    rated = all("success_rate" in s for s in stats)  # a policy's episodes, not the expert's
     return {
         "episodes": sum(s["episodes"] for s in stats),
+        # the share of the episodes tried that succeeded, over every task
+        "success_rate": (
+            sum(s["success_rate"] * s["tried"] for s in stats) / max(1, tried) if rated else None
+        ),
         "frames": new_frames,
         "seconds": seconds,
         "frames_per_second": new_frames / seconds if seconds else float("nan"),

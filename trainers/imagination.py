@@ -148,10 +148,8 @@ def collect_rollout_policy_episodes(
         ),
         progress=progress,
     )
-    tried = sum(t["tried"] for t in info["tasks"])
-    rate = sum(t["success_rate"] * t["tried"] for t in info["tasks"]) / max(1, tried)
     print(
         f"[collect-rollout-policy-episodes] {info['episodes']} episodes of the rollout policy "
-        f"({rate:.0%} successful), {info['frames']} frames -> {out}"
+        f"({info['success_rate']:.0%} successful), {info['frames']} frames -> {out}"
     )
     return out

@@ -360,12 +360,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             ),
             progress=progress,
         )
-        rate = sum(t["success_rate"] * t["tried"] for t in info["tasks"]) / max(
-            1, sum(t["tried"] for t in info["tasks"])
-        )
         print(
             f"[collect-rollouts] {info['episodes']} episodes of {cfg.base_policy} "
-            f"({rate:.0%} successful), {info['frames']} frames -> {rollouts}"
+            f"({info['success_rate']:.0%} successful), {info['frames']} frames -> {rollouts}"
         )
     if not split.exists():
         split_by_outcome(rollouts, split)

@@ -66,11 +66,9 @@ def collect_search_episodes(cfg, reasoner_args: dict, out: Path, progress: bool)
         ),
         progress=progress,
     )
-    tried = sum(t["tried"] for t in info["tasks"])
-    rate = sum(t["success_rate"] * t["tried"] for t in info["tasks"]) / max(1, tried)
     print(
         f"[collect-search-episodes] {info['episodes']} episodes of the reasoner on "
-        f"{reasoner_args['world_model']} ({rate:.0%} successful), {info['frames']} frames "
-        f"-> {out}"
+        f"{reasoner_args['world_model']} ({info['success_rate']:.0%} successful), "
+        f"{info['frames']} frames -> {out}"
     )
     return out

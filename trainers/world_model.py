@@ -80,8 +80,7 @@ def _labelled_steps(episode, horizon: int):
     t = torch.arange(max(0, n - horizon + 1))
     t = t[episode[t] == episode[t + horizon - 1]]
     nxt = t + horizon
-    has_next = nxt < n
-    has_next[has_next.clone()] = episode[nxt[has_next]] == episode[t[has_next]]
+    has_next = (nxt < n) & (episode[nxt.clamp(max=n - 1)] == episode[t])
     return t, has_next
 
 
