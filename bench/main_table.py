@@ -13,7 +13,8 @@ Stages, each skipped (or resumed) when run again, all under ``--out``:
    the state world model (on the demonstrations, its base policy's rollouts and the
    distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes; then
    again with ``--search-episodes-per-task`` episodes of the reasoner searching with the
-   first model, the pipeline's ``search_episodes_per_task``; 0: no second training), and
+   first model, the pipeline's ``search_episodes_per_task``; 0: no second training;
+   ``--search-rounds`` times, each round searching with the last round's model), and
    evaluates the base policy, the reasoner on the simulator world model with the learned
    value, and the reasoner on the learned world model and value, on the same
    ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
@@ -142,6 +143,7 @@ def run(args: argparse.Namespace) -> None:
         rollouts_per_task=args.rollouts_per_task,
         rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
         search_episodes_per_task=args.search_episodes_per_task,
+        search_rounds=args.search_rounds,
         reasoner_args=args.reasoner_args,
         eval_oracle=args.oracle,
         skip=tuple(args.skip),
@@ -203,6 +205,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=15,
         help="the reasoner's own episodes per task (learned world model), for the world "
         "model's second training (the pipeline's search_episodes_per_task)",
+    )
+    p.add_argument(
+        "--search-rounds",
+        type=int,
+        default=1,
+        help="times the reasoner's episodes are collected and the world model trained "
+        "again, each round searching with the last round's model (the pipeline's "
+        "search_rounds)",
     )
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))

@@ -233,6 +233,23 @@ def test_a_damaged_dataset_is_refused_naming_the_file_and_the_fix(demos, tmp_pat
         assert "Traceback" not in err
 
 
+def test_episode_count_of_a_dataset_without_readable_metadata_is_refused(demos, tmp_path):
+    import json
+    import shutil
+
+    from vlar_torchrl.data import DamagedDatasetError, dataset_episodes
+
+    root = tmp_path / "demos"
+    shutil.copytree(demos, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert dataset_episodes(root) == info["total_episodes"] > 0
+    (root / "meta" / "info.json").write_text("{")
+    with pytest.raises(DamagedDatasetError, match="info.json.*collect it again"):
+        dataset_episodes(root)
+    with pytest.raises(DamagedDatasetError, match="not a readable LeRobot dataset"):
+        dataset_episodes(tmp_path / "nothing")
+
+
 def test_append_to_a_damaged_dataset_names_the_file(demos, tmp_path):
     from vlar_torchrl.envs import MetaWorldConfig
     from vlar_torchrl.trainers.collect import CollectConfig, collect

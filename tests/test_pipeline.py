@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
 
-from vlar_torchrl.data import read_columns
+from vlar_torchrl.data import dataset_episodes, read_columns
 from vlar_torchrl.policies.visuomotor import VisuomotorPolicy
 
 
@@ -119,10 +119,13 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         eval_oracle=True,
         skip=("eval-reasoner", "eval-reasoner-learned"),
         search_episodes_per_task=1,  # the search's own episodes train the world model too
+        search_rounds=2,  # twice: the second round searches with the first round's model
     )
     assert shared.stages[-2:] == ("eval-base", "eval-reasoner-oracle")
     assert "collect-search-episodes" in shared.stages and "retrain-world-model" in shared.stages
     assert "retrain-world-model" not in cfg.stages
+    assert "collect-search-episodes-round-2" in shared.stages
+    assert "collect-search-episodes-round-2" not in replace(shared, search_rounds=1).stages
     assert cfg.stages[-1] != shared.stages[-1]
     first = run_pipeline(shared, progress=False)
     assert not (second / "eval-reasoner").exists() and "eval-reasoner-learned" not in first
@@ -138,11 +141,23 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         second / "world-model-first"
     )
     assert read_columns(second / "search-episodes", ["action"])["episode_index"].numel() == 30
-    retrained = json.loads((second / "world-model" / "train_world_model_config.json").read_text())
-    first_data = json.loads(
-        (second / "world-model-first" / "train_world_model_config.json").read_text()
-    )["data"]
-    assert retrained["data"] == [*first_data, str(second / "search-episodes")]
+    # the second round: the reasoner searching with the model the first round trained, on
+    # layouts of its own, and the last model trained on both rounds' episodes
+    round_two = json.loads(
+        (second / "search-episodes-round-2" / "vlar" / "collect-000.json").read_text()
+    )
+    assert round_two["config"]["seed"] == 38001
+    assert json.loads(round_two["config"]["policy_args"])["world_model"] == str(
+        second / "world-model-round-1"
+    )
+
+    def data_of(name):
+        return json.loads((second / name / "train_world_model_config.json").read_text())["data"]
+
+    first_data = data_of("world-model-first")
+    rounds = [str(second / "search-episodes"), str(second / "search-episodes-round-2")]
+    assert data_of("world-model-round-1") == [*first_data, rounds[0]]
+    assert data_of("world-model") == [*first_data, *rounds]
     learned = json.loads((second / "eval-reasoner-learned" / "results.json").read_text())
     learned_args = json.loads(learned["config"]["policy_args"])
     assert learned_args["world_model"] == str(second / "world-model")
@@ -154,8 +169,19 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert "paired eval-reasoner-oracle" in result
     assert "simulator+oracle" in (second / "report" / "report.md").read_text()
     assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
+    # asked for more of the search's episodes, the run adds the next layouts to the
+    # dataset, and the model trained on fewer is not silently reused
+    more = replace(shared, skip=(), search_episodes_per_task=2)
+    with pytest.raises(FileExistsError, match="trained on 1 episodes of .*which holds 2 now"):
+        run_pipeline(more, progress=False)
+    grown = read_columns(second / "search-episodes", ["episode_seed"])
+    assert dataset_episodes(second / "search-episodes") == 2
+    assert grown["episode_index"].unique().numel() == 2
+    assert grown["episode_seed"].unique().numel() == 2  # a new layout
     with pytest.raises(ValueError, match="search_episodes_per_task must be >= 0"):
         replace(cfg, search_episodes_per_task=-1)
+    with pytest.raises(ValueError, match="search_rounds must be >= 1"):
+        replace(cfg, search_rounds=0)
     with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
         replace(cfg, rollout_policy_correction_rate=1.5)
     with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):
@@ -186,3 +212,38 @@ def test_search_episodes_need_a_learned_world_model(tmp_path):
     with pytest.raises(ValueError, match="name no world_model"):
         collect_search_episodes(some, {"prior": "p"}, tmp_path / "s", progress=False)
     assert not (tmp_path / "s").exists()
+
+
+def test_each_round_of_search_episodes_takes_new_layouts():
+    from vlar_torchrl.trainers.search_episodes import search_episodes_seed
+
+    seeds = [search_episodes_seed(7, 15, r) for r in (1, 2, 3)]
+    assert seeds == [38007, 38022, 38037]
+    with pytest.raises(ValueError, match="counts from 1"):
+        search_episodes_seed(7, 15, 0)
+
+
+def test_search_episodes_of_other_counts_are_refused(tmp_path):
+    from types import SimpleNamespace
+
+    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
+
+    out = tmp_path / "search-episodes"
+    (out / "meta").mkdir(parents=True)
+    (out / "meta" / "info.json").write_text(json.dumps({"total_episodes": 3}))
+    (out / "vlar").mkdir()
+    tasks = [{"task": "reach-v3", "episodes": 2}, {"task": "push-v3", "episodes": 1}]
+    (out / "vlar" / "collect-000.json").write_text(json.dumps({"tasks": tasks}))
+    cfg = SimpleNamespace(search_episodes_per_task=2, benchmark="metaworld", suite="reach,push")
+    args = {"world_model": "w"}
+    with pytest.raises(FileExistsError, match="holds .*'push-v3': 1.*asks for 2"):
+        collect_search_episodes(cfg, args, out, progress=False)
+    one_task = SimpleNamespace(search_episodes_per_task=2, benchmark="metaworld", suite="reach")
+    with pytest.raises(FileExistsError, match="move .* aside"):  # push's are not asked for
+        collect_search_episodes(one_task, args, out, progress=False)
+    tasks[1]["episodes"] = 2
+    (out / "vlar" / "collect-000.json").write_text(json.dumps({"tasks": tasks}))
+    assert collect_search_episodes(cfg, args, out, progress=False) == out  # kept as it is
+    fewer = SimpleNamespace(search_episodes_per_task=1, benchmark="metaworld", suite="reach,push")
+    with pytest.raises(FileExistsError, match="asks for 1"):
+        collect_search_episodes(fewer, args, out, progress=False)

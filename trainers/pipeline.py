@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
+from vlar_torchrl.data import dataset_episodes
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
@@ -89,6 +90,12 @@ class PipelineConfig:
             world model is then trained again with them (``world-model``; the first one
             stays in ``world-model-first``): the corrections the search chose, labelled by
             what really followed (:mod:`vlar_torchrl.trainers.search_episodes`). 0: none.
+        search_rounds: how many times the search's episodes are collected and the world
+            model trained again (DAgger's rounds): round ``r`` runs the reasoner on the
+            model round ``r - 1`` trained, on layouts after the earlier rounds', and
+            trains on everything so far. Round 1 writes ``search-episodes`` (and, when it
+            is not the last, ``world-model-round-1``), round ``r > 1``
+            ``search-episodes-round-r``; the last round's model is ``world-model``.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -135,6 +142,7 @@ class PipelineConfig:
     # development layouts (BENCHMARKS.md section 5): off by default
     rollout_policy_correction_rate: float = 0.0
     search_episodes_per_task: int = 0
+    search_rounds: int = 1
     value_target: Literal["progress", "outcome"] = "progress"
     # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
     # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
@@ -158,6 +166,11 @@ class PipelineConfig:
         if self.search_episodes_per_task < 0:
             raise ValueError(
                 f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
+            )
+        if self.search_rounds < 1:
+            raise ValueError(
+                f"search_rounds must be >= 1, got {self.search_rounds}; "
+                "search_episodes_per_task=0 turns the search's episodes off"
             )
         if not 0.0 <= self.rollout_policy_correction_rate <= 1.0:
             raise ValueError(
@@ -191,7 +204,9 @@ class PipelineConfig:
             "train-world-model",
         )
         if self.search_episodes_per_task:
-            learn += ("collect-search-episodes", "retrain-world-model")
+            for r in range(1, self.search_rounds + 1):
+                suffix = "" if r == 1 else f"-round-{r}"
+                learn += (f"collect-search-episodes{suffix}", f"retrain-world-model{suffix}")
         evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
         return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 
@@ -245,6 +260,16 @@ def _check_trained_on(
             f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
             "it) to train it again, or rerun with the options that made it"
         )
+    # models trained before the record existed are not checked
+    counted = json.loads((world_model / "config.json").read_text()).get("metrics", {})
+    for root, episodes in counted.get("episodes_by_data", {}).items():
+        now = dataset_episodes(root)
+        if now != episodes:
+            raise FileExistsError(
+                f"[{stage}] {world_model} was trained on {episodes} episodes of {root}, "
+                f"which holds {now} now: move {world_model} aside (or delete it) to train "
+                "it again"
+            )
     # models trained before the option existed are task-blind
     if bool(trained.get("per_task", False)) != per_task:
         made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
@@ -415,16 +440,22 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         **rollout_args,
     }
     if cfg.search_episodes_per_task:
-        first = out / "world-model-first"
-        _train_world_model(cfg, first, world_model_data, "train-world-model", progress)
-        searched = collect_search_episodes(
-            cfg,
-            {**common, "world_model": str(first), **reasoner_args},
-            out / "search-episodes",
-            progress,
-        )
-        world_model_data = world_model_data + (searched,)
-        _train_world_model(cfg, world_model, world_model_data, "retrain-world-model", progress)
+        searching = out / "world-model-first"
+        _train_world_model(cfg, searching, world_model_data, "train-world-model", progress)
+        for r in range(1, cfg.search_rounds + 1):
+            suffix = "" if r == 1 else f"-round-{r}"
+            searched = collect_search_episodes(
+                cfg,
+                {**common, "world_model": str(searching), **reasoner_args},
+                out / f"search-episodes{suffix}",
+                progress,
+                search_round=r,
+            )
+            world_model_data = world_model_data + (searched,)
+            searching = world_model if r == cfg.search_rounds else out / f"world-model-round-{r}"
+            _train_world_model(
+                cfg, searching, world_model_data, f"retrain-world-model{suffix}", progress
+            )
     else:
         _train_world_model(cfg, world_model, world_model_data, "train-world-model", progress)
 

@@ -24,9 +24,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from vlar_torchrl.benchmarks import get_benchmark
+
 from .collect import CollectConfig, collect
 
-__all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes"]
+__all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_episodes_seed"]
 
 #: the search's own episodes are on layouts ``seed + 38000`` on: unseen in the
 #: demonstrations (``seed`` on), the base's rollouts (``seed + 30000`` on), the rollout
@@ -34,11 +36,28 @@ __all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes"]
 SEARCH_EPISODES_SEED_OFFSET = 38_000
 
 
-def collect_search_episodes(cfg, reasoner_args: dict, out: Path, progress: bool) -> Path | None:
+def search_episodes_seed(seed: int, episodes_per_task: int, search_round: int) -> int:
+    """The layout seed of round ``search_round`` (from 1) of the search's episodes: each
+    round seeds its tasks' layouts ``episodes_per_task`` after the round before, a seed
+    no earlier round used.
+
+    Example:
+        >>> search_episodes_seed(0, 15, 1), search_episodes_seed(0, 15, 2)
+        (38000, 38015)
+    """
+    if search_round < 1:
+        raise ValueError(f"search_round counts from 1, got {search_round}")
+    return seed + SEARCH_EPISODES_SEED_OFFSET + (search_round - 1) * episodes_per_task
+
+
+def collect_search_episodes(
+    cfg, reasoner_args: dict, out: Path, progress: bool, search_round: int = 1
+) -> Path | None:
     """Collect (or keep) ``cfg.search_episodes_per_task`` episodes per task of the
     ``reasoner`` policy with ``reasoner_args`` (its learned world model among them) into
     ``out``, successes and failures alike; the dataset's folder, or ``None`` when none
-    are asked for."""
+    are asked for. Round ``search_round`` (from 1) takes the layouts after the earlier
+    rounds' (:func:`search_episodes_seed`)."""
     if cfg.search_episodes_per_task == 0:
         print("[collect-search-episodes] not needed (search_episodes_per_task 0)")
         return None
@@ -47,19 +66,35 @@ def collect_search_episodes(cfg, reasoner_args: dict, out: Path, progress: bool)
             "collect-search-episodes runs the reasoner on the learned world model, but its "
             "options name no world_model"
         )
+    asked = cfg.search_episodes_per_task
+    missing = asked
     if (out / "meta" / "info.json").exists():
-        print(f"[collect-search-episodes] {out} exists, skipping")
-        return out
+        have = _episodes_per_task(out)
+        tasks = get_benchmark(cfg.benchmark).resolve_tasks(cfg.suite)
+        counts = {t: have.pop(t, 0) for t in tasks}
+        if have or max(counts.values()) > asked or len(set(counts.values())) > 1:
+            raise FileExistsError(
+                f"[collect-search-episodes] {out} holds {counts | have} episodes per task, "
+                f"and this run asks for {asked} of each task of {list(tasks)}: move {out} "
+                "aside (or delete it) to collect them again"
+            )
+        missing = asked - next(iter(counts.values()))
+        if missing == 0:
+            print(f"[collect-search-episodes] {out} exists, skipping")
+            return out
+        # more asked than a run before collected: the next layouts, added to the dataset
+        print(f"[collect-search-episodes] {out}: adding {missing} episodes per task")
     info = collect(
         CollectConfig(
             suite=cfg.suite,
             policy="reasoner",
             policy_args=json.dumps(reasoner_args, sort_keys=True),
             keep="all",
-            episodes_per_task=cfg.search_episodes_per_task,
+            episodes_per_task=missing,
             max_attempts=1,
             out=out,
-            seed=cfg.seed + SEARCH_EPISODES_SEED_OFFSET,
+            append=missing < asked,
+            seed=search_episodes_seed(cfg.seed, asked, search_round),
             num_envs=cfg.num_envs,
             benchmark=cfg.benchmark,
             env=cfg.env_config(),
@@ -72,3 +107,13 @@ def collect_search_episodes(cfg, reasoner_args: dict, out: Path, progress: bool)
         f"{info['frames']} frames -> {out}"
     )
     return out
+
+
+def _episodes_per_task(folder: Path) -> dict:
+    """Episodes per task that the collections of ``folder`` kept (its ``vlar/collect-*.json``
+    records, one per ``vlar collect`` that wrote it)."""
+    counts: dict = {}
+    for record in sorted((folder / "vlar").glob("collect-*.json")):
+        for task in json.loads(record.read_text())["tasks"]:
+            counts[task["task"]] = counts.get(task["task"], 0) + task["episodes"]
+    return counts

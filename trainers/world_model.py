@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from vlar_torchrl.data import read_columns
+from vlar_torchrl.data import dataset_episodes, read_columns
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
@@ -206,6 +206,8 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         "seconds": time.perf_counter() - t0,
     }
     roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
+    # what each dataset held: a later run tells a dataset grown since from this one
+    metrics["episodes_by_data"] = {str(root): dataset_episodes(root) for root in roots}
     if len(roots) > 1:  # each dataset's held-out episodes alone (demos vs failures)
         source = cols["dataset_index"]
         metrics["val_by_data"] = {

@@ -5,6 +5,7 @@ from __future__ import annotations
 from .lerobot_columns import (
     DamagedDatasetError,
     check_dataset_files,
+    dataset_episodes,
     open_dataset,
     read_columns,
     read_images,
@@ -14,6 +15,7 @@ from .lerobot_columns import (
 __all__ = [
     "DamagedDatasetError",
     "check_dataset_files",
+    "dataset_episodes",
     "open_dataset",
     "read_columns",
     "read_images",

@@ -17,6 +17,7 @@ Examples:
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -149,6 +150,19 @@ def open_dataset(root: str | Path):
     root = Path(root)
     check_dataset_files(root)
     return LeRobotDataset(f"local/{root.name}", root=root, video_backend=video_backend())
+
+
+def dataset_episodes(root: str | Path) -> int:
+    """The episodes a local LeRobot dataset holds (its ``meta/info.json``), without
+    reading its frames: what tells a dataset grown by ``--append`` from the one a model
+    was trained on."""
+    info = Path(root) / "meta" / "info.json"
+    try:
+        return int(json.loads(info.read_text())["total_episodes"])
+    except (OSError, ValueError, KeyError) as e:
+        raise DamagedDatasetError(
+            f"{root} is not a readable LeRobot dataset ({info}: {e}); collect it again"
+        ) from e
 
 
 def _roots(roots) -> list[Path]:
