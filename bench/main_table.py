@@ -144,6 +144,7 @@ def run(args: argparse.Namespace) -> None:
         rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
         search_episodes_per_task=args.search_episodes_per_task,
         search_rounds=args.search_rounds,
+        world_model_success_weight=args.world_model_success_weight,
         reasoner_args=args.reasoner_args,
         eval_oracle=args.oracle,
         skip=tuple(args.skip),
@@ -205,6 +206,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=15,
         help="the reasoner's own episodes per task (learned world model), for the world "
         "model's second training (the pipeline's search_episodes_per_task)",
+    )
+    p.add_argument(
+        "--world-model-success-weight",
+        type=float,
+        default=defaults.world_model_success_weight,
+        help="weight of a successful step in the world model's success loss (the "
+        "pipeline's world_model_success_weight)",
     )
     p.add_argument(
         "--search-rounds",

@@ -86,6 +86,29 @@ def test_min_success_rule_takes_the_least_confident_member():
         StateEnsembleConfig(success_rule="max").validate()
 
 
+def test_weighted_successes_raise_the_success_heads_recall(demos, tmp_path):
+    from vlar_torchrl.data import read_columns
+
+    cols = read_columns(demos, ["observation.state", "action", "next.success"])
+    hit = cols["next.success"].reshape(-1) > 0.5
+    assert 0 < int(hit.sum()) < hit.numel() // 5  # successes are a few steps of each episode
+
+    def p_success(weight):
+        out = tmp_path / f"w{weight}"
+        cfg = TrainWorldModelConfig(
+            data=(demos,), out=out, steps=200, per_task=False, success_weight=weight
+        )
+        train_world_model(cfg, progress=False)
+        ens = StateEnsembleWorldModel.from_pretrained(out).ensemble
+        with torch.no_grad():
+            _, _, p = ens(cols["observation.state"][hit], cols["action"][hit][:, None])
+        return float(p.mean())
+
+    assert p_success(10.0) > p_success(1.0) + 0.1
+    with pytest.raises(ValueError, match="success_weight must be > 0"):
+        TrainWorldModelConfig(data=(demos,), success_weight=0.0).validate()
+
+
 def test_chunked_model_and_bad_input(demos, tmp_path):
     cfg = TrainWorldModelConfig(
         data=(demos,),

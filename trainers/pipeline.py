@@ -66,6 +66,8 @@ class PipelineConfig:
         world_model_steps: training steps of the state world model.
         world_model_per_task: the state world model is conditioned on the task (the
             instruction's one-hot; ``False``: task-blind, as before).
+        world_model_success_weight: weight of a successful step in the world model's
+            success loss (``vlar train world-model --success-weight``); 1: unweighted.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -135,6 +137,7 @@ class PipelineConfig:
     value_steps: int = 3000
     world_model_steps: int = 5000
     world_model_per_task: bool = True
+    world_model_success_weight: float = 1.0
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
@@ -245,7 +248,11 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
 
 
 def _check_trained_on(
-    world_model: Path, data: tuple, per_task: bool = True, stage: str = "train-world-model"
+    world_model: Path,
+    data: tuple,
+    per_task: bool = True,
+    stage: str = "train-world-model",
+    success_weight: float = 1.0,
 ) -> None:
     """Refuse to reuse a world model trained on other data than this run would use, or
     task-blind where this run's is conditioned on the task (or the other way round)."""
@@ -270,6 +277,13 @@ def _check_trained_on(
                 f"which holds {now} now: move {world_model} aside (or delete it) to train "
                 "it again"
             )
+    # models trained before the option existed weighed every step alike
+    if float(trained.get("success_weight", 1.0)) != success_weight:
+        raise FileExistsError(
+            f"[{stage}] {world_model} was trained with success_weight "
+            f"{trained.get('success_weight', 1.0)}, and this run's with {success_weight}: "
+            f"move {world_model} aside (or delete it) to train it again"
+        )
     # models trained before the option existed are task-blind
     if bool(trained.get("per_task", False)) != per_task:
         made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
@@ -285,12 +299,18 @@ def _train_world_model(
     """Train the state world model on ``data`` into ``folder``, or keep the one there (if
     it was trained on the same data, per task as this run asks)."""
     if (folder / "model.safetensors").exists():
-        _check_trained_on(folder, data, cfg.world_model_per_task, stage)
+        _check_trained_on(
+            folder, data, cfg.world_model_per_task, stage, cfg.world_model_success_weight
+        )
         print(f"[{stage}] {folder} exists, skipping")
         return
     info = train_world_model(
         TrainWorldModelConfig(
-            data=data, out=folder, steps=cfg.world_model_steps, per_task=cfg.world_model_per_task
+            data=data,
+            out=folder,
+            steps=cfg.world_model_steps,
+            per_task=cfg.world_model_per_task,
+            success_weight=cfg.world_model_success_weight,
         ),
         progress=progress,
     )

@@ -51,6 +51,9 @@ class TrainWorldModelConfig(TrainingOptions):
             little where the search uses it (24-step error 0.158 -> 0.148 of copying's,
             recall of success 0.48 -> 0.57) and broke fewer layouts in the search (10 ->
             6 of 80; BENCHMARKS.md, section 5). ``False``: a task-blind model.
+        success_weight: weight of a successful step in the success loss (BCE's
+            ``pos_weight``): successes are a few percent of the steps, and the head
+            learns to say "no" where the search needs it to see the goal. 1: unweighted.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
@@ -58,10 +61,13 @@ class TrainWorldModelConfig(TrainingOptions):
     model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
     steps: int = 5000
     per_task: bool = True
+    success_weight: float = 1.0
 
     def validate(self) -> None:
         self.model.validate()
         self.validate_training()
+        if not self.success_weight > 0:
+            raise ValueError(f"success_weight must be > 0, got {self.success_weight}")
 
 
 def _transitions(state, action, episode, horizon: int):
@@ -163,6 +169,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     weight = has_next.float()
     optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
+    pos_weight = torch.tensor(cfg.success_weight)
 
     def loss_fn():
         # one bootstrap batch per member: [E, batch]
@@ -171,7 +178,9 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         w = weight[idx]
         squared = ((delta_pred - target[idx]) ** 2).mean(-1)
         loss = (squared * w).sum() / w.sum().clamp_min(1.0)
-        return loss + torch.nn.functional.binary_cross_entropy_with_logits(logit, hit[idx])
+        return loss + torch.nn.functional.binary_cross_entropy_with_logits(
+            logit, hit[idx], pos_weight=pos_weight
+        )
 
     run.fit(
         ens,
