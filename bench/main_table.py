@@ -203,7 +203,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--search-episodes-per-task",
         type=int,
-        default=15,
+        # 35 (15, then 20 more) measured +5.5 points (26 fixed / 4 broken) where 15 gave
+        # +5.2 (27 / 6) around BC (BENCHMARKS.md section 1)
+        default=35,
         help="the reasoner's own episodes per task (learned world model), for the world "
         "model's second training (the pipeline's search_episodes_per_task)",
     )
