@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Literal
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
-from vlar_torchrl.data import dataset_episodes
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
@@ -40,9 +39,8 @@ from .collect import CollectConfig, collect, split_by_outcome
 from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
-from .search_episodes import collect_search_episodes
 from .value import TrainValueConfig, train_value
-from .world_model import TrainWorldModelConfig, train_world_model
+from .world_model_stages import train_world_models
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -247,85 +245,6 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
     return result["overall"]
 
 
-def _check_trained_on(
-    world_model: Path,
-    data: tuple,
-    per_task: bool = True,
-    stage: str = "train-world-model",
-    success_weight: float = 1.0,
-) -> None:
-    """Refuse to reuse a world model trained on other data than this run would use, or
-    task-blind where this run's is conditioned on the task (or the other way round)."""
-    saved = world_model / "train_world_model_config.json"
-    if not saved.exists():
-        return
-    trained = json.loads(saved.read_text())
-    used = [str(Path(p)) for p in trained.get("data", [])]
-    if used != [str(Path(p)) for p in data]:
-        raise FileExistsError(
-            f"[{stage}] {world_model} was trained on {used}, and this run's world "
-            f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
-            "it) to train it again, or rerun with the options that made it"
-        )
-    # models trained before the record existed are not checked
-    counted = json.loads((world_model / "config.json").read_text()).get("metrics", {})
-    for root, episodes in counted.get("episodes_by_data", {}).items():
-        now = dataset_episodes(root)
-        if now != episodes:
-            raise FileExistsError(
-                f"[{stage}] {world_model} was trained on {episodes} episodes of {root}, "
-                f"which holds {now} now: move {world_model} aside (or delete it) to train "
-                "it again"
-            )
-    # models trained before the option existed weighed every step alike
-    if float(trained.get("success_weight", 1.0)) != success_weight:
-        raise FileExistsError(
-            f"[{stage}] {world_model} was trained with success_weight "
-            f"{trained.get('success_weight', 1.0)}, and this run's with {success_weight}: "
-            f"move {world_model} aside (or delete it) to train it again"
-        )
-    # models trained before the option existed are task-blind
-    if bool(trained.get("per_task", False)) != per_task:
-        made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
-        raise FileExistsError(
-            f"[{stage}] {world_model} was trained {made}, and this run's world "
-            f"model is {wanted}: move {world_model} aside (or delete it) to train it again"
-        )
-
-
-def _train_world_model(
-    cfg: PipelineConfig, folder: Path, data: tuple, stage: str, progress: bool
-) -> None:
-    """Train the state world model on ``data`` into ``folder``, or keep the one there (if
-    it was trained on the same data, per task as this run asks)."""
-    if (folder / "model.safetensors").exists():
-        _check_trained_on(
-            folder, data, cfg.world_model_per_task, stage, cfg.world_model_success_weight
-        )
-        print(f"[{stage}] {folder} exists, skipping")
-        return
-    info = train_world_model(
-        TrainWorldModelConfig(
-            data=data,
-            out=folder,
-            steps=cfg.world_model_steps,
-            per_task=cfg.world_model_per_task,
-            success_weight=cfg.world_model_success_weight,
-        ),
-        progress=progress,
-    )
-    print(
-        f"[{stage}] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
-        f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} of "
-        f"{info['train_success_labels']} training steps end in success -> {folder}"
-    )
-    for root, e in info.get("val_by_data", {}).items():
-        print(
-            f"[{stage}]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
-            f"(copy last {e['val_mse_5_copy_last']:.3g})"
-        )
-
-
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     base_args, reasoner_args = cfg.json_args("base_args"), cfg.json_args("reasoner_args")
     out = Path(cfg.out)
@@ -459,25 +378,9 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         "value": str(value),
         **rollout_args,
     }
-    if cfg.search_episodes_per_task:
-        searching = out / "world-model-first"
-        _train_world_model(cfg, searching, world_model_data, "train-world-model", progress)
-        for r in range(1, cfg.search_rounds + 1):
-            suffix = "" if r == 1 else f"-round-{r}"
-            searched = collect_search_episodes(
-                cfg,
-                {**common, "world_model": str(searching), **reasoner_args},
-                out / f"search-episodes{suffix}",
-                progress,
-                search_round=r,
-            )
-            world_model_data = world_model_data + (searched,)
-            searching = world_model if r == cfg.search_rounds else out / f"world-model-round-{r}"
-            _train_world_model(
-                cfg, searching, world_model_data, f"retrain-world-model{suffix}", progress
-            )
-    else:
-        _train_world_model(cfg, world_model, world_model_data, "train-world-model", progress)
+    train_world_models(
+        cfg, out, world_model, world_model_data, {**common, **reasoner_args}, progress
+    )
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     runs = {}

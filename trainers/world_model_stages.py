@@ -1,0 +1,155 @@
+"""The pipeline's world-model stages: train the state world model, keep one trained on
+the same data, and DAgger's rounds of the search's own episodes.
+
+``train-world-model`` trains the model on the demonstrations, the base's rollouts and
+the rollout policy's episodes. With ``search_episodes_per_task`` that model is
+``world-model-first``, and each of ``search_rounds`` rounds runs the reasoner on the
+last model (``collect-search-episodes``, :mod:`vlar_torchrl.trainers.search_episodes`)
+and trains the next on everything so far (``retrain-world-model``); the last is
+``world-model``. A folder that exists is kept only if it was trained on the same data
+(paths and episode counts), per task or not as asked, with the same success weight.
+
+Example:
+    >>> from vlar_torchrl.trainers.world_model_stages import world_model_folders
+    >>> [p.name for p in world_model_folders(Path("run"), rounds=2)]
+    ['world-model-first', 'world-model-round-1', 'world-model']
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from vlar_torchrl.data import dataset_episodes
+
+from .search_episodes import collect_search_episodes
+from .world_model import TrainWorldModelConfig, train_world_model
+
+if TYPE_CHECKING:  # the pipeline imports this module
+    from .pipeline import PipelineConfig
+
+__all__ = [
+    "check_trained_on",
+    "train_stage_world_model",
+    "train_world_models",
+    "world_model_folders",
+]
+
+
+def world_model_folders(out: Path, rounds: int) -> list[Path]:
+    """The models the search's rounds train, in order: ``world-model-first``, one per
+    round but the last (``world-model-round-r``), and ``world-model``."""
+    middle = [out / f"world-model-round-{r}" for r in range(1, rounds)]
+    return [out / "world-model-first", *middle, out / "world-model"]
+
+
+def check_trained_on(
+    world_model: Path,
+    data: tuple,
+    per_task: bool = True,
+    stage: str = "train-world-model",
+    success_weight: float = 1.0,
+) -> None:
+    """Refuse to reuse a world model trained on other data than this run would use (other
+    paths, or fewer or more episodes of one of them than it holds now), task-blind where
+    this run's is conditioned on the task (or the other way round), or with another
+    ``success_weight``."""
+    saved = world_model / "train_world_model_config.json"
+    if not saved.exists():
+        return
+    trained = json.loads(saved.read_text())
+    used = [str(Path(p)) for p in trained.get("data", [])]
+    if used != [str(Path(p)) for p in data]:
+        raise FileExistsError(
+            f"[{stage}] {world_model} was trained on {used}, and this run's world "
+            f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
+            "it) to train it again, or rerun with the options that made it"
+        )
+    # models trained before the record existed are not checked
+    counted = json.loads((world_model / "config.json").read_text()).get("metrics", {})
+    for root, episodes in counted.get("episodes_by_data", {}).items():
+        now = dataset_episodes(root)
+        if now != episodes:
+            raise FileExistsError(
+                f"[{stage}] {world_model} was trained on {episodes} episodes of {root}, "
+                f"which holds {now} now: move {world_model} aside (or delete it) to train "
+                "it again"
+            )
+    # models trained before the option existed weighed every step alike
+    if float(trained.get("success_weight", 1.0)) != success_weight:
+        raise FileExistsError(
+            f"[{stage}] {world_model} was trained with success_weight "
+            f"{trained.get('success_weight', 1.0)}, and this run's with {success_weight}: "
+            f"move {world_model} aside (or delete it) to train it again"
+        )
+    # models trained before the option existed are task-blind
+    if bool(trained.get("per_task", False)) != per_task:
+        made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
+        raise FileExistsError(
+            f"[{stage}] {world_model} was trained {made}, and this run's world "
+            f"model is {wanted}: move {world_model} aside (or delete it) to train it again"
+        )
+
+
+def train_stage_world_model(
+    cfg: PipelineConfig, folder: Path, data: tuple, stage: str, progress: bool
+) -> None:
+    """Train the state world model on ``data`` into ``folder``, or keep the one there (if
+    it was trained on the same data, per task as this run asks)."""
+    if (folder / "model.safetensors").exists():
+        check_trained_on(
+            folder, data, cfg.world_model_per_task, stage, cfg.world_model_success_weight
+        )
+        print(f"[{stage}] {folder} exists, skipping")
+        return
+    info = train_world_model(
+        TrainWorldModelConfig(
+            data=data,
+            out=folder,
+            steps=cfg.world_model_steps,
+            per_task=cfg.world_model_per_task,
+            success_weight=cfg.world_model_success_weight,
+        ),
+        progress=progress,
+    )
+    print(
+        f"[{stage}] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
+        f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} of "
+        f"{info['train_success_labels']} training steps end in success -> {folder}"
+    )
+    for root, e in info.get("val_by_data", {}).items():
+        print(
+            f"[{stage}]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
+            f"(copy last {e['val_mse_5_copy_last']:.3g})"
+        )
+
+
+def train_world_models(
+    cfg: PipelineConfig,
+    out: Path,
+    world_model: Path,
+    data: tuple,
+    reasoner_args: dict,
+    progress: bool,
+) -> None:
+    """Train ``world_model`` on ``data``; with ``cfg.search_episodes_per_task``, through
+    ``cfg.search_rounds`` rounds of the reasoner's own episodes (``reasoner_args``: its
+    options but the world model, which each round sets to the last model)."""
+    if not cfg.search_episodes_per_task:
+        train_stage_world_model(cfg, world_model, data, "train-world-model", progress)
+        return
+    models = world_model_folders(out, cfg.search_rounds)
+    models[-1] = world_model
+    train_stage_world_model(cfg, models[0], data, "train-world-model", progress)
+    for r in range(1, cfg.search_rounds + 1):
+        suffix = "" if r == 1 else f"-round-{r}"
+        searched = collect_search_episodes(
+            cfg,
+            {**reasoner_args, "world_model": str(models[r - 1])},
+            out / f"search-episodes{suffix}",
+            progress,
+            search_round=r,
+        )
+        data = data + (searched,)
+        train_stage_world_model(cfg, models[r], data, f"retrain-world-model{suffix}", progress)
