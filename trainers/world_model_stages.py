@@ -19,15 +19,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from vlar_torchrl.data import dataset_episodes
 
 from .search_episodes import collect_search_episodes
 from .world_model import TrainWorldModelConfig, train_world_model
-
-if TYPE_CHECKING:  # the pipeline imports this module
-    from .pipeline import PipelineConfig
 
 __all__ = [
     "check_trained_on",
@@ -92,9 +88,7 @@ def check_trained_on(
         )
 
 
-def train_stage_world_model(
-    cfg: PipelineConfig, folder: Path, data: tuple, stage: str, progress: bool
-) -> None:
+def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress: bool) -> None:
     """Train the state world model on ``data`` into ``folder``, or keep the one there (if
     it was trained on the same data, per task as this run asks)."""
     if (folder / "model.safetensors").exists():
@@ -126,14 +120,16 @@ def train_stage_world_model(
 
 
 def train_world_models(
-    cfg: PipelineConfig,
+    cfg,
     out: Path,
     world_model: Path,
     data: tuple,
     reasoner_args: dict,
     progress: bool,
 ) -> None:
-    """Train ``world_model`` on ``data``; with ``cfg.search_episodes_per_task``, through
+    """Train ``world_model`` on ``data`` (``cfg``: the run's
+    :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`, which imports this module);
+    with ``cfg.search_episodes_per_task``, through
     ``cfg.search_rounds`` rounds of the reasoner's own episodes (``reasoner_args``: its
     options but the world model, which each round sets to the last model)."""
     if not cfg.search_episodes_per_task:
