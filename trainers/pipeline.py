@@ -40,7 +40,7 @@ from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .value import TrainValueConfig, train_value
-from .world_model_stages import train_world_models
+from .world_model_stages import round_suffix, train_world_models
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -206,7 +206,7 @@ class PipelineConfig:
         )
         if self.search_episodes_per_task:
             for r in range(1, self.search_rounds + 1):
-                suffix = "" if r == 1 else f"-round-{r}"
+                suffix = round_suffix(r)
                 learn += (f"collect-search-episodes{suffix}", f"retrain-world-model{suffix}")
         evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
         return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
@@ -350,7 +350,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[fit-prior] {sum(info['num_points'])} actions, dim {info['dim']} -> {prior}")
     report["fit-prior"] = {"out": str(prior)}
 
-    value, world_model = out / "value", out / "world-model"
+    value = out / "value"
     if (value / "model.safetensors").exists():
         print(f"[train-value] {value} exists, skipping")
     else:
@@ -378,8 +378,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         "value": str(value),
         **rollout_args,
     }
-    train_world_models(
-        cfg, out, world_model, world_model_data, {**common, **reasoner_args}, progress
+    world_model = train_world_models(
+        cfg, out, world_model_data, {**common, **reasoner_args}, progress
     )
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations

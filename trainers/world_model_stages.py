@@ -27,10 +27,17 @@ from .world_model import TrainWorldModelConfig, train_world_model
 
 __all__ = [
     "check_trained_on",
+    "round_suffix",
     "train_stage_world_model",
     "train_world_models",
     "world_model_folders",
 ]
+
+
+def round_suffix(search_round: int) -> str:
+    """What the stages and folders of round ``search_round`` (from 1) end with: nothing
+    for the first (today's names), ``-round-r`` after it."""
+    return "" if search_round == 1 else f"-round-{search_round}"
 
 
 def world_model_folders(out: Path, rounds: int) -> list[Path]:
@@ -119,27 +126,20 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
         )
 
 
-def train_world_models(
-    cfg,
-    out: Path,
-    world_model: Path,
-    data: tuple,
-    reasoner_args: dict,
-    progress: bool,
-) -> None:
-    """Train ``world_model`` on ``data`` (``cfg``: the run's
+def train_world_models(cfg, out: Path, data: tuple, reasoner_args: dict, progress: bool) -> Path:
+    """Train ``out/world-model`` on ``data`` and return its folder (``cfg``: the run's
     :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`, which imports this module);
     with ``cfg.search_episodes_per_task``, through
     ``cfg.search_rounds`` rounds of the reasoner's own episodes (``reasoner_args``: its
     options but the world model, which each round sets to the last model)."""
     if not cfg.search_episodes_per_task:
+        world_model = world_model_folders(out, rounds=0)[-1]
         train_stage_world_model(cfg, world_model, data, "train-world-model", progress)
-        return
+        return world_model
     models = world_model_folders(out, cfg.search_rounds)
-    models[-1] = world_model
     train_stage_world_model(cfg, models[0], data, "train-world-model", progress)
     for r in range(1, cfg.search_rounds + 1):
-        suffix = "" if r == 1 else f"-round-{r}"
+        suffix = round_suffix(r)
         searched = collect_search_episodes(
             cfg,
             {**reasoner_args, "world_model": str(models[r - 1])},
@@ -149,3 +149,4 @@ def train_world_models(
         )
         data = data + (searched,)
         train_stage_world_model(cfg, models[r], data, f"retrain-world-model{suffix}", progress)
+    return models[-1]

@@ -156,6 +156,8 @@ def dataset_episodes(root: str | Path) -> int:
     """The episodes a local LeRobot dataset holds (its ``meta/info.json``), without
     reading its frames: what tells a dataset grown by ``--append`` from the one a model
     was trained on."""
+    # by hand: LeRobotDatasetMetadata loads every episode table too, and on a missing
+    # file it creates meta/ and pulls the metadata from the Hub
     info = Path(root) / "meta" / "info.json"
     try:
         return int(json.loads(info.read_text())["total_episodes"])
