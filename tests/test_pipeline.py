@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -181,6 +182,12 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert dataset_episodes(second / "search-episodes") == 2
     assert grown["episode_index"].unique().numel() == 2
     assert grown["episode_seed"].unique().numel() == 2  # a new layout
+    # moved aside, the model is trained again; the second round's episodes were searched
+    # with the old one, and are not topped up (or reused) with the new one's
+    shutil.move(second / "world-model-round-1", tmp_path / "stale-round-1")
+    with pytest.raises(FileExistsError, match=r"collect-search-episodes-round-2\] .*world_model"):
+        run_pipeline(more, progress=False)
+    assert (second / "world-model-round-1" / "model.safetensors").is_file()
     with pytest.raises(ValueError, match="search_episodes_per_task must be >= 0"):
         replace(cfg, search_episodes_per_task=-1)
     with pytest.raises(ValueError, match="search_rounds must be >= 1"):

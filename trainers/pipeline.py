@@ -39,6 +39,7 @@ from .collect import CollectConfig, collect, split_by_outcome
 from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
+from .stage_inputs import check_stage_inputs
 from .value import TrainValueConfig, train_value
 from .world_model_stages import round_suffix, train_world_models
 
@@ -401,6 +402,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         if stage in cfg.skip:
             print(f"[{stage}] skipped this run (skip)")
             continue
+        check_stage_inputs(out, stage, out / stage, args)
         runs[stage] = evaluate(
             EvalConfig(
                 policy=policy,

@@ -27,6 +27,7 @@ from pathlib import Path
 from vlar_torchrl.benchmarks import get_benchmark
 
 from .collect import CollectConfig, collect
+from .stage_inputs import check_stage_inputs
 
 __all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_episodes_seed"]
 
@@ -66,6 +67,8 @@ def collect_search_episodes(
             "collect-search-episodes runs the reasoner on the learned world model, but its "
             "options name no world_model"
         )
+    # a model trained again since would mix its episodes with the old model's
+    check_stage_inputs(out.parent, f"collect-{out.name}", out, reasoner_args)
     asked = cfg.search_episodes_per_task
     missing = asked
     if (out / "meta" / "info.json").exists():

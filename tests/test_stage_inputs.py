@@ -1,0 +1,68 @@
+"""A stage's folder is not reused once a trained part it ran with has changed."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import save_file
+from vlar_torchrl.trainers.stage_inputs import check_stage_inputs, fingerprint, parts_of
+
+
+def _part(folder, value: float):
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file({"w": torch.full((3,), value)}, str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(json.dumps({"metrics": {"loss": value}}))
+    return folder
+
+
+def test_parts_are_the_folders_the_options_name(tmp_path):
+    model = _part(tmp_path / "wm", 1.0)
+    policy = _part(tmp_path / "policy", 2.0)
+    options = {
+        "world_model": str(model),
+        "base_args": {"path": str(policy)},
+        "value": "oracle",
+        "horizon": {"value_weight": 0.5},
+    }
+    assert parts_of(options) == {"world_model": str(model), "base_args.path": str(policy)}
+
+
+def test_the_fingerprint_follows_the_weights_not_the_logs(tmp_path):
+    model = _part(tmp_path / "wm", 1.0)
+    before = fingerprint(model)
+    (model / "config.json").write_text(json.dumps({"metrics": {"loss": 9.0}}))
+    assert fingerprint(model) == before
+    _part(model, 1.5)
+    assert fingerprint(model) != before
+
+
+def test_a_stage_whose_part_changed_is_refused_until_moved_aside(tmp_path):
+    model = _part(tmp_path / "world-model", 1.0)
+    stage = tmp_path / "eval-reasoner-learned"
+    options = {"world_model": str(model), "horizon": {"value_weight": 0.5}}
+    check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # starts afresh
+    record = json.loads((tmp_path / "inputs" / "eval-reasoner-learned.json").read_text())
+    assert record["world_model"] == {"path": str(model), "sha256": fingerprint(model)}
+    stage.mkdir()
+    check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # resumes
+    _part(model, 2.0)  # trained again into the same folder
+    with pytest.raises(FileExistsError, match=r"world_model \(.*world-model\) changed.*Move"):
+        check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)
+    # another part named in its place is a change too
+    other = _part(tmp_path / "other", 3.0)
+    with pytest.raises(FileExistsError, match="world_model"):
+        check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, {"world_model": str(other)})
+    stage.rename(tmp_path / "aside")
+    check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # afresh
+    stage.mkdir()
+    check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)
+
+
+def test_a_folder_made_before_the_record_is_not_checked(tmp_path):
+    model = _part(tmp_path / "world-model", 1.0)
+    stage = tmp_path / "eval-reasoner-learned"
+    stage.mkdir()
+    check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, {"world_model": str(model)})
+    assert not (tmp_path / "inputs").exists()

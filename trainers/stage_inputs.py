@@ -1,0 +1,93 @@
+"""What a pipeline stage ran with: the trained parts its options name, by content.
+
+The pipeline keeps a stage's folder when it is run again (an evaluation resumes, the
+search's episodes are topped up), and an evaluation resumes a folder whose options are
+unchanged. Its options name the trained parts by path, so a part trained again into the
+same folder (a world model retrained on more of the search's episodes, say) leaves the
+options as they were: the folder would resume, or be reported, with episodes of the old
+part and the new mixed. Each stage therefore records, in ``out/inputs/<stage>.json``,
+the content hash of every trained part its options name (every folder among their
+values), and a stage whose folder exists is refused when one of them has changed since.
+Folders made before the record existed are not checked. Neither TorchRL nor LeRobot
+tracks what a run directory was made from, hence this module.
+
+Example:
+    >>> parts_of({"world_model": "no/such/folder", "alpha": 0.5})
+    {}
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+__all__ = ["check_stage_inputs", "fingerprint", "parts_of"]
+
+
+def parts_of(options: dict, prefix: str = "") -> dict[str, str]:
+    """The trained parts ``options`` names: each value (nested options included) that is
+    an existing folder, keyed by its dotted option name (``base_args.path``)."""
+    parts = {}
+    for key, value in options.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            parts.update(parts_of(value, prefix=f"{name}."))
+        elif isinstance(value, str) and Path(value).is_dir():
+            parts[name] = value
+    return parts
+
+
+def fingerprint(folder: str | Path) -> str:
+    """SHA-256 of a trained part: of its weights (every ``*.safetensors`` file under it,
+    by relative name and content), or of every file where it holds none. Logs and
+    metrics beside the weights do not count."""
+    folder = Path(folder)
+    files = sorted(folder.rglob("*.safetensors")) or sorted(
+        p for p in folder.rglob("*") if p.is_file()
+    )
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(str(path.relative_to(folder)).encode() + b"\0")
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def check_stage_inputs(out: Path, stage: str, folder: Path, options: dict) -> None:
+    """Refuse to go on with ``folder`` (stage ``stage`` of the run in ``out``) if a trained
+    part its ``options`` name has changed since the stage first ran; record the parts
+    when the stage starts afresh (``folder`` absent).
+
+    Raises:
+        FileExistsError: naming the parts that changed and the folder to move aside.
+    """
+    record = out / "inputs" / f"{stage}.json"
+    now = {
+        name: {"path": path, "sha256": fingerprint(path)}
+        for name, path in parts_of(options).items()
+    }
+    if folder.exists():
+        if not record.exists():  # made before the record existed: not checked
+            return
+        saved = json.loads(record.read_text())
+        changed = sorted(
+            name
+            for name in set(saved) | set(now)
+            if saved.get(name, {}).get("sha256") != now.get(name, {}).get("sha256")
+        )
+        if changed:
+            described = ", ".join(
+                f"{name} ({now.get(name, saved.get(name))['path']})" for name in changed
+            )
+            raise FileExistsError(
+                f"[{stage}] {folder} ran with other trained parts than this run's: {described} "
+                f"changed since (trained again?). Move {folder} aside (or delete it) to run "
+                "it again with them"
+            )
+        return
+    record.parent.mkdir(parents=True, exist_ok=True)
+    tmp = record.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(now, indent=2, sort_keys=True) + "\n")
+    tmp.replace(record)
