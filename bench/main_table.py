@@ -69,6 +69,22 @@ SETTINGS = (
 )
 
 
+def report_baseline(folders: list[str]) -> int:
+    """Index in ``folders`` (the columns that ran, in ``SETTINGS`` order) of the run the
+    report pairs the others against: BC alone, else ACT alone, else the first. (It was
+    always 1, BC's place after the expert's row: without the expert, or with BC alone,
+    the report paired against another column, or failed.)
+
+    Example:
+        >>> report_baseline(["bc/eval-base", "bc/eval-reasoner-learned"])
+        0
+    """
+    for base in ("bc/eval-base", "act-eval/eval-base"):
+        if base in folders:
+            return folders.index(base)
+    return 0
+
+
 def _cell(successes: int, episodes: int) -> str:
     low, high = wilson_interval(successes, episodes)
     rate = successes / episodes if episodes else float("nan")
@@ -170,7 +186,7 @@ def run(args: argparse.Namespace) -> None:
         ReportConfig(
             runs=[out / f for f, _ in settings],
             names=[label for _, label in settings],
-            baseline=1,
+            baseline=report_baseline([f for f, _ in settings]),
             out=out / "report",
             title="Main table: two base policies, alone and with the reasoner",
             overwrite=True,
