@@ -10,7 +10,9 @@ that sees the camera, the episodes of the state rollout policy distilled from it
 evaluate the base policy, the reasoner around it on the simulator world model with the
 learned value, and the reasoner on the learned world model and learned value, all on the
 same layouts; print them side by side with paired outcomes. Every stage writes into its
-own folder under ``out`` and is skipped, or resumed, when run again.
+own folder under ``out`` and is skipped, or resumed, when run again: an evaluation (or a
+round of the search's episodes) only with the trained parts it started with
+(``out/inputs/STAGE.json``, :mod:`vlar_torchrl.trainers.stage_inputs`).
 
 Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
