@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_scripts import load_bench_script
 
 
 def _module():
-    if "main_table" not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            "main_table", ROOT / "bench" / "main_table.py"
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["main_table"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["main_table"]
+    return load_bench_script("main_table")
 
 
 def test_the_report_pairs_against_the_base_alone():

@@ -3,25 +3,12 @@ the default run (it used to be refused as another configuration)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_scripts import load_bench_script
 
 
 def _module():
-    if "search_table" not in sys.modules:
-        sys.path.insert(0, str(ROOT / "bench"))  # it imports bench/peers.py
-        spec = importlib.util.spec_from_file_location(
-            "search_table", ROOT / "bench" / "search_table.py"
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["search_table"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["search_table"]
+    return load_bench_script("search_table")  # it imports bench/peers.py
 
 
 def test_a_setting_at_the_defaults_is_the_default_run():

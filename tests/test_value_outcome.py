@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
+from bench_scripts import load_bench_script
 from vlar_torchrl.envs import MetaWorldConfig
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.run_dir import held_out_episodes
@@ -19,8 +18,6 @@ from vlar_torchrl.data import read_columns
 from vlar_torchrl.search.horizon import HorizonConfig
 from vlar_torchrl.values import ProgressValue, outcome_labels, progress_labels
 from vlar_torchrl.values.outcome_labels import state_rewards
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_outcome_labels_on_a_hand_made_episode_table():
@@ -201,14 +198,8 @@ def test_outcome_needs_rollouts_with_failures(datasets, tmp_path):
 
 
 def _bench():
-    """bench/value_siblings.py as a module (registered, so its dataclass resolves)."""
-    if "value_siblings" not in sys.modules:
-        path = ROOT / "bench" / "value_siblings.py"
-        spec = importlib.util.spec_from_file_location("value_siblings", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["value_siblings"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["value_siblings"]
+    """bench/value_siblings.py as a module."""
+    return load_bench_script("value_siblings")
 
 
 def test_sibling_ranking_runs_on_two_roots(tmp_path):
