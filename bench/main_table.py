@@ -11,7 +11,9 @@ Stages, each skipped (or resumed) when run again, all under ``--out``:
    once per base policy, on the shared demonstrations: the behaviour-cloned visuomotor
    policy (trained there), then ACT; each fits the prior, trains the progress value and
    the state world model (on the demonstrations, its base policy's rollouts and the
-   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes; then
+   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes and the
+   scripted expert's ``--success-region-episodes-per-task`` episodes across the success
+   region's boundary; then
    again with ``--search-episodes-per-task`` episodes of the reasoner searching with the
    first model, the pipeline's ``search_episodes_per_task``; 0: no second training;
    ``--search-rounds`` times, each round searching with the last round's model), and
@@ -159,6 +161,7 @@ def run(args: argparse.Namespace) -> None:
         rollouts_per_task=args.rollouts_per_task,
         rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
         search_episodes_per_task=args.search_episodes_per_task,
+        success_region_episodes_per_task=args.success_region_episodes_per_task,
         search_rounds=args.search_rounds,
         world_model_success_weight=args.world_model_success_weight,
         reasoner_args=args.reasoner_args,
@@ -224,6 +227,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=35,
         help="the reasoner's own episodes per task (learned world model), for the world "
         "model's second training (the pipeline's search_episodes_per_task)",
+    )
+    p.add_argument(
+        "--success-region-episodes-per-task",
+        type=int,
+        # 25 took the development layouts around BC from 42 to 52 of 80 (14 fixed / 1
+        # broken) with the same search episodes (BENCHMARKS.md section 5)
+        default=25,
+        help="the scripted expert's episodes per task across the success region's "
+        "boundary, for the world model (the pipeline's success_region_episodes_per_task)",
     )
     p.add_argument(
         "--world-model-success-weight",

@@ -27,6 +27,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         rollout_policy_steps=30,
         rollout_policy_episodes_per_task=2,
         rollout_policy_correction_rate=0.5,
+        success_region_episodes_per_task=1,
         # the horizon search, tiny: the visuomotor base reads images no world model here
         # renders, so a state policy distilled from its rollouts acts in its place
         reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
@@ -67,8 +68,13 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert held["policy_args"] == {"path": str(out / "rollout-policy")}
     assert (held["hold"], held["period"], held["rate"], held["scale"]) == (2, 4, 0.5, 0.5)
     trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
-    names = ("demos", "rollouts", "rollout-policy-episodes")
+    names = ("demos", "rollouts", "rollout-policy-episodes", "success-region")
     assert trained_on["data"] == [str(out / name) for name in names]
+    # the expert's episodes across the success region, without rendering
+    region = json.loads((out / "success-region" / "vlar" / "collect-000.json").read_text())
+    assert region["config"]["policy"] == "held-correction"
+    assert region["config"]["env"]["render"] is False
+    assert json.loads(region["config"]["policy_args"])["policy"] == "expert"
     assert trained_on["per_task"] is True  # conditioned on the task
     # every evaluation, the expert's reference row included, ran the same layouts
     stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
@@ -91,6 +97,7 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         "collect-rollouts",
         "train-rollout-policy",
         "collect-rollout-policy-episodes",
+        "collect-success-region",
         "fit-prior",
         "train-value",
         "train-world-model",

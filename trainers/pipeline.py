@@ -5,8 +5,9 @@ scripted expert; train the visuomotor base policy on the demonstrations by behav
 cloning; collect the base policy's own episodes with a TorchRL collector and split them
 into failures and successes; fit the KDE action prior, train the state progress value
 (scored by AUROC on the base policy's final states) and the state world model (on the
-demonstrations, the base policy's episodes and, under the horizon search around a base
-that sees the camera, the episodes of the state rollout policy distilled from it);
+demonstrations, the base policy's episodes, under the horizon search around a base
+that sees the camera the episodes of the state rollout policy distilled from it, and
+optionally the scripted expert's episodes across the success region's boundary);
 evaluate the base policy, the reasoner around it on the simulator world model with the
 learned value, and the reasoner on the learned world model and learned value, all on the
 same layouts; print them side by side with paired outcomes. Every stage writes into its
@@ -18,8 +19,8 @@ Examples:
     >>> from vlar_torchrl.trainers.pipeline import PipelineConfig
     >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
     ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'train-rollout-policy',
-     'collect-rollout-policy-episodes', 'fit-prior', 'train-value', 'train-world-model',
-     'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
+     'collect-rollout-policy-episodes', 'collect-success-region', 'fit-prior', 'train-value',
+     'train-world-model', 'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .stage_inputs import check_stage_inputs
+from .success_region import collect_success_region
 from .value import TrainValueConfig, train_value
 from .world_model_stages import round_suffix, train_world_models
 
@@ -87,6 +89,11 @@ class PipelineConfig:
             search's held corrections (its first scale, in its corrected dims, held
             ``horizon`` steps): the branches it compares, played in the simulator. 0:
             the rollout policy alone.
+        success_region_episodes_per_task: episodes per task of the scripted expert with
+            held corrections, going on past their first success, collected in the
+            simulator for the world model's success head: the data crosses the success
+            region's boundary from many directions (``collect-success-region``,
+            :mod:`vlar_torchrl.trainers.success_region`). 0: none.
         search_episodes_per_task: episodes of the reasoner itself, searching with the
             learned world model and value (``reasoner_args``), collected per task on
             training layouts (``seed + 38000`` on) once the world model is trained; the
@@ -145,6 +152,7 @@ class PipelineConfig:
     # 0.5 lowered the world model's success recall and broke more than it fixed on the
     # development layouts (BENCHMARKS.md section 5): off by default
     rollout_policy_correction_rate: float = 0.0
+    success_region_episodes_per_task: int = 0
     search_episodes_per_task: int = 0
     search_rounds: int = 1
     value_target: Literal["progress", "outcome"] = "progress"
@@ -166,6 +174,11 @@ class PipelineConfig:
             raise ValueError(
                 "rollout_policy_episodes_per_task must be >= 0, got "
                 f"{self.rollout_policy_episodes_per_task}"
+            )
+        if self.success_region_episodes_per_task < 0:
+            raise ValueError(
+                "success_region_episodes_per_task must be >= 0, got "
+                f"{self.success_region_episodes_per_task}"
             )
         if self.search_episodes_per_task < 0:
             raise ValueError(
@@ -203,6 +216,7 @@ class PipelineConfig:
             "collect-rollouts",
             "train-rollout-policy",
             "collect-rollout-policy-episodes",
+            "collect-success-region",
             "fit-prior",
             "train-value",
             "train-world-model",
@@ -342,6 +356,8 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         cfg, rollout_args, reasoner_args, out / "rollout-policy-episodes", progress
     )
     report["collect-rollout-policy-episodes"] = {"out": None if imagined is None else str(imagined)}
+    region = collect_success_region(cfg, out / "success-region", progress)
+    report["collect-success-region"] = {"out": None if region is None else str(region)}
 
     prior = out / "prior"
     if (prior / "prior.safetensors").exists():
@@ -373,7 +389,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
             f"states of {scored['episodes']} base-policy episodes ({scored['successes']} "
             f"successful) {scored['auroc']:.3f} -> {value}"
         )
-    world_model_data = (demos, rollouts) + ((imagined,) if imagined is not None else ())
+    world_model_data = (demos, rollouts) + tuple(d for d in (imagined, region) if d is not None)
     common = {
         "prior": str(prior),
         "base": cfg.base_policy,

@@ -1,0 +1,63 @@
+"""The success region's episodes: the expert with held corrections, on past success."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from vlar_torchrl.trainers.pipeline import PipelineConfig
+from vlar_torchrl.trainers.success_region import (
+    SUCCESS_REGION_SEED_OFFSET,
+    SuccessRegionConfig,
+    collect_success_region,
+)
+
+from vlar_torchrl.data import read_columns
+
+
+def test_config_checks_its_options():
+    with pytest.raises(ValueError, match="steps_after_success must be >= 1"):
+        SuccessRegionConfig(steps_after_success=0)
+    args = SuccessRegionConfig(scale=1.0, hold=3, period=5, rate=0.2).policy_args()
+    assert args == {"policy": "expert", "scale": 1.0, "hold": 3, "period": 5, "rate": 0.2}
+    with pytest.raises(ValueError, match="success_region_episodes_per_task must be >= 0"):
+        PipelineConfig(success_region_episodes_per_task=-1)
+
+
+def test_nothing_is_collected_when_none_are_asked_for(tmp_path, capsys):
+    cfg = PipelineConfig(suite="reach", out=tmp_path)
+    assert collect_success_region(cfg, tmp_path / "success-region", progress=False) is None
+    assert "not needed" in capsys.readouterr().out
+    assert not (tmp_path / "success-region").exists()
+    other = replace(cfg, success_region_episodes_per_task=1, benchmark="point-mass")
+    with pytest.raises(ValueError, match="needs Meta-World's scripted expert.*set it to 0"):
+        collect_success_region(other, tmp_path / "success-region", progress=False)
+    assert not (tmp_path / "success-region").exists()
+
+
+def test_episodes_go_on_past_success_with_held_corrections(tmp_path, capsys):
+    cfg = PipelineConfig(
+        suite="reach", success_region_episodes_per_task=1, num_envs=1, max_steps=200, seed=3
+    )
+    region = SuccessRegionConfig(steps_after_success=12)
+    out = collect_success_region(cfg, tmp_path / "success-region", False, region)
+    assert out == tmp_path / "success-region"
+    saved = json.loads((out / "vlar" / "collect-000.json").read_text())["config"]
+    assert saved["policy"] == "held-correction"
+    assert json.loads(saved["policy_args"]) == region.policy_args()
+    assert saved["seed"] == 3 + SUCCESS_REGION_SEED_OFFSET and saved["keep"] == "all"
+    assert saved["env"]["render"] is False and saved["env"]["steps_after_success"] == 12
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert "observation.image" not in info["features"]
+    frames = read_columns(out, ["next.success"])
+    success = frames["next.success"].reshape(-1).bool()
+    first = int(torch.nonzero(success)[0])
+    # the episode ends 12 steps after its first success, every step labelled
+    assert success.numel() == first + 1 + 12
+    assert int(success.sum()) >= 1
+    # run again: the folder is kept
+    capsys.readouterr()
+    assert collect_success_region(cfg, out, False, region) == out
+    assert "exists, skipping" in capsys.readouterr().out
