@@ -23,14 +23,13 @@ Example:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from vlar_torchrl.components.base_policy import BasePolicySpec
 from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 
-from .collect import CollectConfig, collect
+from .collect import collect
 from .policy import TrainPolicyConfig, train_policy
 
 __all__ = [
@@ -133,18 +132,13 @@ def collect_rollout_policy_episodes(
         policy_args = {"policy": policy, "policy_args": policy_args, **options}
         policy = "held-correction"
     info = collect(
-        CollectConfig(
-            suite=cfg.suite,
-            policy=policy,
-            policy_args=json.dumps(policy_args, sort_keys=True),
-            keep="all",
-            episodes_per_task=cfg.rollout_policy_episodes_per_task,
-            max_attempts=1,
-            out=out,
-            seed=cfg.seed + ROLLOUT_POLICY_SEED_OFFSET,
-            num_envs=cfg.num_envs,
-            benchmark=cfg.benchmark,
-            env=cfg.env_config(render=False),
+        cfg.episodes_config(
+            policy,
+            policy_args,
+            cfg.rollout_policy_episodes_per_task,
+            out,
+            cfg.seed + ROLLOUT_POLICY_SEED_OFFSET,
+            cfg.env_config(render=False),
         ),
         progress=progress,
     )

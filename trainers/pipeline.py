@@ -235,6 +235,34 @@ class PipelineConfig:
         """The benchmark's env config with ``max_steps`` and ``options`` set."""
         return get_benchmark(self.benchmark).config_type(max_steps=self.max_steps, **options)
 
+    def episodes_config(
+        self,
+        policy: str,
+        policy_args: dict,
+        episodes_per_task: int,
+        out: Path,
+        seed: int,
+        env,
+        append: bool = False,
+    ) -> CollectConfig:
+        """The collection of one of the run's training-data stages (the rollout policy's,
+        the success region's, the search's own episodes): ``policy`` on this run's suite
+        and benchmark, every episode kept whatever its outcome, one attempt per layout."""
+        return CollectConfig(
+            suite=self.suite,
+            policy=policy,
+            policy_args=json.dumps(policy_args, sort_keys=True),
+            keep="all",
+            episodes_per_task=episodes_per_task,
+            max_attempts=1,
+            out=out,
+            append=append,
+            seed=seed,
+            num_envs=self.num_envs,
+            benchmark=self.benchmark,
+            env=env,
+        )
+
 
 #: evaluation layouts are seeds ``seed + EVAL_SEED_OFFSET`` on: unseen in the
 #: demonstrations (seeds ``seed`` on) and the rollouts (``seed + 30000`` on), and the same

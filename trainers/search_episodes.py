@@ -26,7 +26,7 @@ from pathlib import Path
 
 from vlar_torchrl.benchmarks import get_benchmark
 
-from .collect import CollectConfig, collect
+from .collect import collect
 from .stage_inputs import check_stage_inputs
 
 __all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_episodes_seed"]
@@ -88,19 +88,14 @@ def collect_search_episodes(
         # more asked than a run before collected: the next layouts, added to the dataset
         print(f"[collect-search-episodes] {out}: adding {missing} episodes per task")
     info = collect(
-        CollectConfig(
-            suite=cfg.suite,
-            policy="reasoner",
-            policy_args=json.dumps(reasoner_args, sort_keys=True),
-            keep="all",
-            episodes_per_task=missing,
-            max_attempts=1,
-            out=out,
+        cfg.episodes_config(
+            "reasoner",
+            reasoner_args,
+            missing,
+            out,
+            search_episodes_seed(cfg.seed, asked, search_round),
+            cfg.env_config(),
             append=missing < asked,
-            seed=search_episodes_seed(cfg.seed, asked, search_round),
-            num_envs=cfg.num_envs,
-            benchmark=cfg.benchmark,
-            env=cfg.env_config(),
         ),
         progress=progress,
     )

@@ -26,13 +26,12 @@ Example:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK
 
-from .collect import CollectConfig, collect
+from .collect import collect
 
 __all__ = ["SUCCESS_REGION_SEED_OFFSET", "SuccessRegionConfig", "collect_success_region"]
 
@@ -99,18 +98,13 @@ def collect_success_region(
         )
     region = region or SuccessRegionConfig()
     info = collect(
-        CollectConfig(
-            suite=cfg.suite,
-            policy="held-correction",
-            policy_args=json.dumps(region.policy_args(), sort_keys=True),
-            keep="all",
-            episodes_per_task=cfg.success_region_episodes_per_task,
-            max_attempts=1,
-            out=out,
-            seed=cfg.seed + SUCCESS_REGION_SEED_OFFSET,
-            num_envs=cfg.num_envs,
-            benchmark=cfg.benchmark,
-            env=cfg.env_config(render=False, steps_after_success=region.steps_after_success),
+        cfg.episodes_config(
+            "held-correction",
+            region.policy_args(),
+            cfg.success_region_episodes_per_task,
+            out,
+            cfg.seed + SUCCESS_REGION_SEED_OFFSET,
+            cfg.env_config(render=False, steps_after_success=region.steps_after_success),
         ),
         progress=progress,
     )
