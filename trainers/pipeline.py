@@ -245,9 +245,10 @@ class PipelineConfig:
         env,
         append: bool = False,
     ) -> CollectConfig:
-        """The collection of one of the run's training-data stages (the rollout policy's,
-        the success region's, the search's own episodes): ``policy`` on this run's suite
-        and benchmark, every episode kept whatever its outcome, one attempt per layout."""
+        """The collection of one of the run's training-data stages (the base's rollouts,
+        the rollout policy's, the success region's, the search's own episodes): ``policy``
+        on this run's suite and benchmark, every episode kept whatever its outcome, one
+        attempt per layout."""
         return CollectConfig(
             suite=self.suite,
             policy=policy,
@@ -354,18 +355,13 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
         print(f"[collect-rollouts] {rollouts} exists, skipping")
     else:
         info = collect(
-            CollectConfig(
-                suite=cfg.suite,
-                policy=cfg.base_policy,
-                policy_args=json.dumps(base_args, sort_keys=True),
-                keep="all",
-                episodes_per_task=cfg.rollouts_per_task,
-                max_attempts=1,
-                out=rollouts,
-                seed=cfg.seed + 30_000,
-                num_envs=cfg.num_envs,
-                benchmark=cfg.benchmark,
-                env=cfg.env_config(),
+            cfg.episodes_config(
+                cfg.base_policy,
+                base_args,
+                cfg.rollouts_per_task,
+                rollouts,
+                cfg.seed + 30_000,
+                cfg.env_config(),
             ),
             progress=progress,
         )
