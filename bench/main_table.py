@@ -136,7 +136,11 @@ def run(args: argparse.Namespace) -> None:
     else:
         info = collect(
             CollectConfig(
-                suite=args.suite, episodes_per_task=args.demos_per_task, out=demos, seed=0
+                suite=args.suite,
+                episodes_per_task=args.demos_per_task,
+                out=demos,
+                seed=0,
+                workers=args.workers,
             )
         )
         print(f"[demos] {info['episodes']} episodes, {info['frames']} frames -> {demos}")

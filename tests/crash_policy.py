@@ -4,7 +4,8 @@
 the OOM killer or a segfault would) at the first step of the episode of layout seed ``s``,
 once: the marker file records that it happened, so the retry runs normally.
 ``raise_seed=s`` raises an exception at every attempt of that episode, as a simulator
-that fails on one layout would; ``fail_build=True`` fails the factory itself.
+that fails on one layout would; ``fail_build=True`` fails the factory itself, and
+``fail_task=t`` fails it once for task ``t`` (the marker file records it).
 """
 
 from __future__ import annotations
@@ -38,8 +39,17 @@ class CrashingExpert(TensorDictModuleBase):
 
 
 def make_policy(
-    task, env, kill_seed: int = -1, raise_seed: int = -1, marker: str = "", fail_build=False
+    task,
+    env,
+    kill_seed: int = -1,
+    raise_seed: int = -1,
+    marker: str = "",
+    fail_build=False,
+    fail_task: str = "",
 ):
     if fail_build:  # as a factory whose saved model cannot be loaded fails, in its job
         raise RuntimeError("simulated failure of the policy factory (fail_build)")
+    if task == fail_task and not Path(marker).exists():  # once: a rerun goes through
+        Path(marker).write_text(str(os.getpid()))
+        raise RuntimeError(f"simulated failure of the policy factory on {task} (fail_task)")
     return CrashingExpert(task, kill_seed, raise_seed, marker)

@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -104,6 +105,49 @@ def test_interrupted_collection_keeps_finished_tasks(tmp_out, monkeypatch):
     collect(_cfg(tmp_out), progress=False)
     assert calls == ["reach-v3", "drawer-close-v3", "drawer-close-v3"]  # reach not redone
     assert LeRobotDataset(REPO, root=tmp_out).num_episodes == 4
+
+
+def _columns(root):
+    data = LeRobotDataset(REPO, root=root).hf_dataset
+    return {k: np.stack(data[k]) for k in ("action", "observation.state", "episode_seed")}
+
+
+@pytest.mark.parametrize("policy", ["expert", "crash_policy:make_policy"])
+def test_workers_collect_the_same_episodes(tmp_path, policy):
+    """Tasks side by side in 2 worker processes: the dataset of 1, frame for frame (the
+    scripted expert's path and a policy's through TorchRL's Collector)."""
+    kw = dict(action_noise=0.2) if policy == "expert" else dict(policy=policy, keep="all")
+    collect(_cfg(tmp_path / "one", **kw), progress=False)
+    info = collect(_cfg(tmp_path / "two", workers=2, **kw), progress=False)
+    one, two = _columns(tmp_path / "one"), _columns(tmp_path / "two")
+    assert info["episodes"] == 4 and [t["task"] for t in info["tasks"]] == [
+        "reach-v3",
+        "drawer-close-v3",
+    ]
+    for key in one:
+        assert np.array_equal(one[key], two[key]), key
+    saved = json.loads((tmp_path / "two" / "vlar" / "collect-000.json").read_text())
+    assert "workers" not in saved["config"]  # not what was collected
+
+
+def test_a_failing_task_in_a_worker_stops_the_collection_with_its_error(tmp_path):
+    marker = tmp_path / "failed"
+    args = json.dumps({"fail_task": "drawer-close-v3", "marker": str(marker)})
+    cfg = _cfg(tmp_path / "out", policy="crash_policy:make_policy", policy_args=args, keep="all")
+    cfg.workers = 2
+    with pytest.raises(RuntimeError, match="failure of the policy factory on drawer-close-v3"):
+        collect(cfg, progress=False)
+    assert int(marker.read_text()) != os.getpid()  # it failed in a worker
+    assert not (tmp_path / "out").exists()  # nothing half-merged
+    collect(cfg, progress=False)  # the same command again finishes it
+    ref = _cfg(tmp_path / "ref", policy="crash_policy:make_policy", keep="all")
+    collect(ref, progress=False)
+    assert np.array_equal(_columns(tmp_path / "out")["action"], _columns(ref.out)["action"])
+
+
+def test_workers_must_be_positive(tmp_out):
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        collect(_cfg(tmp_out, workers=0), progress=False)
 
 
 def test_video_mode(tmp_path):

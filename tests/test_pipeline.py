@@ -7,6 +7,7 @@ import shutil
 from dataclasses import replace
 
 import pytest
+import torch
 from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
 
 from vlar_torchrl.data import dataset_episodes, read_columns
@@ -28,12 +29,15 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         rollout_policy_episodes_per_task=2,
         rollout_policy_correction_rate=0.5,
         success_region_episodes_per_task=1,
+        search_episodes_per_task=0,  # the second run below collects them
         # the horizon search, tiny: the visuomotor base reads images no world model here
         # renders, so a state policy distilled from its rollouts acts in its place
         reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
         out=tmp_path / "main",
     )
+    threads = torch.get_num_threads()
     report = run_pipeline(cfg, progress=False)
+    assert torch.get_num_threads() == threads  # train_threads only while it runs
     out = tmp_path / "main"
     policy = VisuomotorPolicy.from_pretrained(out / "policy")
     assert policy.config.instructions == ["Reach a goal position"]
@@ -199,6 +203,8 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         replace(cfg, search_episodes_per_task=-1)
     with pytest.raises(ValueError, match="search_rounds must be >= 1"):
         replace(cfg, search_rounds=0)
+    with pytest.raises(ValueError, match="train_threads must be >= 1"):
+        replace(cfg, train_threads=0)
     with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
         replace(cfg, rollout_policy_correction_rate=1.5)
     with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):

@@ -27,11 +27,15 @@ def test_config_checks_its_options():
 
 
 def test_nothing_is_collected_when_none_are_asked_for(tmp_path, capsys):
-    cfg = PipelineConfig(suite="reach", out=tmp_path)
+    cfg = PipelineConfig(suite="reach", out=tmp_path, success_region_episodes_per_task=0)
     assert collect_success_region(cfg, tmp_path / "success-region", progress=False) is None
     assert "not needed" in capsys.readouterr().out
     assert not (tmp_path / "success-region").exists()
-    other = replace(cfg, success_region_episodes_per_task=1, benchmark="point-mass")
+    # refused before any stage runs, and by the stage itself for a config built otherwise
+    with pytest.raises(ValueError, match="needs Meta-World's scripted expert.*set it to 0"):
+        replace(cfg, success_region_episodes_per_task=1, benchmark="point-mass")
+    other = replace(cfg, benchmark="point-mass")
+    other.success_region_episodes_per_task = 1
     with pytest.raises(ValueError, match="needs Meta-World's scripted expert.*set it to 0"):
         collect_success_region(other, tmp_path / "success-region", progress=False)
     assert not (tmp_path / "success-region").exists()
@@ -61,3 +65,16 @@ def test_episodes_go_on_past_success_with_held_corrections(tmp_path, capsys):
     capsys.readouterr()
     assert collect_success_region(cfg, out, False, region) == out
     assert "exists, skipping" in capsys.readouterr().out
+
+
+def test_vlar_run_on_a_benchmark_without_the_expert_is_refused_before_any_stage(tmp_path, capsys):
+    from vlar_torchrl.cli import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:  # tyro's error for a config it cannot build
+        main(["run", "--benchmark", "point-mass", "--out", str(out)])
+    assert exit_info.value.code == 2
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())  # out of tyro's box
+    assert "needs Meta-World's scripted expert" in err
+    assert "(--success-region-episodes-per-task 0)" in err
+    assert not out.exists()

@@ -56,6 +56,7 @@ from vlar_torchrl.evaluation.runner import policy_env_config
 from vlar_torchrl.policies.registry import parse_json_object
 
 from .collect_features import FULL_STATE, dataset_features, existing_seed_start
+from .collect_workers import collect_tasks
 
 __all__ = ["FULL_STATE", "CollectConfig", "collect", "dataset_features", "split_by_outcome"]
 
@@ -93,6 +94,11 @@ class CollectConfig:
             names it only when it is not ``metaworld``.
         env: environment options (the benchmark's env config); demonstrations end
             ``steps_after_success`` steps after the first success.
+        workers: processes collecting tasks side by side (each task's seeds and dataset
+            are its own, so the episodes are the same for any number; only the wall time
+            changes, see :mod:`vlar_torchrl.trainers.collect_workers`). A benchmark
+            registered at run time must be registered where the workers import it, as
+            for ``vlar eval --backend process``.
     """
 
     suite: str = "mw-dev"
@@ -110,6 +116,7 @@ class CollectConfig:
     repo_id: str = "vlar/metaworld-demos"  # another benchmark's: vlar/<name>-demos
     benchmark: str = DEFAULT_BENCHMARK
     env: MetaWorldConfig = field(default_factory=lambda: _default_env())
+    workers: int = 1
 
     def __post_init__(self) -> None:
         try:
@@ -138,8 +145,8 @@ class CollectConfig:
             raise ValueError("demonstrations are cut after success: keep terminate_on_success")
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.max_attempts < 1 or self.num_envs < 1:
-            raise ValueError("max_attempts and num_envs must be >= 1")
+        if self.max_attempts < 1 or self.num_envs < 1 or self.workers < 1:
+            raise ValueError("max_attempts, num_envs and workers must be >= 1")
         if self.keep not in KEEP:
             raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
         if self.policy != "expert":
@@ -158,6 +165,7 @@ class CollectConfig:
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)
         data["out"] = str(self.out)
+        del data["workers"]  # not what is collected: a resume may use another number
         if data["benchmark"] == DEFAULT_BENCHMARK:  # as before benchmarks: resumes unchanged
             del data["benchmark"]
         return data
@@ -337,21 +345,25 @@ def collect(cfg: CollectConfig, *, progress: bool = True) -> dict:
     bar = tqdm(
         total=len(tasks) * cfg.episodes_per_task, desc="collect", unit="ep", disable=not progress
     )
-    stats, t0 = [], time.perf_counter()
+    done, jobs, t0 = {}, [], time.perf_counter()
     for task in tasks:
         part, marker = staging / task, staging / f"{task}.done.json"
         if marker.exists():
-            stats.append(json.loads(marker.read_text()))
-            bar.update(stats[-1]["episodes"])
+            done[task] = json.loads(marker.read_text())
+            bar.update(done[task]["episodes"])
             continue
         if part.exists():
             shutil.rmtree(part)  # an unfinished task from an interrupted run
         if cfg.policy == "expert":
-            stats.append(_stage_task(task, cfg, part, seed_start, bar))
+            jobs.append((_stage_task, task, part, seed_start))
         else:
-            task_seed = seed_start + 1_000_003 * tasks.index(task)
-            stats.append(_stage_task_collected(task, cfg, part, task_seed, bar))
-        marker.write_text(json.dumps(stats[-1]))
+            jobs.append(
+                (_stage_task_collected, task, part, seed_start + 1_000_003 * tasks.index(task))
+            )
+    for task, counts in collect_tasks(jobs, cfg, bar, workers=cfg.workers):
+        done[task] = counts
+        (staging / f"{task}.done.json").write_text(json.dumps(counts))
+    stats = [done[task] for task in tasks]  # merged in the suite's order, whatever finished first
     bar.close()
     seconds = time.perf_counter() - t0
 

@@ -20,7 +20,8 @@ Examples:
     >>> PipelineConfig().stages  # doctest: +NORMALIZE_WHITESPACE
     ('collect', 'eval-expert', 'train-policy', 'collect-rollouts', 'train-rollout-policy',
      'collect-rollout-policy-episodes', 'collect-success-region', 'fit-prior', 'train-value',
-     'train-world-model', 'eval-base', 'eval-reasoner', 'eval-reasoner-learned')
+     'train-world-model', 'collect-search-episodes', 'retrain-world-model', 'eval-base',
+     'eval-reasoner', 'eval-reasoner-learned')
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
+
+import torch
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
@@ -110,12 +113,22 @@ class PipelineConfig:
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
         reasoner_args: options of the ``reasoner`` policy factory, a JSON object string:
-            ``{"planner": "paper"}`` (the default, Algorithm 1 as written), or ``{}`` (the
-            horizon search at its defaults, with the rollout policy trained here).
+            the horizon search gated by the value's margin (the default, with the
+            rollout policy trained here), ``{}`` (the horizon search at its defaults) or
+            ``{"planner": "paper"}`` (Algorithm 1 as written).
         max_steps: episode step limit of the evaluations.
         backend: where evaluation episodes run (``serial``, ``process``, ``ray``), see
             :class:`~vlar_torchrl.evaluation.EvalConfig`.
-        workers: worker processes (or Ray tasks) of the evaluations.
+        workers: worker processes (or Ray tasks) of the evaluations, and processes of the
+            training-data collections (their tasks side by side: the same episodes for
+            any number).
+        train_threads: math threads of this process, where the training stages run one
+            after another (the workers take their share of the cores, see
+            :func:`~vlar_torchrl.worker_processes.worker_threads`). Fixed, not the
+            machine's core count, so that a run trains the same weights on any machine
+            of the same kind: the weights differ in the last digits between thread
+            counts (BC at 1 and 2 threads, by 6e-7 after 100 steps), and 2 trained BC 1.6
+            times as fast as 1 on 2 cores (``bench/pipeline_cores.py``).
         out: folder of the run; each stage writes a sub-folder.
         demos: an existing demonstration dataset (LeRobot folder, ``vlar collect``) to
             use instead of collecting ``demos_per_task`` into ``out/demos``: several
@@ -152,16 +165,21 @@ class PipelineConfig:
     # 0.5 lowered the world model's success recall and broke more than it fixed on the
     # development layouts (BENCHMARKS.md section 5): off by default
     rollout_policy_correction_rate: float = 0.0
-    success_region_episodes_per_task: int = 0
-    search_episodes_per_task: int = 0
+    # the gated recipe of BENCHMARKS.md section 5 ("The main job with the gated search and
+    # the success region"): 25 and 5 per task, chosen on the development layouts
+    success_region_episodes_per_task: int = 25
+    search_episodes_per_task: int = 5
     search_rounds: int = 1
     value_target: Literal["progress", "outcome"] = "progress"
-    # Algorithm 1: with this job's learned value, the horizon search broke 19 of 40
-    # layouts and fixed none (BENCHMARKS.md section 5); "{}" runs it
-    reasoner_args: str = '{"planner": "paper"}'
-    max_steps: int = 500
+    # the horizon search, gated: a correction replaces the base's action only where the
+    # value mixed with the outcome (value_weight 0.5) gains more than 0.1. Ungated it
+    # broke 19 of 40 layouts with this job's value; Algorithm 1 (``{"planner":
+    # "paper"}``) broke 2 and 4, the gated search none (BENCHMARKS.md section 5)
+    reasoner_args: str = '{"horizon": {"value_weight": 0.5, "min_improvement": 0.1}}'
+    max_steps: int = 300
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
+    train_threads: int = 2
     out: Path = Path("runs/main")
     demos: Path | None = None
     eval_expert: bool = True
@@ -180,10 +198,19 @@ class PipelineConfig:
                 "success_region_episodes_per_task must be >= 0, got "
                 f"{self.success_region_episodes_per_task}"
             )
+        if self.success_region_episodes_per_task and self.benchmark != DEFAULT_BENCHMARK:
+            # before any stage runs: held-correction wraps Meta-World's scripted expert
+            raise ValueError(
+                f"success_region_episodes_per_task needs Meta-World's scripted expert; the "
+                f"benchmark {self.benchmark!r} has none there: set it to 0 "
+                "(--success-region-episodes-per-task 0)"
+            )
         if self.search_episodes_per_task < 0:
             raise ValueError(
                 f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
             )
+        if self.train_threads < 1:
+            raise ValueError(f"train_threads must be >= 1, got {self.train_threads}")
         if self.search_rounds < 1:
             raise ValueError(
                 f"search_rounds must be >= 1, got {self.search_rounds}; "
@@ -262,6 +289,7 @@ class PipelineConfig:
             num_envs=self.num_envs,
             benchmark=self.benchmark,
             env=env,
+            workers=self.workers,
         )
 
 
@@ -292,6 +320,16 @@ def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
 
 
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) every stage of ``cfg``; returns what each stage reported."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.train_threads)
+    try:
+        return _run_stages(cfg, progress)
+    finally:
+        torch.set_num_threads(threads)  # the caller's, as it was
+
+
+def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     base_args, reasoner_args = cfg.json_args("base_args"), cfg.json_args("reasoner_args")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -318,6 +356,7 @@ def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
                 seed=cfg.seed,
                 num_envs=cfg.num_envs,
                 benchmark=cfg.benchmark,
+                workers=cfg.workers,
             ),
             progress=progress,
         )

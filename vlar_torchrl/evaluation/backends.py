@@ -39,12 +39,10 @@ Examples:
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
 import json
 import multiprocessing as mp
 import os
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Iterable, Iterator
@@ -52,6 +50,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import torch
+
+from vlar_torchrl.worker_processes import environ_set, init_worker, worker_environ, worker_threads
 
 from .policy_env import policy_env_config
 
@@ -179,66 +179,6 @@ def run_job(cfg, job: EpisodeJob) -> list[dict]:
 
 
 # ---------------------------------------------------------------- workers
-def _init_worker(threads: int, environ: dict) -> None:
-    """Worker set-up: the parent's thread count and offline settings; leave with it."""
-    os.environ.update(environ)
-    torch.set_num_threads(threads)
-    parent = os.getppid()
-
-    def orphaned():  # a worker whose evaluation was killed must not linger
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=orphaned, daemon=True).start()
-
-
-_THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-
-
-def worker_threads(workers: int, per_cpu_task: bool = False) -> int:
-    """Math threads per worker: this process's torch thread count, at most the cores
-    available here divided among ``workers`` (one for a Ray task, which holds one CPU).
-    More threads than cores spin against each other: measured on 2 cores, 2 workers
-    with 2 threads each spent 2.5 times as long per search outside the world model as
-    with 1."""
-    if per_cpu_task:
-        return 1
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(torch.get_num_threads(), cores // max(1, workers)))
-
-
-def _worker_environ(threads: int) -> dict:
-    """What a worker inherits: the offline and rendering settings, and its thread count
-    for every math library. OpenMP must know it before torch loads: a worker left with
-    OpenMP's default (all cores) runs convolutions on two threads, and the waiting thread
-    spins on the core the other worker needs (measured: 2 workers on 2 cores were slower
-    than 1)."""
-    keys = ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "MUJOCO_GL", "PYOPENGL_PLATFORM")
-    environ = {k: os.environ[k] for k in keys if k in os.environ}
-    environ.update({k: str(threads) for k in (*_THREAD_VARIABLES, "VLAR_NUM_THREADS")})
-    return environ
-
-
-@contextlib.contextmanager
-def _environ(values: dict):
-    """``os.environ`` updated while worker processes start (they copy it), then restored."""
-    saved = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _process_job(cfg, job):  # in a worker process: the config is pickled once per job
     return run_job(cfg, job)
 
@@ -292,15 +232,15 @@ class _ProcessBackend(_Backend):
             self._pools[slot] = cf.ProcessPoolExecutor(
                 1,
                 mp_context=self._context,
-                initializer=_init_worker,
-                initargs=(self._threads, _worker_environ(self._threads)),
+                initializer=init_worker,
+                initargs=(self._threads, worker_environ(self._threads)),
             )
         return self._pools[slot]
 
     def submit(self, job: EpisodeJob) -> cf.Future:
         slot = next(s for s in range(self.capacity) if s not in self._busy.values())
         # a pool starts its process in its first submit
-        with _environ(_worker_environ(self._threads)):
+        with environ_set(worker_environ(self._threads)):
             future = self._pool(slot).submit(_process_job, self.cfg, job)
         self._busy[future] = slot
         return future
@@ -343,7 +283,7 @@ class _RayBackend(_Backend):
         self.capacity = workers
         self._started = not ray.is_initialized()
         if self._started:
-            env_vars = _worker_environ(worker_threads(workers, per_cpu_task=True))
+            env_vars = worker_environ(worker_threads(workers, per_cpu_task=True))
             if address is None:  # local workers import what this process imports
                 env_vars["PYTHONPATH"] = os.pathsep.join(sys.path)
             ray.init(
