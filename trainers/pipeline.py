@@ -35,17 +35,14 @@ from typing import Literal
 import torch
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
-from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
-from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
-from vlar_torchrl.evaluation.report import ReportConfig, write_report
 from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect, split_by_outcome
 from .imagination import collect_rollout_policy_episodes, train_rollout_policy
+from .pipeline_evaluations import evaluate_columns, evaluate_expert
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
-from .stage_inputs import check_stage_inputs
 from .success_region import collect_success_region
 from .value import TrainValueConfig, train_value
 from .world_model_stages import round_suffix, train_world_models
@@ -293,32 +290,6 @@ class PipelineConfig:
         )
 
 
-#: evaluation layouts are seeds ``seed + EVAL_SEED_OFFSET`` on: unseen in the
-#: demonstrations (seeds ``seed`` on) and the rollouts (``seed + 30000`` on), and the same
-#: for every evaluation, so that they pair by layout
-EVAL_SEED_OFFSET = 20_000
-
-
-def _eval_expert(cfg: PipelineConfig, out: Path, progress: bool) -> dict:
-    result = evaluate(
-        EvalConfig(
-            policy="expert",
-            suite=cfg.suite,
-            episodes=cfg.eval_episodes,
-            seed=cfg.seed + EVAL_SEED_OFFSET,  # the layouts of the other evaluations
-            num_envs=cfg.num_envs,
-            backend=cfg.backend,
-            workers=cfg.workers,
-            out=out / "eval-expert",
-            benchmark=cfg.benchmark,
-            env=cfg.env_config(),
-        ),
-        progress=progress,
-    )
-    print("[eval-expert]\n" + format_table(result))
-    return result["overall"]
-
-
 def run_pipeline(cfg: PipelineConfig, *, progress: bool = True) -> dict:
     """Run (or resume) every stage of ``cfg``; returns what each stage reported."""
     threads = torch.get_num_threads()
@@ -369,7 +340,7 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     if "eval-expert" in cfg.skip:
         print("[eval-expert] skipped this run (skip)")
     elif cfg.eval_expert:
-        report["eval-expert"] = _eval_expert(cfg, out, progress)
+        report["eval-expert"] = evaluate_expert(cfg, out, progress)
     else:
         print("[eval-expert] off (eval_expert=False)")
 
@@ -465,70 +436,18 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     )
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
-    runs = {}
-    evaluations = [
-        ("eval-base", cfg.base_policy, base_args),
-        ("eval-reasoner", "reasoner", {**common, **reasoner_args}),
-        (
-            "eval-reasoner-learned",
+    columns = {
+        "eval-base": (cfg.base_policy, base_args),
+        "eval-reasoner": ("reasoner", {**common, **reasoner_args}),
+        "eval-reasoner-learned": (
             "reasoner",
             {**common, "world_model": str(world_model), **reasoner_args},
         ),
-    ]
-    if cfg.eval_oracle:
-        evaluations.append(
-            ("eval-reasoner-oracle", "reasoner", {**common, "value": "oracle", **reasoner_args})
-        )
-    for stage, policy, args in evaluations:
-        if stage in cfg.skip:
-            print(f"[{stage}] skipped this run (skip)")
-            continue
-        check_stage_inputs(out, stage, out / stage, args)
-        runs[stage] = evaluate(
-            EvalConfig(
-                policy=policy,
-                policy_args=json.dumps(args, sort_keys=True),
-                suite=cfg.suite,
-                episodes=cfg.eval_episodes,
-                seed=cfg.seed + EVAL_SEED_OFFSET,
-                num_envs=cfg.num_envs,
-                backend=cfg.backend,
-                workers=cfg.workers,
-                log_images=False,
-                out=out / stage,
-                benchmark=cfg.benchmark,
-                env=cfg.env_config(render=False),
-            ),
-            progress=progress,
-        )
-        print(f"[{stage}]\n" + format_table(runs[stage]))
-        report[stage] = runs[stage]["overall"]
-    names = {
-        "eval-base": "base",
-        "eval-reasoner": "simulator+value",
-        "eval-reasoner-learned": "learned wm+value",
-        "eval-reasoner-oracle": "simulator+oracle",
     }
-    names = {stage: name for stage, name in names.items() if stage in runs}
-    table = comparison_table({name: runs[stage] for stage, name in names.items()})
-    for stage in list(names)[1:]:
-        paired = paired_outcomes(out / "eval-base", out / stage)
-        table += (
-            f"\n{stage} vs base, paired by layout: {paired['fixed']} fixed, "
-            f"{paired['broken']} broken of {paired['pairs']} (sign test p = {paired['p']:.3g})"
+    if cfg.eval_oracle:
+        columns["eval-reasoner-oracle"] = (
+            "reasoner",
+            {**common, "value": "oracle", **reasoner_args},
         )
-        report[f"paired {stage}"] = paired
-    print("[base vs reasoner]\n" + table)
-    (out / "comparison.txt").write_text(table + "\n")
-    written = write_report(
-        ReportConfig(
-            runs=[out / stage for stage in names],
-            names=list(names.values()),
-            out=out / "report",
-            title="Main job: the base policy alone and with the reasoner",
-            overwrite=True,  # a re-run refreshes the report of its (resumed) evaluations
-        )
-    )
-    print(f"[report] {written['report']}")
-    report["report"] = str(written["report"])
+    report.update(evaluate_columns(cfg, out, columns, progress))
     return report
