@@ -51,7 +51,10 @@ class _QueueBar:
 
 def _init(threads: int, environ: dict, messages) -> None:
     global _PROGRESS
+    import datasets
+
     init_worker(threads, environ)
+    datasets.disable_progress_bars()  # as in the parent: a bar per saved episode buries ours
     _PROGRESS = messages
 
 
