@@ -270,3 +270,25 @@ def test_search_episodes_of_other_counts_are_refused(tmp_path):
     fewer = SimpleNamespace(search_episodes_per_task=1, benchmark="metaworld", suite="reach,push")
     with pytest.raises(FileExistsError, match="asks for 1"):
         collect_search_episodes(fewer, args, out, progress=False)
+
+
+def test_a_world_model_worse_than_copying_is_named_in_a_warning():
+    from vlar_torchrl.trainers.world_model_stages import worse_than_copying
+
+    def info(**errors):
+        return {
+            "val_by_data": {
+                f"runs/r/{name}": {"val_mse_5": mse, "val_mse_5_copy_last": copy}
+                for name, (mse, copy) in errors.items()
+            }
+        }
+
+    assert worse_than_copying(info(demos=(1e-5, 1e-3), rollouts=(2e-4, 3e-4)), "s") is None
+    assert worse_than_copying({}, "s") is None  # nothing measured per dataset
+    line = worse_than_copying(
+        info(demos=(1e-5, 1e-3), rollouts=(0.0218, 0.00103), search=(5e-3, 3e-3)),
+        "retrain-world-model",
+    )
+    assert line.startswith("vlar: warning: [retrain-world-model]")
+    assert "rollouts (0.0218 against 0.00103)" in line and "search (0.005 against 0.003)" in line
+    assert "demos" not in line  # better than copying there

@@ -18,6 +18,7 @@ Example:
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from vlar_torchrl.data import dataset_episodes
@@ -31,6 +32,7 @@ __all__ = [
     "train_stage_world_model",
     "train_world_models",
     "world_model_folders",
+    "worse_than_copying",
 ]
 
 
@@ -95,6 +97,38 @@ def check_trained_on(
         )
 
 
+def worse_than_copying(info: dict, stage: str) -> str | None:
+    """A warning line when the trained world model's held-out 5-step error on one of its
+    datasets is above copying the last state (``info``: what
+    :func:`~vlar_torchrl.trainers.world_model.train_world_model` returns), else ``None``.
+    The search takes the best of k imagined branches, so a model that predicts a
+    dataset's states worse than standing still finds false successes there: on new
+    tasks a model 20 times worse than copying on the base's rollouts broke 13 layouts
+    and fixed 2 (BENCHMARKS.md section 6).
+
+    Example:
+        >>> line = worse_than_copying({"val_by_data": {"runs/r/rollouts": {"val_mse_5": 2e-3,
+        ...     "val_mse_5_copy_last": 1e-3}}}, "train-world-model")
+        >>> line.split(";")[0]  # doctest: +NORMALIZE_WHITESPACE
+        "vlar: warning: [train-world-model] the world model's held-out 5-step error is
+        above copying the last state on rollouts (0.002 against 0.001)"
+    """
+    worse = [
+        (Path(root).name, e["val_mse_5"], e["val_mse_5_copy_last"])
+        for root, e in info.get("val_by_data", {}).items()
+        if e["val_mse_5"] > e["val_mse_5_copy_last"]
+    ]
+    if not worse:
+        return None
+    where = ", ".join(f"{name} ({mse:.3g} against {copy:.3g})" for name, mse, copy in worse)
+    return (
+        f"vlar: warning: [{stage}] the world model's held-out 5-step error is above "
+        f"copying the last state on {where}; the learned column searches with it: give "
+        "it more of that data or more steps (world_model_steps), and measure it where "
+        "the search uses it with bench/world_model_kstep.py"
+    )
+
+
 def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress: bool) -> None:
     """Train the state world model on ``data`` into ``folder``, or keep the one there (if
     it was trained on the same data, per task as this run asks)."""
@@ -124,6 +158,9 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
             f"[{stage}]   on {Path(root).name}: 5-step MSE {e['val_mse_5']:.3g} "
             f"(copy last {e['val_mse_5_copy_last']:.3g})"
         )
+    warning = worse_than_copying(info, stage)
+    if warning:
+        print(warning, file=sys.stderr)
 
 
 def train_world_models(cfg, out: Path, data: tuple, reasoner_args: dict, progress: bool) -> Path:
