@@ -30,6 +30,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
@@ -42,7 +44,6 @@ def _vlar(args: list[str], threads: int = 1) -> float:
 
 
 def _columns(root: Path) -> dict:
-    import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     data = LeRobotDataset("vlar/metaworld-demos", root=root).hf_dataset
@@ -68,9 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
             [*collect, "--out", str(dest), "--workers", str(workers)]
         )
     one, two = _columns(out / "demos-workers1"), _columns(out / "demos-workers2")
-    same_data = (
-        all((one[k] == two[k]).all() for k in one) and one["action"].shape == two["action"].shape
-    )
+    same_data = all(np.array_equal(one[k], two[k]) for k in one)  # shapes included
 
     from safetensors.torch import load_file
 

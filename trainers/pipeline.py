@@ -43,7 +43,7 @@ from .imagination import collect_rollout_policy_episodes, train_rollout_policy
 from .pipeline_evaluations import evaluate_columns, evaluate_expert
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
-from .success_region import collect_success_region
+from .success_region import check_success_region_benchmark, collect_success_region
 from .value import TrainValueConfig, train_value
 from .world_model_stages import round_suffix, train_world_models
 
@@ -124,8 +124,8 @@ class PipelineConfig:
             :func:`~vlar_torchrl.worker_processes.worker_threads`). Fixed, not the
             machine's core count, so that a run trains the same weights on any machine
             of the same kind: the weights differ in the last digits between thread
-            counts (BC at 1 and 2 threads, by 6e-7 after 100 steps), and 2 trained BC 1.6
-            times as fast as 1 on 2 cores (``bench/pipeline_cores.py``).
+            counts (BC at 1 and 2 threads, by 3.2e-7 after 300 steps), and 2 trained BC
+            1.47 times as fast as 1 on 2 cores (``bench/pipeline_cores.py``).
         out: folder of the run; each stage writes a sub-folder.
         demos: an existing demonstration dataset (LeRobot folder, ``vlar collect``) to
             use instead of collecting ``demos_per_task`` into ``out/demos``: several
@@ -195,13 +195,8 @@ class PipelineConfig:
                 "success_region_episodes_per_task must be >= 0, got "
                 f"{self.success_region_episodes_per_task}"
             )
-        if self.success_region_episodes_per_task and self.benchmark != DEFAULT_BENCHMARK:
-            # before any stage runs: held-correction wraps Meta-World's scripted expert
-            raise ValueError(
-                f"success_region_episodes_per_task needs Meta-World's scripted expert; the "
-                f"benchmark {self.benchmark!r} has none there: set it to 0 "
-                "(--success-region-episodes-per-task 0)"
-            )
+        # before any stage runs, not after the base is trained
+        check_success_region_benchmark(self.success_region_episodes_per_task, self.benchmark)
         if self.search_episodes_per_task < 0:
             raise ValueError(
                 f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"

@@ -33,7 +33,12 @@ from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK
 
 from .collect import collect
 
-__all__ = ["SUCCESS_REGION_SEED_OFFSET", "SuccessRegionConfig", "collect_success_region"]
+__all__ = [
+    "SUCCESS_REGION_SEED_OFFSET",
+    "SuccessRegionConfig",
+    "check_success_region_benchmark",
+    "collect_success_region",
+]
 
 #: the success region's episodes are on layouts ``seed + 45000`` on: unseen in the
 #: demonstrations (``seed`` on), the evaluations (``seed + 20000`` on), the base's
@@ -78,6 +83,17 @@ class SuccessRegionConfig:
         }
 
 
+def check_success_region_benchmark(episodes_per_task: int, benchmark: str) -> None:
+    """Refuse success-region episodes on a benchmark other than Meta-World: the
+    ``held-correction`` policy wraps the registry's ``"expert"``, Meta-World's scripted one."""
+    if episodes_per_task and benchmark != DEFAULT_BENCHMARK:
+        raise ValueError(
+            f"success_region_episodes_per_task needs Meta-World's scripted expert; the "
+            f"benchmark {benchmark!r} has none there: set it to 0 "
+            "(--success-region-episodes-per-task 0)"
+        )
+
+
 def collect_success_region(
     cfg, out: Path, progress: bool, region: SuccessRegionConfig | None = None
 ) -> Path | None:
@@ -90,12 +106,7 @@ def collect_success_region(
     if (out / "meta" / "info.json").exists():
         print(f"[collect-success-region] {out} exists, skipping")
         return out
-    if cfg.benchmark != DEFAULT_BENCHMARK:
-        # held-correction wraps the registry's "expert", Meta-World's scripted one
-        raise ValueError(
-            f"success_region_episodes_per_task needs Meta-World's scripted expert; the "
-            f"benchmark {cfg.benchmark!r} has none there: set it to 0"
-        )
+    check_success_region_benchmark(cfg.success_region_episodes_per_task, cfg.benchmark)
     region = region or SuccessRegionConfig()
     info = collect(
         cfg.episodes_config(
