@@ -33,8 +33,11 @@ layouts (the trained parts are kept).
         [--reasoner-args '{}'] [--oracle] [--bases bc,act] [--skip eval-reasoner,...]
 
 ``--reasoner-args`` sets the reasoner of every column (the pipeline's default: the
-``paper`` preset; ``'{}'``: the horizon search at its defaults); ``--oracle`` adds each
-base's reasoner on the simulator with the oracle value (the search's ceiling there).
+gated horizon search; ``'{}'``: the horizon search at its defaults);
+``--simulator-continuation base`` lets the base itself, on rendered frames, continue
+the simulator columns' branches in place of the distilled rollout policy; ``--oracle``
+adds each base's reasoner on the simulator with the oracle value (the search's ceiling
+there).
 ``--bases`` runs some bases only (``bc``, ``act``; ACT is trained only when it runs) and
 ``--skip`` leaves evaluation columns out of this run (the pipeline's ``skip``); the same
 command without them adds what they left out, on the same layouts.
@@ -169,6 +172,7 @@ def run(args: argparse.Namespace) -> None:
         search_rounds=args.search_rounds,
         world_model_success_weight=args.world_model_success_weight,
         reasoner_args=args.reasoner_args,
+        simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
         skip=tuple(args.skip),
     )
@@ -263,6 +267,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--reasoner-args",
         default=defaults.reasoner_args,
         help="the reasoner's options, a JSON object (the pipeline's reasoner_args)",
+    )
+    p.add_argument(
+        "--simulator-continuation",
+        default=defaults.simulator_continuation,
+        choices=("rollout-policy", "base"),
+        help="who continues the simulator columns' branches after a correction: the "
+        "distilled rollout policy, or the base itself on rendered frames (the pipeline's "
+        "simulator_continuation)",
     )
     p.add_argument(
         "--oracle",

@@ -108,6 +108,20 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     ):
         assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
     assert again["eval-base"] == report["eval-base"]
+    # the base itself continuing the simulator's branches, on the frames it renders: the
+    # simulator column's folder of the rollout policy's continuation is not resumed
+    by_base = replace(cfg, simulator_continuation="base", skip=("eval-reasoner-learned",))
+    with pytest.raises(FileExistsError, match="rollout_policy_args.path .* is no longer among"):
+        run_pipeline(by_base, progress=False)
+    shutil.move(out / "eval-reasoner", tmp_path / "eval-reasoner-rollout-policy")
+    run_pipeline(by_base, progress=False)
+    simulator = json.loads((out / "eval-reasoner" / "results.json").read_text())["config"]
+    simulator = json.loads(simulator["policy_args"])
+    assert simulator["imagine_frames"] is True and "rollout_policy" not in simulator
+    assert "world_model" not in simulator  # the simulator, the reasoner's default
+    assert (simulator["base"], simulator["value"]) == ("visuomotor", str(out / "value"))
+    with pytest.raises(ValueError, match="simulator_continuation='nope': choose one of"):
+        replace(cfg, simulator_continuation="nope")
     # a world model trained on other data is not silently reused: the run names it
     with pytest.raises(FileExistsError, match="world-model was trained on .*move"):
         run_pipeline(replace(cfg, rollout_policy_episodes_per_task=0), progress=False)
@@ -222,6 +236,19 @@ def test_the_bases_that_see_the_camera_get_a_rollout_policy():
 
     assert reads_frames("visuomotor", {"path": "x"}) and reads_frames("lerobot", {"path": "x"})
     assert not reads_frames("drifting-expert", {}) and not reads_frames("expert", {})
+
+
+def test_the_simulator_branches_are_continued_by_the_rollout_policy_or_the_base():
+    from vlar_torchrl.trainers.imagination import rollout_policy_options, simulator_options
+
+    distilled = rollout_policy_options("runs/x/rollout-policy")
+    assert simulator_options("rollout-policy", distilled) == distilled
+    # the base itself, on the frames the simulator renders for each branch step
+    assert simulator_options("base", distilled) == {"imagine_frames": True}
+    # a base that reads the state continues them already: nothing to render
+    assert simulator_options("base", {}) == {} == simulator_options("rollout-policy", {})
+    with pytest.raises(ValueError, match="unknown simulator continuation 'expert'"):
+        simulator_options("expert", distilled)
 
 
 def test_search_episodes_need_a_learned_world_model(tmp_path):

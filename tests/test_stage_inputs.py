@@ -54,6 +54,12 @@ def test_a_stage_whose_part_changed_is_refused_until_moved_aside(tmp_path):
     other = _part(tmp_path / "other", 3.0)
     with pytest.raises(FileExistsError, match="world_model"):
         check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, {"world_model": str(other)})
+    # a part the options no longer name, or name anew, is named as such
+    with pytest.raises(FileExistsError, match=r"world_model \(.*\) is no longer among"):
+        check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, {"horizon": {}})
+    extra = {**options, "value": str(other)}
+    with pytest.raises(FileExistsError, match=r"value \(.*other\) is new to this run's"):
+        check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, extra)
     stage.rename(tmp_path / "aside")
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # afresh
     stage.mkdir()

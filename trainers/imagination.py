@@ -38,6 +38,8 @@ __all__ = [
     "correction_options",
     "reads_frames",
     "rollout_policy_options",
+    "SIMULATOR_CONTINUATIONS",
+    "simulator_options",
     "train_rollout_policy",
 ]
 
@@ -55,6 +57,42 @@ def reads_frames(policy: str, base_args: dict) -> bool:
 def rollout_policy_options(folder) -> dict:
     """The reasoner options that run the rollout policy saved in ``folder``."""
     return {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(folder)}}
+
+
+#: who continues the simulator world model's branches after a held correction
+SIMULATOR_CONTINUATIONS = ("rollout-policy", "base")
+
+
+def simulator_options(continuation: str, rollout_args: dict) -> dict:
+    """The reasoner options of the columns searching in the simulator, whose branches
+    the horizon search continues (``R`` steps after each held correction) with:
+
+    * ``"rollout-policy"``: the distilled state rollout policy (``rollout_args``, as in
+      the learned world model), cheap: the branches render nothing;
+    * ``"base"``: the base itself, on the camera frame the simulator renders for every
+      branch step (``imagine_frames``). The look-ahead then follows the policy that will
+      act after the correction, not a stand-in for it; on development layouts it kept
+      more of BC's successes on push-wall (BENCHMARKS.md section 6, "The base itself in
+      the simulator's look-ahead"), at about 4 times the decision cost (one render per
+      branch step).
+
+    Where no rollout policy is needed (``rollout_args`` empty: a base that reads the
+    state, or Algorithm 1) the base continues the branches already and nothing is added.
+
+    Example:
+        >>> simulator_options("base", rollout_policy_options("runs/main/rollout-policy"))
+        {'imagine_frames': True}
+        >>> simulator_options("base", {})
+        {}
+    """
+    if continuation not in SIMULATOR_CONTINUATIONS:
+        raise ValueError(
+            f"unknown simulator continuation {continuation!r}: choose one of "
+            f"{', '.join(SIMULATOR_CONTINUATIONS)}"
+        )
+    if continuation == "base" and rollout_args:
+        return {"imagine_frames": True}
+    return dict(rollout_args)
 
 
 def train_rollout_policy(

@@ -39,7 +39,12 @@ from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect, split_by_outcome
-from .imagination import collect_rollout_policy_episodes, train_rollout_policy
+from .imagination import (
+    SIMULATOR_CONTINUATIONS,
+    collect_rollout_policy_episodes,
+    simulator_options,
+    train_rollout_policy,
+)
 from .pipeline_evaluations import evaluate_columns, evaluate_expert
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
@@ -113,6 +118,12 @@ class PipelineConfig:
             the horizon search gated by the value's margin (the default, with the
             rollout policy trained here), ``{}`` (the horizon search at its defaults) or
             ``{"planner": "paper"}`` (Algorithm 1 as written).
+        simulator_continuation: who continues the branches of the reasoner columns on
+            the simulator (``eval-reasoner``, ``eval-reasoner-oracle``) after each held
+            correction: ``"rollout-policy"`` (the distilled state policy, as in the
+            learned world model) or ``"base"`` (the base itself, on frames the simulator
+            renders for each branch; about 4 times the decision cost), see
+            :func:`~vlar_torchrl.trainers.imagination.simulator_options`.
         max_steps: episode step limit of the evaluations.
         backend: where evaluation episodes run (``serial``, ``process``, ``ray``), see
             :class:`~vlar_torchrl.evaluation.EvalConfig`.
@@ -173,6 +184,7 @@ class PipelineConfig:
     # broke 19 of 40 layouts with this job's value; Algorithm 1 (``{"planner":
     # "paper"}``) broke 2 and 4, the gated search none (BENCHMARKS.md section 5)
     reasoner_args: str = '{"horizon": {"value_weight": 0.5, "min_improvement": 0.1}}'
+    simulator_continuation: Literal["rollout-policy", "base"] = "rollout-policy"
     max_steps: int = 300
     backend: Literal["serial", "process", "ray"] = "process"
     workers: int = 2
@@ -203,6 +215,11 @@ class PipelineConfig:
             )
         if self.train_threads < 1:
             raise ValueError(f"train_threads must be >= 1, got {self.train_threads}")
+        if self.simulator_continuation not in SIMULATOR_CONTINUATIONS:
+            raise ValueError(
+                f"simulator_continuation={self.simulator_continuation!r}: choose one of "
+                f"{', '.join(SIMULATOR_CONTINUATIONS)}"
+            )
         if self.search_rounds < 1:
             raise ValueError(
                 f"search_rounds must be >= 1, got {self.search_rounds}; "
@@ -419,21 +436,18 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
             f"successful) {scored['auroc']:.3f} -> {value}"
         )
     world_model_data = (demos, rollouts) + tuple(d for d in (imagined, region) if d is not None)
-    common = {
-        "prior": str(prior),
-        "base": cfg.base_policy,
-        "base_args": base_args,
-        "value": str(value),
-        **rollout_args,
-    }
+    parts = {"prior": str(prior), "base": cfg.base_policy, "base_args": base_args}
+    common = {**parts, "value": str(value), **rollout_args}
     world_model = train_world_models(
         cfg, out, world_model_data, {**common, **reasoner_args}, progress
     )
+    # the simulator's branches: continued by the rollout policy or by the base itself
+    simulator = {**parts, **simulator_options(cfg.simulator_continuation, rollout_args)}
 
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     columns = {
         "eval-base": (cfg.base_policy, base_args),
-        "eval-reasoner": ("reasoner", {**common, **reasoner_args}),
+        "eval-reasoner": ("reasoner", {**simulator, "value": str(value), **reasoner_args}),
         "eval-reasoner-learned": (
             "reasoner",
             {**common, "world_model": str(world_model), **reasoner_args},
@@ -442,7 +456,7 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     if cfg.eval_oracle:
         columns["eval-reasoner-oracle"] = (
             "reasoner",
-            {**common, "value": "oracle", **reasoner_args},
+            {**simulator, "value": "oracle", **reasoner_args},
         )
     report.update(evaluate_columns(cfg, out, columns, progress))
     return report

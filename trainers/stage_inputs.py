@@ -55,6 +55,15 @@ def fingerprint(folder: str | Path) -> str:
     return digest.hexdigest()
 
 
+def _what_changed(name: str, saved: dict, now: dict) -> str:
+    """One changed part of :func:`check_stage_inputs`, as the error names it."""
+    if name not in now:
+        return f"{name} ({saved[name]['path']}) is no longer among this run's options"
+    if name not in saved:
+        return f"{name} ({now[name]['path']}) is new to this run's options"
+    return f"{name} ({now[name]['path']}) changed since (trained again?)"
+
+
 def check_stage_inputs(out: Path, stage: str, folder: Path, options: dict) -> None:
     """Refuse to go on with ``folder`` (stage ``stage`` of the run in ``out``) if a trained
     part its ``options`` name has changed since the stage first ran; record the parts
@@ -78,13 +87,10 @@ def check_stage_inputs(out: Path, stage: str, folder: Path, options: dict) -> No
             if saved.get(name, {}).get("sha256") != now.get(name, {}).get("sha256")
         )
         if changed:
-            described = ", ".join(
-                f"{name} ({now.get(name, saved.get(name))['path']})" for name in changed
-            )
+            described = "; ".join(_what_changed(name, saved, now) for name in changed)
             raise FileExistsError(
-                f"[{stage}] {folder} ran with other trained parts than this run's: {described} "
-                f"changed since (trained again?). Move {folder} aside (or delete it) to run "
-                "it again with them"
+                f"[{stage}] {folder} ran with other trained parts than this run's: "
+                f"{described}. Move {folder} aside (or delete it) to run it again with them"
             )
         return
     record.parent.mkdir(parents=True, exist_ok=True)
