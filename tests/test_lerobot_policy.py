@@ -401,3 +401,63 @@ def test_refuses_images_of_another_size(act):
     )
     with pytest.raises(ValueError, match="non-finite"):
         policy(td)
+
+
+@pytest.mark.parametrize("carry", [True, False])
+def test_act_executes_its_chunks_in_the_look_ahead_as_in_the_env(act, carry):
+    # ACT continuing the horizon search's branches in the rendering simulator acts as it
+    # does in the env only with its action queue carried along the branch (the planner's
+    # policy_state_keys); without it, ACT predicts a new chunk at every imagined step
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs.utils import step_mdp
+
+    from vlar_torchrl.search.base import policy_state_keys, world_model_keys
+    from vlar_torchrl.search.imagine import imagine
+
+    def scene():
+        return make_env("reach", image_size=SIZE, return_sim_state=True, max_steps=100)
+
+    env, world = scene(), SimulatorWorldModel(scene)
+    policy = LeRobotPolicy.from_pretrained(act["out"], env=env)
+    td = env.reset(TensorDict({"episode_seed": torch.tensor([3])}, []))
+    for _ in range(2):  # two actions into ACT's first chunk of 4
+        td = step_mdp(env.step(policy(td)), keep_other=True)
+    root, steps = td.clone(), 6
+    real = root.clone()
+    for _ in range(steps):
+        real = step_mdp(env.step(policy(real)), keep_other=True)
+    state_keys, _ = world_model_keys(world)
+    queue = policy_state_keys(policy, state_keys)
+    assert sorted(queue) == [
+        ("lerobot", "action_index"),
+        ("lerobot", "actions"),
+        ("lerobot", "step"),
+    ]
+    start = root.select(*state_keys, "step_count", "episode_seed", *queue).unsqueeze(0)
+    start.set("language_instruction", [root["language_instruction"]])
+    value = TensorDictModule(
+        lambda s: torch.zeros(*s.shape[:-1], 1), [("observation", "state")], ["state_value"]
+    )
+    out = imagine(
+        world, policy, value, start, steps, record_at=steps,
+        policy_state_keys=tuple(queue) if carry else (),
+    )  # fmt: skip
+    imagined = out.recorded["sim_state"][0]
+    if carry:  # the same physics, bit for bit, and the same queue at the branch's end
+        assert torch.equal(imagined, real["sim_state"])
+        assert out.recorded["lerobot", "action_index"].tolist() == [
+            real["lerobot", "action_index"].item()
+        ]
+        # the planner keeps the queue in its tree, and its search runs on it
+        from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+
+        planner = HorizonPlanner(
+            world, policy, value, HorizonConfig(horizon=2, continuation=2, num_children=2),
+            prior=KDEPrior(torch.rand(200, 4) * 2 - 1),
+        )  # fmt: skip
+        assert sorted(planner.policy_state_keys) == sorted(queue)
+        roots = root.clone()
+        roots["reasoner", "proposal"] = policy(root.clone())["action"]
+        assert planner(roots)["reasoner", "search", "child_q"].shape == (2,)
+    else:
+        assert not torch.equal(imagined, real["sim_state"])

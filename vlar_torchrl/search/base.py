@@ -29,6 +29,7 @@ __all__ = [
     "RepeatedValues",
     "RootPlannerBase",
     "finite_rows",
+    "policy_state_keys",
     "repeat_rows",
     "roots_with_model_state",
     "strings",
@@ -87,6 +88,30 @@ class RootPlannerBase(TensorDictModuleBase):
         tensordict.set(self.action_key, action.reshape(*batch, *self.action_shape))
         tensordict.set(self.stats_key, stats.reshape(batch))
         return tensordict
+
+
+def policy_state_keys(policy, state_keys) -> list:
+    """The entries a stateful policy keeps in the tensordict between its calls (LeRobot's
+    per-env action queue ``("lerobot", ...)``): its ``out_keys`` other than its actions
+    (``"action"``, TorchRL's ``("vla_action", ...)``) and the world model's
+    ``state_keys``. A search carries them along each branch from the policy's own output,
+    as a rollout's ``step_mdp`` carries them from one step to the next, so that a policy
+    that executes chunks open loop does so in the look-ahead too.
+
+    Example:
+        >>> from tensordict.nn import TensorDictModule
+        >>> policy = TensorDictModule(lambda x: (x, x), in_keys=["obs"],
+        ...                           out_keys=["action", ("lerobot", "step")])
+        >>> policy_state_keys(policy, ["obs"])
+        [('lerobot', 'step')]
+    """
+    actions = {"action", "vla_action"}
+    model = {unravel(key) for key in state_keys}
+    return [
+        key
+        for key in getattr(policy, "out_keys", ())
+        if unravel(key)[0] not in actions and unravel(key) not in model
+    ]
 
 
 def unravel(key: NestedKey) -> tuple:

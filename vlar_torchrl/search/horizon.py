@@ -56,6 +56,7 @@ from . import counter_rng, phases
 from .base import (
     RepeatedValues,
     RootPlannerBase,
+    policy_state_keys,
     repeat_rows,
     roots_with_model_state,
     strings,
@@ -93,8 +94,9 @@ class HorizonPlanner(RootPlannerBase):
         world_model: a ``ModelBasedEnvBase`` with batch size ``()`` whose action is one
             control step.
         rollout_policy: the policy that acts inside the world model: the frozen base
-            policy when the world model produces its inputs (a stateless policy: it is
-            called on imagined states in any order), or a policy distilled from it.
+            policy when the world model produces its inputs, or a policy distilled from
+            it. A stateful one (LeRobot's action queue) keeps its state in the tree and
+            along each branch (:func:`~.base.policy_state_keys`).
         value: writes ``value_key`` from the world model's next state.
         config: a :class:`HorizonConfig`.
         prior: a :class:`~vlar_torchrl.prior.KDEPrior` over single actions, for
@@ -186,6 +188,7 @@ class HorizonPlanner(RootPlannerBase):
         self.non_tensor_keys = non_tensor_keys
         provided = [*self.state_keys, *self.non_tensor_keys, *context_keys]
         check_rollout_policy(rollout_policy, world_model, provided)
+        self.policy_state_keys = policy_state_keys(rollout_policy, self.state_keys)
         check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
         self.context_keys = tuple(context_keys)
@@ -255,10 +258,13 @@ class HorizonPlanner(RootPlannerBase):
         )
         k = cfg.num_children
         carried = [key for key in self.state_keys if key not in self.context_keys]
-        # the context, and the step counter the base may read (a learned world model does
-        # not predict it: imagine() advances it along each branch from the root's)
+        # the context, the step counter the base may read (a learned world model does
+        # not predict it: imagine() advances it along each branch from the root's) and
+        # the rollout policy's own state (LeRobot's action queue)
         named = {unravel(key) for key in carried}
-        extra = [c for c in (*self.context_keys, "step_count") if c in keys]
+        extra = [
+            c for c in (*self.context_keys, "step_count", *self.policy_state_keys) if c in keys
+        ]
         state = roots.select(*carried, *[c for c in extra if unravel(c) not in named])
         tree = Tree.allocate(state, previous, num_children=k, num_expansions=cfg.num_expansions)
         task = self._task_index(roots)
@@ -341,6 +347,7 @@ class HorizonPlanner(RootPlannerBase):
             context_keys=self.context_keys,
             value_key=self.value_key,
             disagreement_key=self.disagreement_key,
+            policy_state_keys=tuple(self.policy_state_keys),
             leaf_score=cfg.leaf_score,
             low=self._low,
             high=self._high,

@@ -92,6 +92,7 @@ def imagine(
     value_key: NestedKey = "state_value",
     success_key: NestedKey = "success",
     disagreement_key: NestedKey | None = None,
+    policy_state_keys: tuple = (),
     leaf_score: str = "max",
     low: torch.Tensor | None = None,
     high: torch.Tensor | None = None,
@@ -126,6 +127,12 @@ def imagine(
         disagreement_key: the world model's spread of its prediction (the state
             ensemble's ``("observation", "state_std")``), averaged along each rollout
             into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
+        policy_state_keys: the policy's own entries (LeRobot's action queue, see
+            :func:`~vlar_torchrl.search.base.policy_state_keys`): those ``start`` holds
+            are carried from the policy's output to the next step, so a policy that
+            executes chunks open loop does so here as in the env. Where ``start`` holds
+            none, the policy restarts at every step (a LeRobot policy then predicts a
+            chunk and acts its first action at every step).
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
         trace: ``None``, or a callable ``trace(t, rows, next_states)`` called after each
@@ -163,6 +170,8 @@ def imagine(
     rows = None
     finals = None  # [n] the last states of the rows that ended before record_at
     carried = None  # the leaves the world model predicts (context entries stay as given)
+    own = {_unravel(key) for key in policy_state_keys}
+    kept = [key for key in leaves if _unravel(key) in own]  # the policy's state, as it wrote it
     bounds = held = None
     for t in range(steps):
         sub = policy(live.clone(recurse=False))
@@ -225,6 +234,8 @@ def imagine(
             val = nxt.get(key, None)
             if val is not None:
                 live.set(key, val)
+        for key in kept:
+            live.set(key, sub.get(key))
         if has_step and nxt.get(step_key, None) is None:
             live.set(step_key, step + 1)
         if record_at is not None and t + 1 == record_at:
