@@ -23,6 +23,7 @@ import torch
 from tensordict import NestedKey, NonTensorData, NonTensorStack, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import NonTensor
+from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_KEY
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 __all__ = [
@@ -105,7 +106,7 @@ def policy_state_keys(policy, state_keys) -> list:
         >>> policy_state_keys(policy, ["obs"])
         [('lerobot', 'step')]
     """
-    actions = {"action", "vla_action"}
+    actions = {unravel(ACTION_KEY)[0], unravel(ACTION_CHUNK_KEY)[0]}  # TorchRL's VLA keys
     model = {unravel(key) for key in state_keys}
     return [
         key
