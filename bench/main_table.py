@@ -171,6 +171,7 @@ def run(args: argparse.Namespace) -> None:
         success_region_episodes_per_task=args.success_region_episodes_per_task,
         search_rounds=args.search_rounds,
         world_model_success_weight=args.world_model_success_weight,
+        world_model_lr_schedule=args.world_model_lr_schedule,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -251,6 +252,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=defaults.world_model_success_weight,
         help="weight of a successful step in the world model's success loss (the "
         "pipeline's world_model_success_weight)",
+    )
+    p.add_argument(
+        "--world-model-lr-schedule",
+        choices=["constant", "cosine"],
+        default=defaults.world_model_lr_schedule,
+        help="the world model's learning-rate schedule (the pipeline's "
+        "world_model_lr_schedule)",
     )
     p.add_argument(
         "--search-rounds",

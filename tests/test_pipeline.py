@@ -134,6 +134,9 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     # nor one whose success loss weighed successes otherwise
     with pytest.raises(FileExistsError, match="trained with success_weight 1.0.*with 5.0"):
         run_pipeline(replace(cfg, world_model_success_weight=5.0), progress=False)
+    # or another learning-rate schedule (a model saved before the option: "constant")
+    with pytest.raises(FileExistsError, match="trained with lr_schedule constant.*with cosine"):
+        run_pipeline(replace(cfg, world_model_lr_schedule="cosine"), progress=False)
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:

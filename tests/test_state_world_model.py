@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
@@ -206,3 +208,68 @@ def test_reasoner_runs_on_learned_world_model_and_value(demos, tmp_path):
     assert td["reasoner", "search", "expansions"].ge(1).all()
     assert not td["reasoner", "search", "fallback"].any()
     assert torch.isfinite(td["action"]).all()
+
+
+def test_unrolled_training_is_seeded_beats_copying_and_refuses_bad_options(demos, tmp_path):
+    def run(out, unroll):
+        cfg = TrainWorldModelConfig(
+            data=(demos,), out=tmp_path / out, steps=300, per_task=False, unroll=unroll
+        )
+        return train_world_model(cfg, progress=False)
+
+    unrolled = run("u", 4)
+    assert unrolled["val_mse_5"] < unrolled["val_mse_5_copy_last"]
+    assert run("u2", 4)["val_mse_5"] == unrolled["val_mse_5"]  # seeded
+    assert run("one", 1)["val_mse_5"] != unrolled["val_mse_5"]  # another loss
+    with pytest.raises(ValueError, match="unroll must be >= 1"):
+        TrainWorldModelConfig(data=(demos,), unroll=0).validate()
+    with pytest.raises(ValueError, match="chunk_size"):
+        TrainWorldModelConfig(
+            data=(demos,), unroll=2, model=StateEnsembleConfig(chunk_size=3)
+        ).validate()
+    with pytest.raises(ValueError, match="lower --unroll"):
+        run("long", 1000)  # the demos' episodes are at most 200 steps
+    assert not (tmp_path / "long").exists()
+
+
+def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+    from vlar_torchrl.trainers import run_dir
+
+    def cfg(out):
+        return TrainWorldModelConfig(
+            data=(demos,),
+            out=tmp_path / out,
+            steps=60,
+            checkpoint_every=20,
+            per_task=False,
+            lr_schedule="cosine",
+        )
+
+    train_world_model(cfg("whole"), progress=False)
+    constant = tmp_path / "constant"
+    train_world_model(replace(cfg("constant"), lr_schedule="constant"), progress=False)
+    real_tqdm = run_dir.tqdm
+
+    class Interrupt(real_tqdm):
+        steps = 0
+
+        def update(self, n=1):
+            super().update(n)
+            Interrupt.steps += n
+            if Interrupt.steps == 47:  # after the checkpoint at step 40
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_dir, "tqdm", Interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train_world_model(cfg("cut"), progress=False)
+    monkeypatch.setattr(run_dir, "tqdm", real_tqdm)
+    train_world_model(cfg("cut"), progress=False)
+    whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
+    cut = load_file(str(tmp_path / "cut" / "model.safetensors"))
+    other = load_file(str(constant / "model.safetensors"))
+    assert all(torch.equal(whole[k], cut[k]) for k in whole)
+    assert not all(torch.equal(whole[k], other[k]) for k in whole)  # the schedule acts
+    assert [run_dir.lr_factor("cosine", s, 4) for s in (0, 2)] == [1.0, 0.5]
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        replace(cfg("x"), lr_schedule="linear").validate()

@@ -64,7 +64,7 @@ from .image_world_model_eval import (
     strip,
     windows,
 )
-from .run_dir import RunDir, TrainingOptions, held_out_episodes
+from .run_dir import RunDir, TrainingOptions, held_out_episodes, set_lr
 
 __all__ = [
     "TrainImageWorldModelConfig",
@@ -219,6 +219,7 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     nets.train()
     losses = []
     while step < cfg.steps:
+        set_lr(optim, cfg.lr_schedule, step, cfg.steps)
         t = t_train[torch.randint(0, t_train.shape[0], (cfg.batch_size,), generator=g)]
         frames = images[t.unsqueeze(1) + frame_steps].to(device)  # [B, K + 1, 3, S, S]
         target = frames.float() / 255.0

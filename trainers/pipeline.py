@@ -76,6 +76,8 @@ class PipelineConfig:
             instruction's one-hot; ``False``: task-blind, as before).
         world_model_success_weight: weight of a successful step in the world model's
             success loss (``vlar train world-model --success-weight``); 1: unweighted.
+        world_model_lr_schedule: the world model's learning-rate schedule (``vlar train
+            world-model --lr-schedule``): ``"constant"`` or ``"cosine"``.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -167,6 +169,7 @@ class PipelineConfig:
     world_model_steps: int = 5000
     world_model_per_task: bool = True
     world_model_success_weight: float = 1.0
+    world_model_lr_schedule: Literal["constant", "cosine"] = "constant"
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10

@@ -215,6 +215,7 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
         checkpoint_every=cfg.checkpoint_every,
         desc="train policy",
         progress=progress,
+        lr_schedule=cfg.lr_schedule,
     )
     with torch.no_grad():
         preds = []

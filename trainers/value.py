@@ -443,6 +443,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         checkpoint_every=cfg.checkpoint_every,
         desc="train value",
         progress=progress,
+        lr_schedule=cfg.lr_schedule,
     )
     with torch.no_grad():
         pred = torch.cat([torch.sigmoid(model.logits(c)) for c in x_val.split(1024)]).squeeze(-1)

@@ -54,6 +54,12 @@ class TrainWorldModelConfig(TrainingOptions):
         success_weight: weight of a successful step in the success loss (BCE's
             ``pos_weight``): successes are a few percent of the steps, and the head
             learns to say "no" where the search needs it to see the goal. 1: unweighted.
+        unroll: K, steps each member is rolled out on its own predictions in the loss:
+            from a training state, the K recorded actions are fed in turn, and the state
+            error (in units of the delta's std) and the success loss of every step are
+            averaged, so the model learns to keep its errors from compounding over the
+            search's ``H + R`` steps. 1 (the default): one-step targets. Starts need K
+            more steps in their episode; ``model.chunk_size`` must be unset.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
@@ -62,12 +68,20 @@ class TrainWorldModelConfig(TrainingOptions):
     steps: int = 5000
     per_task: bool = True
     success_weight: float = 1.0
+    unroll: int = 1
 
     def validate(self) -> None:
         self.model.validate()
         self.validate_training()
         if not self.success_weight > 0:
             raise ValueError(f"success_weight must be > 0, got {self.success_weight}")
+        if self.unroll < 1:
+            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
+        if self.unroll > 1 and self.model.chunk_size is not None:
+            raise ValueError(
+                "unroll > 1 rolls a one-action model out over recorded actions; a chunked "
+                f"model (model.chunk_size={self.model.chunk_size}) needs unroll 1"
+            )
 
 
 def _transitions(state, action, episode, horizon: int):
@@ -105,6 +119,45 @@ def rollout_errors(
             s, _, _ = model.ensemble(s, a, None if task is None else task[t])
     target = state[t + steps * h]
     return float(((s - target) ** 2).mean()), float(((state[t] - target) ** 2).mean())
+
+
+def _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, generator):
+    """The loss of ``cfg.unroll`` steps of each member on its own predictions (see
+    :class:`TrainWorldModelConfig`), as a function drawing its bootstrap batches."""
+    k = cfg.unroll
+    starts, _ = _transitions(state, action, episode, k)
+    starts = starts[train_rows[starts]]
+    if starts.numel() == 0:
+        raise ValueError(
+            f"no training episode has {k + 1} frames: nothing to unroll {k} steps on "
+            "(lower --unroll, or collect longer episodes)"
+        )
+    pos_weight = torch.tensor(cfg.success_weight)
+    members = ens.config.members
+    one_hot = None
+    if task is not None:
+        one_hot = torch.nn.functional.one_hot(task, ens.config.num_tasks).to(state.dtype)
+
+    def loss_fn():
+        t = starts[torch.randint(0, starts.numel(), (members, cfg.batch_size), generator=generator)]
+        s = state[t]  # [E, batch, S]: each member follows its own rollout
+        total = 0.0
+        for i in range(k):
+            # the raw input layout of StateEnsemble.inputs: state, action, task one-hot
+            parts = [s, action[t + i]] + ([] if one_hot is None else [one_hot[t]])
+            delta, logit = ens.member_outputs(torch.cat(parts, -1))
+            s = s + delta * ens.delta_std + ens.delta_mean
+            error = ((s - state[t + i + 1]) / ens.delta_std) ** 2
+            total = (
+                total
+                + error.mean()
+                + torch.nn.functional.binary_cross_entropy_with_logits(
+                    logit, success[t + i].float(), pos_weight=pos_weight
+                )
+            )
+        return total / k
+
+    return loss_fn
 
 
 def _with_tasks(mc: StateEnsembleConfig, cols: dict):
@@ -171,7 +224,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     g = torch.Generator().manual_seed(cfg.seed + 1)
     pos_weight = torch.tensor(cfg.success_weight)
 
-    def loss_fn():
+    def one_step_loss():
         # one bootstrap batch per member: [E, batch]
         idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
         delta_pred, logit = ens.member_outputs(inputs[idx])
@@ -182,6 +235,10 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             logit, hit[idx], pos_weight=pos_weight
         )
 
+    loss_fn = one_step_loss
+    if cfg.unroll > 1:
+        loss_fn = _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, g)
+
     run.fit(
         ens,
         optim,
@@ -191,6 +248,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         checkpoint_every=cfg.checkpoint_every,
         desc="train world model",
         progress=progress,
+        lr_schedule=cfg.lr_schedule,
     )
     val = torch.isin(episode, held)
 

@@ -54,12 +54,13 @@ def check_trained_on(
     data: tuple,
     per_task: bool = True,
     stage: str = "train-world-model",
-    success_weight: float = 1.0,
+    options: dict | None = None,
 ) -> None:
     """Refuse to reuse a world model trained on other data than this run would use (other
     paths, or fewer or more episodes of one of them than it holds now), task-blind where
-    this run's is conditioned on the task (or the other way round), or with another
-    ``success_weight``."""
+    this run's is conditioned on the task (or the other way round), or with other training
+    ``options`` (of :class:`TrainWorldModelConfig`: ``success_weight``, ``lr_schedule``;
+    a model saved before an option existed was trained at its default)."""
     saved = world_model / "train_world_model_config.json"
     if not saved.exists():
         return
@@ -81,13 +82,14 @@ def check_trained_on(
                 f"which holds {now} now: move {world_model} aside (or delete it) to train "
                 "it again"
             )
-    # models trained before the option existed weighed every step alike
-    if float(trained.get("success_weight", 1.0)) != success_weight:
-        raise FileExistsError(
-            f"[{stage}] {world_model} was trained with success_weight "
-            f"{trained.get('success_weight', 1.0)}, and this run's with {success_weight}: "
-            f"move {world_model} aside (or delete it) to train it again"
-        )
+    defaults = TrainWorldModelConfig()
+    for name, wanted in (options or {}).items():
+        made = trained.get(name, getattr(defaults, name))
+        if made != wanted:
+            raise FileExistsError(
+                f"[{stage}] {world_model} was trained with {name} {made}, and this run's "
+                f"with {wanted}: move {world_model} aside (or delete it) to train it again"
+            )
     # models trained before the option existed are task-blind
     if bool(trained.get("per_task", False)) != per_task:
         made, wanted = ("task-blind", "per task") if per_task else ("per task", "task-blind")
@@ -129,13 +131,19 @@ def worse_than_copying(info: dict, stage: str) -> str | None:
     )
 
 
+def training_options(cfg) -> dict:
+    """The :class:`TrainWorldModelConfig` options the pipeline ``cfg`` sets, by name."""
+    return {
+        "success_weight": cfg.world_model_success_weight,
+        "lr_schedule": cfg.world_model_lr_schedule,
+    }
+
+
 def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress: bool) -> None:
     """Train the state world model on ``data`` into ``folder``, or keep the one there (if
     it was trained on the same data, per task as this run asks)."""
     if (folder / "model.safetensors").exists():
-        check_trained_on(
-            folder, data, cfg.world_model_per_task, stage, cfg.world_model_success_weight
-        )
+        check_trained_on(folder, data, cfg.world_model_per_task, stage, training_options(cfg))
         print(f"[{stage}] {folder} exists, skipping")
         return
     info = train_world_model(
@@ -144,7 +152,7 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
             out=folder,
             steps=cfg.world_model_steps,
             per_task=cfg.world_model_per_task,
-            success_weight=cfg.world_model_success_weight,
+            **training_options(cfg),
         ),
         progress=progress,
     )
