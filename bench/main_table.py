@@ -257,8 +257,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--world-model-lr-schedule",
         choices=["constant", "cosine"],
         default=defaults.world_model_lr_schedule,
-        help="the world model's learning-rate schedule (the pipeline's "
-        "world_model_lr_schedule)",
+        help="the world model's learning-rate schedule (the pipeline's world_model_lr_schedule)",
     )
     p.add_argument(
         "--search-rounds",
