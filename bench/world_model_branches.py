@@ -119,6 +119,45 @@ def compare(sim, learned) -> dict:
     }
 
 
+def measure_task(
+    task: str,
+    sim_spec,
+    learned_specs: list,
+    *,
+    episodes: int,
+    roots: int,
+    roots_per_search: int,
+    max_steps: int,
+    seed: int,
+) -> list[dict] | None:
+    """The counts of :func:`compare` and :func:`state_errors` of each learned spec against
+    the simulator's on ``task``, summed over up to ``roots`` states of the base's failed
+    episodes (``episodes`` layouts from ``seed``); ``None`` when every episode succeeded."""
+    env, states = failed_states(task, episodes, roots, max_steps, seed, sim_spec)
+    if states is None:
+        env.close()
+        return None
+    horizon = sim_spec.planner.horizon
+    steps, k = horizon.horizon + horizon.continuation, horizon.num_children
+    sim = sim_spec.build(task, env)
+    models = [spec.build(task, env) for spec in learned_specs]
+    traces = [SiblingRecorder() for _ in range(len(models) + 1)]
+    for reasoner, trace in zip([sim, *models], traces):
+        reasoner.planner.trace = trace
+    dim = states.get(("observation", "state")).shape[-1]
+    counts = [{} for _ in models]
+    for batch in states.split(roots_per_search):
+        for trace in traces:
+            trace.start(batch.shape[0] * k, steps, dim)
+        reference = search_roots(batch, sim)
+        for total, model, trace in zip(counts, models, traces[1:]):
+            c = compare(reference, search_roots(batch, model))
+            c.update(state_errors(traces[0], trace, horizon.horizon))
+            _add(total, c)
+    env.close()
+    return counts
+
+
 def _add(total: dict, counts: dict) -> None:
     """Adds ``counts`` (numbers, or lists that are concatenated) into ``total``."""
     for key, value in counts.items():
@@ -180,33 +219,24 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     sim_spec, learned_specs = specs(json.loads(args.reasoner_args), args.world_model)
-    horizon = sim_spec.planner.horizon
-    steps = horizon.horizon + horizon.continuation
     counts = {w: {} for w in args.world_model}
     for task in resolve_tasks(args.suite):
-        env, roots = failed_states(
-            task, args.episodes, args.roots, args.max_steps, args.seed, sim_spec
+        per_model = measure_task(
+            task,
+            sim_spec,
+            learned_specs,
+            episodes=args.episodes,
+            roots=args.roots,
+            roots_per_search=args.roots_per_search,
+            max_steps=args.max_steps,
+            seed=args.seed,
         )
-        if roots is None:
-            env.close()
+        if per_model is None:
             print(f"[{task}] every base episode succeeded")
             continue
-        sim = sim_spec.build(task, env)
-        models = [spec.build(task, env) for spec in learned_specs]
-        traces = [SiblingRecorder() for _ in range(len(models) + 1)]
-        for reasoner, trace in zip([sim, *models], traces):
-            reasoner.planner.trace = trace
-        dim = roots.get(("observation", "state")).shape[-1]
-        for batch in roots.split(args.roots_per_search):
-            for trace in traces:
-                trace.start(batch.shape[0] * horizon.num_children, steps, dim)
-            reference = search_roots(batch, sim)
-            for w, model, trace in zip(args.world_model, models, traces[1:]):
-                c = compare(reference, search_roots(batch, model))
-                c.update(state_errors(traces[0], trace, horizon.horizon))
-                _add(counts[w].setdefault(task, {}), c)
-        env.close()
-        print(f"[{task}] {roots.shape[0]} roots searched", flush=True)
+        for w, c in zip(args.world_model, per_model):
+            counts[w][task] = c
+        print(f"[{task}] {c['roots']} roots searched", flush=True)
     for w in args.world_model:
         print(f"\n{w} against the simulator, same roots and children:")
         rows = {task: row(c) for task, c in counts[w].items()}
