@@ -273,3 +273,22 @@ def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path, monkeypatc
     assert [run_dir.lr_factor("cosine", s, 4) for s in (0, 2)] == [1.0, 0.5]
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         replace(cfg("x"), lr_schedule="linear").validate()
+
+
+def test_a_model_is_reused_whether_its_data_is_named_relative_or_absolute(tmp_path, monkeypatch):
+    import json
+
+    from vlar_torchrl.trainers.world_model_stages import check_trained_on
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    model = tmp_path / "wm"
+    model.mkdir()
+    (model / "config.json").write_text("{}")
+    saved = {"data": ["data"], "per_task": True, "success_weight": 1.0}
+    (model / "train_world_model_config.json").write_text(json.dumps(saved))
+    check_trained_on(model, (tmp_path / "data",), options={"success_weight": 1.0})
+    with pytest.raises(FileExistsError, match="was trained on"):
+        check_trained_on(model, (tmp_path / "other",))
+    with pytest.raises(FileExistsError, match="lr_schedule constant, and this run's with cosine"):
+        check_trained_on(model, ("data",), options={"lr_schedule": "cosine"})

@@ -66,7 +66,8 @@ def check_trained_on(
         return
     trained = json.loads(saved.read_text())
     used = [str(Path(p)) for p in trained.get("data", [])]
-    if used != [str(Path(p)) for p in data]:
+    # one folder named relative to the working directory or absolute is the same data
+    if [Path(p).resolve() for p in used] != [Path(p).resolve() for p in data]:
         raise FileExistsError(
             f"[{stage}] {world_model} was trained on {used}, and this run's world "
             f"model trains on {[str(p) for p in data]}: move {world_model} aside (or delete "
