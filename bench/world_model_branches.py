@@ -20,10 +20,10 @@ so per task, over the roots' k children:
   share where the model says the simulator's chosen child / the proposal's child reaches
   success (a fix the model misses either never reaches success in it, or reaches it
   without the correction too);
-* ``hand H`` / ``hand end``: the median distance (cm) between the model's and the
-  simulator's hand position (state dims 0-2) at the end of the held correction and at the
-  branch's last step, over the children alive in both; ``obj end``: the same for the
-  first object's position (dims 4-6);
+* ``hand 1`` / ``hand H`` / ``hand end``: the median distance (cm) between the model's
+  and the simulator's hand position (state dims 0-2) after one step, at the end of the
+  held correction and at the branch's last step, over the children alive in both;
+  ``obj end``: the same for the first object's position (dims 4-6);
 * ``wm fixes``: the share of roots where the model's search takes a correction, and
   ``false``: of those, the share whose chosen child does not reach success in the
   simulator (a correction the real world would not reward).
@@ -79,11 +79,12 @@ def specs(reasoner_args: dict, world_models: list[str]):
 
 
 def state_errors(sim: SiblingRecorder, learned: SiblingRecorder, hold: int) -> dict:
-    """Per branch alive in both at the step, the distances (cm) of the hand (dims 0-2) at
-    step ``hold - 1`` and at the last step, and of the first object (dims 4-6) at the last
-    step, as lists."""
+    """Per branch alive in both at the step, the distances (cm) of the hand (dims 0-2)
+    after the first step, at step ``hold - 1`` and at the last step, and of the first
+    object (dims 4-6) at the last step, as lists."""
     out = {}
-    for name, t, dims in (("hand_h", hold - 1, slice(0, 3)), ("hand_end", -1, slice(0, 3))):
+    steps = (("hand_1", 0), ("hand_h", hold - 1), ("hand_end", -1))
+    for name, t, dims in ((name, t, slice(0, 3)) for name, t in steps):
         d = (sim.states[:, t, dims] - learned.states[:, t, dims]).norm(dim=-1) * 100
         out[name] = d[torch.isfinite(d)].tolist()
     d = (sim.states[:, -1, 4:7] - learned.states[:, -1, 4:7]).norm(dim=-1) * 100
@@ -173,7 +174,8 @@ def _ratio(a: int, b: int) -> float:
 
 
 COLUMNS = ["roots", "real", "said", "recall", "precision", "sim fixes", "found", "same"]
-COLUMNS += ["said fix", "said 0", "hand H", "hand end", "obj end", "wm fixes", "false"]
+COLUMNS += ["said fix", "said 0", "hand 1", "hand H", "hand end", "obj end", "wm fixes"]
+COLUMNS += ["false"]
 
 
 def row(c: dict) -> dict:
@@ -189,6 +191,7 @@ def row(c: dict) -> dict:
         "same": _ratio(c["same"], c["sim_fixes"]),
         "said fix": _ratio(c["said_fix"], c["sim_fixes"]),
         "said 0": _ratio(c["said_0"], c["sim_fixes"]),
+        "hand 1": _median(c["hand_1"]),
         "hand H": _median(c["hand_h"]),
         "hand end": _median(c["hand_end"]),
         "obj end": _median(c["obj_end"]),

@@ -49,7 +49,7 @@ def test_counts_of_two_searches_on_hand_built_roots():
         "wm_fixes": 1,
         "false": 1,
     }
-    r = bench.row(c | {"hand_h": [0.5], "hand_end": [1.0, 3.0], "obj_end": []})
+    r = bench.row(c | {"hand_1": [0.1], "hand_h": [0.5], "hand_end": [1.0, 3.0], "obj_end": []})
     assert (r["recall"], r["precision"], r["said 0"]) == (1.0, 1 / 3, 1.0)
     assert r["hand end"] in (1.0, 3.0) and r["obj end"] != r["obj end"]  # NaN: none
     other = _stats([[0.2, 1.0, 0.3], [0.1, 0.2, 0.3]], [1, 0])
@@ -77,7 +77,11 @@ def test_the_simulator_against_itself_agrees_and_a_learned_model_does_not(tmp_pa
     # the same search twice: every correction found, those not reaching success "false"
     assert same["found"] == same["wm_fixes"] == same["sim_fixes"] > 0
     assert same["same"] + same["false"] == same["found"]
-    assert len(same["hand_end"]) == 12 and max(same["hand_h"] + same["hand_end"]) == 0.0
+    assert (
+        len(same["hand_end"]) == 12
+        and max(same["hand_1"] + same["hand_h"] + same["hand_end"]) == 0.0
+    )
     assert len(untrained["hand_end"]) > 0 and max(untrained["hand_end"]) > 0.0
+    assert max(untrained["hand_1"]) > 0.0
     with pytest.raises(ValueError, match="value_weight < 1"):
         bench.specs({**args, "horizon": {"value_weight": 1.0}}, ["simulator"])
