@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from interrupted_training import interrupted_after
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
-from vlar_torchrl.trainers import run_dir
 from vlar_torchrl.trainers.collect import CollectConfig, collect, split_by_outcome
 from vlar_torchrl.trainers.policy import (
     TrainPolicyConfig,
@@ -170,24 +170,11 @@ def test_training_learns_saves_and_is_seeded(demos, tmp_path):
         assert torch.equal(a, b)
 
 
-def test_interrupted_training_resumes_to_the_same_weights(demos, tmp_path, monkeypatch):
+def test_interrupted_training_resumes_to_the_same_weights(demos, tmp_path):
     train_policy(_cfg(demos, tmp_path / "whole"), progress=False)
-    real_tqdm = run_dir.tqdm
-
-    class Interrupt(real_tqdm):
-        steps = 0
-
-        def update(self, n=1):
-            super().update(n)
-            Interrupt.steps += n
-            if Interrupt.steps == 27:  # after the checkpoint at step 20
-                raise KeyboardInterrupt
-
-    monkeypatch.setattr(run_dir, "tqdm", Interrupt)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_after(27):  # after the checkpoint at step 20
         train_policy(_cfg(demos, tmp_path / "cut"), progress=False)
     assert (tmp_path / "cut.partial" / "checkpoint.pt").exists()
-    monkeypatch.setattr(run_dir, "tqdm", real_tqdm)
     with pytest.raises(FileExistsError, match="other options"):
         train_policy(_cfg(demos, tmp_path / "cut", steps=41), progress=False)
     train_policy(_cfg(demos, tmp_path / "cut"), progress=False)

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+from interrupted_training import interrupted_after
 from tensordict import NonTensorStack, TensorDict
 from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
@@ -232,7 +233,7 @@ def test_unrolled_training_is_seeded_beats_copying_and_refuses_bad_options(demos
     assert not (tmp_path / "long").exists()
 
 
-def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path, monkeypatch):
+def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path):
     from safetensors.torch import load_file
     from vlar_torchrl.trainers import run_dir
 
@@ -249,21 +250,8 @@ def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path, monkeypatc
     train_world_model(cfg("whole"), progress=False)
     constant = tmp_path / "constant"
     train_world_model(replace(cfg("constant"), lr_schedule="constant"), progress=False)
-    real_tqdm = run_dir.tqdm
-
-    class Interrupt(real_tqdm):
-        steps = 0
-
-        def update(self, n=1):
-            super().update(n)
-            Interrupt.steps += n
-            if Interrupt.steps == 47:  # after the checkpoint at step 40
-                raise KeyboardInterrupt
-
-    monkeypatch.setattr(run_dir, "tqdm", Interrupt)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_after(47):  # after the checkpoint at step 40
         train_world_model(cfg("cut"), progress=False)
-    monkeypatch.setattr(run_dir, "tqdm", real_tqdm)
     train_world_model(cfg("cut"), progress=False)
     whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
     cut = load_file(str(tmp_path / "cut" / "model.safetensors"))

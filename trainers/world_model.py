@@ -134,18 +134,16 @@ def _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, 
         )
     pos_weight = torch.tensor(cfg.success_weight)
     members = ens.config.members
-    one_hot = None
-    if task is not None:
-        one_hot = torch.nn.functional.one_hot(task, ens.config.num_tasks).to(state.dtype)
 
     def loss_fn():
         t = starts[torch.randint(0, starts.numel(), (members, cfg.batch_size), generator=generator)]
         s = state[t]  # [E, batch, S]: each member follows its own rollout
+        rows = t.reshape(-1)
+        row_task = None if task is None else task[rows]
         total = 0.0
         for i in range(k):
-            # the raw input layout of StateEnsemble.inputs: state, action, task one-hot
-            parts = [s, action[t + i]] + ([] if one_hot is None else [one_hot[t]])
-            delta, logit = ens.member_outputs(torch.cat(parts, -1))
+            x = ens.inputs(s.reshape(rows.numel(), -1), action[rows + i], row_task)
+            delta, logit = ens.member_outputs(x.reshape(*t.shape, -1))
             s = s + delta * ens.delta_std + ens.delta_mean
             error = ((s - state[t + i + 1]) / ens.delta_std) ** 2
             total = (
