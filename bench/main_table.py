@@ -172,6 +172,7 @@ def run(args: argparse.Namespace) -> None:
         search_rounds=args.search_rounds,
         world_model_success_weight=args.world_model_success_weight,
         world_model_lr_schedule=args.world_model_lr_schedule,
+        world_model_success_head=args.world_model_success_head,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -258,6 +259,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         choices=["constant", "cosine"],
         default=defaults.world_model_lr_schedule,
         help="the world model's learning-rate schedule (the pipeline's world_model_lr_schedule)",
+    )
+    p.add_argument(
+        "--world-model-success-head",
+        choices=["shared", "separate"],
+        default=defaults.world_model_success_head,
+        help="the world model's success head (the pipeline's world_model_success_head)",
     )
     p.add_argument(
         "--search-rounds",

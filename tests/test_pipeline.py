@@ -137,6 +137,9 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     # or another learning-rate schedule (a model saved before the option: "constant")
     with pytest.raises(FileExistsError, match="trained with lr_schedule constant.*with cosine"):
         run_pipeline(replace(cfg, world_model_lr_schedule="cosine"), progress=False)
+    # or another success head (a model saved before the option: "shared")
+    with pytest.raises(FileExistsError, match="model.success_head shared.*with separate"):
+        run_pipeline(replace(cfg, world_model_success_head="separate"), progress=False)
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:

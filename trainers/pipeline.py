@@ -78,6 +78,13 @@ class PipelineConfig:
             success loss (``vlar train world-model --success-weight``); 1: unweighted.
         world_model_lr_schedule: the world model's learning-rate schedule (``vlar train
             world-model --lr-schedule``): ``"constant"`` or ``"cosine"``.
+        world_model_success_head: ``"shared"`` (the success logit is an output of the
+            world model's dynamics MLP) or ``"separate"`` (a success MLP of its own that
+            also reads the benchmark's ``relative_positions``: ``vlar train world-model
+            --model.success-head separate``). Around ACT on the main table: +5.5 points
+            (22 fixed / 0 broken) and +3.5 (14 / 0) in two builds, against the shared
+            head's +4.0 (17 / 1); not measured around BC there, so not the default
+            (BENCHMARKS.md section 1, "A success head of its own").
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -170,6 +177,7 @@ class PipelineConfig:
     world_model_per_task: bool = True
     world_model_success_weight: float = 1.0
     world_model_lr_schedule: Literal["constant", "cosine"] = "constant"
+    world_model_success_head: Literal["shared", "separate"] = "shared"
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10

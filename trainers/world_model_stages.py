@@ -21,7 +21,9 @@ import json
 import sys
 from pathlib import Path
 
+from vlar_torchrl.benchmarks import get_benchmark
 from vlar_torchrl.data import dataset_episodes
+from vlar_torchrl.world_models import StateEnsembleConfig
 
 from .search_episodes import collect_search_episodes
 from .world_model import TrainWorldModelConfig, train_world_model
@@ -59,8 +61,9 @@ def check_trained_on(
     """Refuse to reuse a world model trained on other data than this run would use (other
     paths, or fewer or more episodes of one of them than it holds now), task-blind where
     this run's is conditioned on the task (or the other way round), or with other training
-    ``options`` (of :class:`TrainWorldModelConfig`: ``success_weight``, ``lr_schedule``;
-    a model saved before an option existed was trained at its default)."""
+    ``options`` (of :class:`TrainWorldModelConfig`: ``success_weight``, ``lr_schedule``,
+    and ``model.NAME`` for its model's; a model saved before an option existed was
+    trained at its default)."""
     saved = world_model / "train_world_model_config.json"
     if not saved.exists():
         return
@@ -85,8 +88,13 @@ def check_trained_on(
             )
     defaults = TrainWorldModelConfig()
     for name, wanted in (options or {}).items():
-        made = trained.get(name, getattr(defaults, name))
-        if made != wanted:
+        if name.startswith("model."):  # an option of the model's architecture
+            field = name.removeprefix("model.")
+            made = trained.get("model", {}).get(field, getattr(defaults.model, field))
+        else:
+            made = trained.get(name, getattr(defaults, name))
+        # as JSON stores it (tuples are lists there)
+        if json.loads(json.dumps(made)) != json.loads(json.dumps(wanted)):
             raise FileExistsError(
                 f"[{stage}] {world_model} was trained with {name} {made}, and this run's "
                 f"with {wanted}: move {world_model} aside (or delete it) to train it again"
@@ -132,12 +140,24 @@ def worse_than_copying(info: dict, stage: str) -> str | None:
     )
 
 
+def model_options(cfg) -> dict:
+    """The :class:`~vlar_torchrl.world_models.StateEnsembleConfig` options the pipeline
+    ``cfg`` sets, by name: the success head and, for a separate one, the relative
+    positions its benchmark declares (none where it declares none)."""
+    separate = cfg.world_model_success_head == "separate"
+    pairs = getattr(get_benchmark(cfg.benchmark), "relative_positions", ()) if separate else ()
+    return {"success_head": cfg.world_model_success_head, "relative_positions": tuple(pairs)}
+
+
 def training_options(cfg) -> dict:
-    """The :class:`TrainWorldModelConfig` options the pipeline ``cfg`` sets, by name."""
-    return {
+    """The :class:`TrainWorldModelConfig` options the pipeline ``cfg`` sets, by name (the
+    model's as ``model.NAME``)."""
+    options = {
         "success_weight": cfg.world_model_success_weight,
         "lr_schedule": cfg.world_model_lr_schedule,
     }
+    options.update({f"model.{name}": value for name, value in model_options(cfg).items()})
+    return options
 
 
 def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress: bool) -> None:
@@ -153,7 +173,9 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
             out=folder,
             steps=cfg.world_model_steps,
             per_task=cfg.world_model_per_task,
-            **training_options(cfg),
+            success_weight=cfg.world_model_success_weight,
+            lr_schedule=cfg.world_model_lr_schedule,
+            model=StateEnsembleConfig(**model_options(cfg)),
         ),
         progress=progress,
     )

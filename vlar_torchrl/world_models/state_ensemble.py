@@ -6,6 +6,13 @@ their disagreement is kept as ``("observation", "state_std")`` (a measure of how
 query is from the training data). Members are evaluated together as batched matrix
 products over an ensemble dim, never one by one.
 
+With ``success_head="separate"``, each member's success logit comes from its own MLP
+rather than from one more output of its dynamics MLP, and that MLP also reads
+``relative_positions``: the offsets between named 3-D positions of the state (for
+Meta-World, the hand, the objects and the goal) and their lengths. Meta-World's successes
+are thresholds on such distances (the hand within 5 cm of the goal, the drawer within
+6.5 cm of its target), which a network on the raw state has to learn to compute.
+
 With ``tasks`` (the instructions it was trained on), the model is conditioned on the
 task: a one-hot of the step's ``"language_instruction"`` joins its input. Meta-World's
 reach, push and pick-place share one arena and one state layout, and whether a state is a
@@ -50,6 +57,8 @@ STATE_STD = ("observation", "state_std")
 INSTRUCTION = "language_instruction"
 #: how the members' success probabilities combine (:attr:`StateEnsembleConfig.success_rule`)
 SUCCESS_RULES = ("mean", "min")
+#: where the success logit comes from (:attr:`StateEnsembleConfig.success_head`)
+SUCCESS_HEADS = ("shared", "separate")
 
 
 @dataclass
@@ -71,6 +80,14 @@ class StateEnsembleConfig:
             ``"min"`` trades recall for fewer false successes.
         tasks: the instructions the model is conditioned on, in the order of its one-hot
             input (``None``: task-blind, no instruction read).
+        success_head: ``"shared"``: the success logit is one more output of each
+            member's dynamics MLP; ``"separate"``: each member has a success MLP of its
+            own (``hidden`` wide, ``layers`` deep) on the same input plus the
+            ``relative_positions`` features.
+        relative_positions: pairs ``(i, j)`` of state dims where two 3-D positions
+            start; the separate success head also reads ``state[i:i+3] - state[j:j+3]``
+            and its length, for each pair (Meta-World's:
+            :data:`vlar_torchrl.envs.metaworld_scene.RELATIVE_POSITIONS`).
     """
 
     state_dim: int = 39
@@ -82,10 +99,17 @@ class StateEnsembleConfig:
     success_threshold: float = 0.5
     tasks: tuple[str, ...] | None = None
     success_rule: str = "mean"
+    success_head: str = "shared"
+    relative_positions: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self):
         if self.tasks is not None and not isinstance(self.tasks, str):
             self.tasks = tuple(self.tasks)  # a JSON list when loaded
+        if not isinstance(self.relative_positions, str):  # JSON lists when loaded
+            self.relative_positions = tuple(
+                tuple(pair) if isinstance(pair, (list, tuple)) else pair
+                for pair in self.relative_positions
+            )
 
     def validate(self) -> None:
         for name in ("state_dim", "action_dim", "members", "hidden", "layers"):
@@ -99,6 +123,28 @@ class StateEnsembleConfig:
             raise ValueError(
                 f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
             )
+        if self.success_head not in SUCCESS_HEADS:
+            raise ValueError(
+                f"success_head must be one of {SUCCESS_HEADS}, got {self.success_head!r}"
+            )
+        pairs = self.relative_positions
+        if pairs and self.success_head != "separate":
+            raise ValueError(
+                "relative_positions feed the separate success head: set success_head "
+                '"separate", or leave relative_positions empty'
+            )
+        last = self.state_dim - 3
+        for pair in pairs if not isinstance(pairs, str) else [pairs]:
+            if (
+                not isinstance(pair, tuple)
+                or len(pair) != 2
+                or not all(isinstance(d, int) and not isinstance(d, bool) for d in pair)
+                or not all(0 <= d <= last for d in pair)
+            ):
+                raise ValueError(
+                    f"relative_positions must be pairs (i, j) of state dims in [0, {last}] "
+                    f"where a 3-D position starts (state_dim {self.state_dim}), got {pair!r}"
+                )
         if self.tasks is not None:
             tasks = self.tasks
             if (
@@ -119,6 +165,12 @@ class StateEnsembleConfig:
     @property
     def input_dim(self) -> int:
         return self.state_dim + self.action_dim * (self.chunk_size or 1) + self.num_tasks
+
+    @property
+    def success_input_dim(self) -> int:
+        """Width of the separate success head's input: the model's input, then an offset
+        (3) and its length (1) per relative position."""
+        return self.input_dim + 4 * len(self.relative_positions)
 
 
 class _EnsembleLinear(nn.Module):
@@ -146,22 +198,49 @@ class StateEnsemble(nn.Module):
         e, width = config.members, config.hidden
         dims = [config.input_dim] + [width] * config.layers
         self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.out = _EnsembleLinear(e, dims[-1], config.state_dim + 1)
+        self.separate = config.success_head == "separate"
+        self.out = _EnsembleLinear(e, dims[-1], config.state_dim + (0 if self.separate else 1))
         self.register_buffer("input_mean", torch.zeros(config.input_dim))
         self.register_buffer("input_std", torch.ones(config.input_dim))
         self.register_buffer("delta_mean", torch.zeros(config.state_dim))
         self.register_buffer("delta_std", torch.ones(config.state_dim))
+        if self.separate:
+            dims = [config.success_input_dim] + [width] * config.layers
+            self.success_hidden = nn.ModuleList(
+                _EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:])
+            )
+            self.success_out = _EnsembleLinear(e, dims[-1], 1)
+            self.register_buffer("success_input_mean", torch.zeros(config.success_input_dim))
+            self.register_buffer("success_input_std", torch.ones(config.success_input_dim))
+
+    def success_inputs(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The separate success head's raw input for raw model ``inputs`` ``[..., in]``:
+        them, then per relative position ``(i, j)`` the offset ``state[i:i+3] -
+        state[j:j+3]`` (the state being the first ``state_dim`` inputs) and its length."""
+        offsets = [
+            inputs[..., i : i + 3] - inputs[..., j : j + 3]
+            for i, j in self.config.relative_positions
+        ]
+        lengths = [d.norm(dim=-1, keepdim=True) for d in offsets]
+        return torch.cat([inputs, *offsets, *lengths], -1)
 
     def member_outputs(self, inputs: torch.Tensor) -> tuple:
         """Normalised delta ``[E, N, S]`` and success logit ``[E, N]`` of every member, for
         raw ``[state, flat action]`` inputs ``[N, in]`` (the same for all members) or
         ``[E, N, in]`` (one batch per member, as in bootstrapped training)."""
+        e = self.config.members
         x = (inputs - self.input_mean) / self.input_std
-        x = x.expand(self.config.members, *x.shape[-2:])
+        x = x.expand(e, *x.shape[-2:])
         for layer in self.hidden:
             x = nn.functional.silu(layer(x))
         out = self.out(x)
-        return out[..., :-1], out[..., -1]
+        if not self.separate:
+            return out[..., :-1], out[..., -1]
+        y = (self.success_inputs(inputs) - self.success_input_mean) / self.success_input_std
+        y = y.expand(e, *y.shape[-2:])
+        for layer in self.success_hidden:
+            y = nn.functional.silu(layer(y))
+        return out, self.success_out(y)[..., 0]
 
     def task_index(self, instructions) -> torch.LongTensor:
         """The index in ``config.tasks`` of each of ``instructions`` (a list of strings,
