@@ -140,45 +140,55 @@ def worse_than_copying(info: dict, stage: str) -> str | None:
     )
 
 
-def model_options(cfg) -> dict:
-    """The :class:`~vlar_torchrl.world_models.StateEnsembleConfig` options the pipeline
-    ``cfg`` sets, by name: the success head and, for a separate one, the relative
-    positions its benchmark declares (none where it declares none)."""
+#: the options a kept world model must have been trained with, as this run's (the
+#: model's own as ``model.NAME``)
+CHECKED_OPTIONS = (
+    "success_weight",
+    "lr_schedule",
+    "model.success_head",
+    "model.relative_positions",
+)
+
+
+def stage_config(cfg, folder: Path, data: tuple) -> TrainWorldModelConfig:
+    """The training run the pipeline ``cfg`` asks for ``folder``: its steps, task
+    conditioning, success weight, rate schedule and success head (a separate one reads
+    the relative positions its benchmark declares, none where it declares none)."""
     separate = cfg.world_model_success_head == "separate"
     pairs = getattr(get_benchmark(cfg.benchmark), "relative_positions", ()) if separate else ()
-    return {"success_head": cfg.world_model_success_head, "relative_positions": tuple(pairs)}
+    return TrainWorldModelConfig(
+        data=data,
+        out=folder,
+        steps=cfg.world_model_steps,
+        per_task=cfg.world_model_per_task,
+        success_weight=cfg.world_model_success_weight,
+        lr_schedule=cfg.world_model_lr_schedule,
+        model=StateEnsembleConfig(
+            success_head=cfg.world_model_success_head, relative_positions=tuple(pairs)
+        ),
+    )
 
 
-def training_options(cfg) -> dict:
-    """The :class:`TrainWorldModelConfig` options the pipeline ``cfg`` sets, by name (the
-    model's as ``model.NAME``)."""
-    options = {
-        "success_weight": cfg.world_model_success_weight,
-        "lr_schedule": cfg.world_model_lr_schedule,
+def training_options(run: TrainWorldModelConfig) -> dict:
+    """The :data:`CHECKED_OPTIONS` of ``run``, as its saved config holds them."""
+    saved = run.to_json()
+    return {
+        name: saved["model"][name.removeprefix("model.")]
+        if name.startswith("model.")
+        else saved[name]
+        for name in CHECKED_OPTIONS
     }
-    options.update({f"model.{name}": value for name, value in model_options(cfg).items()})
-    return options
 
 
 def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress: bool) -> None:
     """Train the state world model on ``data`` into ``folder``, or keep the one there (if
     it was trained on the same data, per task as this run asks)."""
+    run = stage_config(cfg, folder, data)
     if (folder / "model.safetensors").exists():
-        check_trained_on(folder, data, cfg.world_model_per_task, stage, training_options(cfg))
+        check_trained_on(folder, data, cfg.world_model_per_task, stage, training_options(run))
         print(f"[{stage}] {folder} exists, skipping")
         return
-    info = train_world_model(
-        TrainWorldModelConfig(
-            data=data,
-            out=folder,
-            steps=cfg.world_model_steps,
-            per_task=cfg.world_model_per_task,
-            success_weight=cfg.world_model_success_weight,
-            lr_schedule=cfg.world_model_lr_schedule,
-            model=StateEnsembleConfig(**model_options(cfg)),
-        ),
-        progress=progress,
-    )
+    info = train_world_model(run, progress=progress)
     print(
         f"[{stage}] held-out 5-step MSE {info['val_mse_5']:.3g} (copy last "
         f"{info['val_mse_5_copy_last']:.3g}); {info['train_successes']} of "

@@ -134,7 +134,7 @@ class StateEnsembleConfig:
                 '"separate", or leave relative_positions empty'
             )
         last = self.state_dim - 3
-        for pair in pairs if not isinstance(pairs, str) else [pairs]:
+        for pair in (pairs,) if isinstance(pairs, str) else pairs:
             if (
                 not isinstance(pair, tuple)
                 or len(pair) != 2
