@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from toy_world import PointMassWorld, distance_value
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
 
@@ -391,7 +391,20 @@ def test_continue_with_sets_how_long_the_correction_is_held(monkeypatch, continu
     assert not torch.equal(q[:, 1:], q_other[:, 1:])
 
 
-class _UnsureDynamics(TensorDictModule):
+class _DoneDynamics(TensorDictModule):
+    """A point-mass step that writes ``"done"``; the other done flags and a zero reward
+    follow from it."""
+
+    def forward(self, td):
+        td = super().forward(td)
+        done = td.get("done")
+        td.set("terminated", done.clone())
+        td.set("truncated", torch.zeros_like(done))
+        td.set("reward", torch.zeros(done.shape, dtype=torch.float32))
+        return td
+
+
+class _UnsureDynamics(_DoneDynamics):
     """The point mass, with a spread ``("observation", "state_std")`` = |s'| per dim, and
     done within 0.15 of the goal (so some rows end early)."""
 
@@ -401,14 +414,6 @@ class _UnsureDynamics(TensorDictModule):
             in_keys=[("observation", "state"), "action"],
             out_keys=[("observation", "state"), ("observation", "state_std"), "done"],
         )
-
-    def forward(self, td):
-        td = super().forward(td)
-        done = td.get("done")
-        td.set("terminated", done.clone())
-        td.set("truncated", torch.zeros_like(done))
-        td.set("reward", torch.zeros(done.shape, dtype=torch.float32))
-        return td
 
 
 class _UnsureWorld(PointMassWorld):
@@ -523,3 +528,86 @@ def test_a_base_that_reads_the_step_count_sees_it_advance_in_a_learned_world_mod
     assert torch.equal(first, expected)
     second = torch.stack(seen[5:10])  # a child's expansion starts H = 2 steps on
     assert torch.equal(second[0], torch.tensor([7, 40]).repeat_interleave(3) + 2)
+
+
+class _SureDynamics(_DoneDynamics):
+    """The point mass, with success within 0.15 of the goal and a success probability
+    ``("success_probability")`` of ``1 - |s' - goal|``."""
+
+    def __init__(self):
+        def step(s, a):
+            nxt = s + a
+            dist = (nxt - GOAL).norm(dim=-1, keepdim=True)
+            hit = dist < 0.15
+            return nxt, hit, hit.clone(), 1.0 - dist
+
+        super().__init__(
+            step,
+            in_keys=[("observation", "state"), "action"],
+            out_keys=[("observation", "state"), "success", "done", "success_probability"],
+        )
+
+
+class _SureWorld(PointMassWorld):
+    def __init__(self):
+        super().__init__()
+        self.world_model = _SureDynamics()
+        self.observation_spec = Composite(
+            observation=Composite(state=Unbounded(shape=(2,)), marker=Unbounded(shape=(1,))),
+            success=Categorical(2, shape=(1,), dtype=torch.bool),
+            success_probability=Unbounded(shape=(1,)),
+        )
+
+
+def test_imagine_scores_a_predicted_success_by_its_probability_where_asked():
+    world, base = _SureWorld(), _biased_controller(bias=(0.05, -0.05), gain=0.9)
+    roots = _toy_roots([[0.3, 0.3], [0.0, 0.9], [0.45, 0.55]])
+    corrections = torch.tensor([[0.1, 0.1], [0.2, -0.2], [0.0, 0.0]])
+    kwargs = dict(correction=corrections, correction_steps=2)
+    binary = imagine(world, base, distance_value(), roots, 6, **kwargs)
+    key = "success_probability"
+    sure = imagine(world, base, distance_value(), roots, 6, success_probability_key=key, **kwargs)
+    assert binary.success.all() and torch.equal(binary.success, sure.success)
+    assert torch.equal(binary.score, torch.ones(3))
+    for i in range(3):  # the probability at the step the branch ends on success
+        s = roots[i]["observation", "state"]
+        for t in range(6):
+            a = base(TensorDict({("observation", "state"): s}))["action"]
+            s = s + (a + corrections[i] if t < 2 else a)
+            if (s - GOAL).norm() < 0.15:
+                break
+        assert int(sure.steps[i]) == t + 1
+        assert sure.score[i].item() == pytest.approx(1.0 - (s - GOAL).norm().item())
+    assert (sure.score < 1).all()
+    # where the world model writes no probability (the simulator), a success keeps its 1
+    unread = imagine(
+        world, base, distance_value(), roots, 6, success_probability_key="p_unwritten", **kwargs
+    )
+    assert torch.equal(unread.score, binary.score)
+
+
+def test_success_margin_scores_a_predicted_success_one_minus_margin_times_its_doubt():
+    roots = _toy_roots([[0.3, 0.3], [0.6, 0.2]])
+    roots.set("success", torch.zeros(2, 1, dtype=torch.bool))  # the model's state
+    roots.set("success_probability", torch.zeros(2, 1))
+    options = {"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None}
+    base = _biased_controller(bias=(0.2, -0.1), gain=0.5)
+
+    def search(margin):
+        config = HorizonConfig(**options, success_margin=margin)
+        return HorizonPlanner(_SureWorld(), base, distance_value(), config).search(roots.clone())
+
+    _, binary = search(0.0)
+    _, sure = search(1.0)
+    _, half = search(0.5)
+    assert torch.equal(binary["child_correction"], sure["child_correction"])
+    hit = binary["child_value"] == 1
+    assert hit.any() and not hit.all()
+    p = sure["child_value"][hit]  # margin 1: the probability itself
+    assert (p < 1).all() and (p > 0.85 - 1e-6).all()  # success: within 0.15 of the goal
+    torch.testing.assert_close(half["child_value"][hit], 1 - 0.5 * (1 - p))
+    for other in (sure, half):  # the leaves the model does not say succeed are unchanged
+        torch.testing.assert_close(other["child_value"][~hit], binary["child_value"][~hit])
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ValueError, match=r"success_margin must be a number in \[0, 1\]"):
+            _toy_planner(success_margin=bad)

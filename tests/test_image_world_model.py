@@ -94,6 +94,10 @@ def test_reset_encodes_frames_and_steps_any_batch_within_its_specs():
     assert out[IMAGE].shape == (3, 5, 3, SIZE, SIZE) and out[IMAGE].dtype == torch.uint8
     assert out["observation", "state"].shape == (3, 5, 39)
     assert out["reward"].shape == (3, 5, 1) and ((out["reward"] >= 0) & (out["reward"] <= 1)).all()
+    # the success probability the search's success_margin reads, and its threshold
+    assert torch.equal(out["success_probability"], out["reward"])
+    threshold = model.config.success_threshold
+    assert torch.equal(out["success"], out["success_probability"] >= threshold)
     # each branch depends on its own action: different actions give different latents
     latent = out["observation", "latent"]
     model.networks.dynamics[-1].weight.data.normal_()  # the initial dynamics is the identity

@@ -52,6 +52,10 @@ def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
     out = model.step(td)["next"]
     assert out["observation", "state"].shape == (3, 8, 39)
     assert out["observation", "state_std"].shape == (3, 8, 39)
+    # the success probability the search's success_margin reads, and its threshold
+    p = out["success_probability"]
+    assert p.shape == (3, 8, 1) and torch.equal(p, out["reward"])
+    assert torch.equal(out["success"], p >= model.config.success_threshold)
     with pytest.raises(FileExistsError):
         train_world_model(cfg, progress=False)
     # the success head also learns from each episode's last step (no next state there):

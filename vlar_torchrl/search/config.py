@@ -153,6 +153,14 @@ class HorizonConfig:
             ``min_improvement`` m a correction that reaches no success replaces the base's
             only where its value is higher by more than m / w (a learned value's noise
             then moves nothing; 0: predicted success alone).
+        success_margin: m: a leaf the world model predicts to succeed scores
+            ``1 - m (1 - p)``, with ``p`` the model's success probability at that step
+            (``"success_probability"``, which the learned world models write; 1 where the
+            model writes none, as the simulator). 0 (the default): every predicted success
+            scores 1. Above 0, of the children the model says succeed the surer one ranks
+            higher: below ``min_improvement`` that only orders the corrections (the base's
+            child keeps its place against any of them); above it a correction the model is
+            surer of also replaces a base's child it says succeeds.
         disagreement_penalty: beta: a leaf's score is lowered by beta times the world
             model's disagreement along its rollout (the mean over steps of the mean over
             state dims of ``("observation", "state_std")``, the state ensemble's spread, in
@@ -178,6 +186,7 @@ class HorizonConfig:
     visit_prior: str = "uniform"
     min_improvement: float = 0.0
     value_weight: float = 1.0
+    success_margin: float = 0.0
     disagreement_penalty: float = 0.0
     seed: int = 0
 
@@ -211,6 +220,9 @@ class HorizonConfig:
         weight = self.value_weight
         if isinstance(weight, bool) or not (0.0 <= weight <= 1.0):
             raise ValueError(f"value_weight must be a number in [0, 1], got {weight!r}")
+        margin = self.success_margin
+        if isinstance(margin, bool) or not (0.0 <= margin <= 1.0):
+            raise ValueError(f"success_margin must be a number in [0, 1], got {margin!r}")
         penalty = self.disagreement_penalty
         if isinstance(penalty, bool) or not (penalty >= 0 and math.isfinite(penalty)):
             raise ValueError(f"disagreement_penalty must be a finite number >= 0, got {penalty!r}")

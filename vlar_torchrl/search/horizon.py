@@ -13,7 +13,8 @@ and changes what an edge and a leaf are (docs/algorithm.md, "The horizon search"
   policy's own closed-loop actions (receding horizon), blended by eq. 1.
 * **Leaf evaluation by continuation.** After its edge, each new child is continued for
   ``continuation`` = R steps by the base policy alone, and scored by the value along that
-  continuation (its best, or its last, value; 1 where the model predicts success).
+  continuation (its best, or its last, value; 1 where the model predicts success, or
+  ``1 - m (1 - p)`` with the model's success probability p and ``success_margin`` m).
 * **Batched.** An expansion is one closed-loop rollout of ``H + R`` steps for all
   ``[B, k]`` new children at once (:func:`~vlar_torchrl.search.imagine.imagine`): one
   policy call and one world-model call per step.
@@ -108,6 +109,8 @@ class HorizonPlanner(RootPlannerBase):
             episode, e.g. the layout seed a scripted policy keys its noise by).
         disagreement_key: the world model's spread of its prediction, read only with
             ``config.disagreement_penalty > 0`` (the state ensemble writes it).
+        success_probability_key: the world model's success probability, read only with
+            ``config.success_margin > 0`` (the learned world models write it).
     """
 
     acts_by = "correction"
@@ -133,6 +136,7 @@ class HorizonPlanner(RootPlannerBase):
         instruction_key: NestedKey = "language_instruction",
         context_keys: tuple = ("episode_seed",),
         disagreement_key: NestedKey = ("observation", "state_std"),
+        success_probability_key: NestedKey = "success_probability",
     ):
         super().__init__()
         config = config or HorizonConfig()
@@ -191,6 +195,7 @@ class HorizonPlanner(RootPlannerBase):
         self.policy_state_keys = policy_state_keys(rollout_policy, self.state_keys)
         check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
+        self.success_probability_key = success_probability_key
         self.context_keys = tuple(context_keys)
         self.proposal_key = proposal_key
         self.previous_key = previous_key
@@ -346,6 +351,9 @@ class HorizonPlanner(RootPlannerBase):
             state_keys=state.state_leaves,
             context_keys=self.context_keys,
             value_key=self.value_key,
+            success_probability_key=(
+                self.success_probability_key if cfg.success_margin > 0 else None
+            ),
             disagreement_key=self.disagreement_key,
             policy_state_keys=tuple(self.policy_state_keys),
             leaf_score=cfg.leaf_score,
@@ -355,8 +363,10 @@ class HorizonPlanner(RootPlannerBase):
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
-        # a predicted success keeps its 1, any other leaf's value is weighted
-        score = torch.where(out.success, out.score, cfg.value_weight * out.score)
+        # a predicted success scores 1 - m (1 - p) (out.score is p there, 1 without it),
+        # any other leaf its weighted value
+        sure = 1.0 - cfg.success_margin * (1.0 - out.score)
+        score = torch.where(out.success, sure, cfg.value_weight * out.score)
         if out.disagreement is not None:  # leaves the model is unsure of score lower
             score = score - cfg.disagreement_penalty * out.disagreement
         score = score.reshape(r, k)

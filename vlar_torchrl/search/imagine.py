@@ -51,7 +51,8 @@ class ImaginedRollout:
     """What :func:`imagine` returns for ``N`` rows.
 
     Attributes:
-        score: ``[N]`` the rollout's score (1 where the model predicted success).
+        score: ``[N]`` the rollout's score (where the model predicted success, 1, or its
+            success probability at that step with ``success_probability_key``).
         success: ``[N]`` the model predicted success at some step.
         done: ``[N]`` the rollout ended (success or the model's done) before its last step.
         recorded: ``[N]`` the state after ``record_at`` steps (or at the step the row
@@ -91,6 +92,7 @@ def imagine(
     action_key: NestedKey = "action",
     value_key: NestedKey = "state_value",
     success_key: NestedKey = "success",
+    success_probability_key: NestedKey | None = None,
     disagreement_key: NestedKey | None = None,
     policy_state_keys: tuple = (),
     leaf_score: str = "max",
@@ -105,7 +107,8 @@ def imagine(
     ``t < correction_steps``), clips to ``[low, high]``, calls ``world_model.step`` once,
     then ``value`` once on the predicted states. A row stops when the model says done or
     success. Its score is the best (``leaf_score="max"``) or last (``"last"``) value of
-    the states it reached, and 1 where success was predicted.
+    the states it reached, and 1 where success was predicted (or the predicted success
+    probability, see ``success_probability_key``).
 
     Args:
         world_model: a ``ModelBasedEnvBase`` with batch size ``()``.
@@ -124,6 +127,11 @@ def imagine(
             world model predicts for them).
         step_key: a step counter the policy may read: advanced by one per step where the
             world model does not predict it.
+        success_probability_key: where the world model writes its success probability
+            (the learned models' ``"success_probability"``): a row that ends on predicted
+            success then scores that probability at its success step, not 1, so of two
+            branches the model says succeed the surer one ranks higher. ``None``, or a
+            world model that does not write it (the simulator): 1.
         disagreement_key: the world model's spread of its prediction (the state
             ensemble's ``("observation", "state_std")``), averaged along each rollout
             into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
@@ -163,6 +171,7 @@ def imagine(
     # at the first step some row ends.
     best = last = done = spread = None
     success = torch.zeros(n, dtype=torch.bool, device=device)
+    sure = torch.ones(n, device=device)  # the success probability at the success step
     taken = 0
     recorded = live.clone() if record_at == 0 else None
     recorded_done = torch.zeros(n, dtype=torch.bool, device=device)
@@ -200,6 +209,13 @@ def imagine(
             hit = hit.reshape(-1).to(device=device, dtype=torch.bool)
             ended = ended | hit
             v = v.masked_fill(hit, 1.0)
+            p = None if success_probability_key is None else nxt.get(success_probability_key, None)
+            if p is not None and bool(hit.any()):
+                p = p.reshape(-1).to(device=device, dtype=sure.dtype)
+                if rows is None:
+                    sure = torch.where(hit, p, sure)
+                else:
+                    sure[rows] = torch.where(hit, p, sure[rows])
         if disagreement_key is not None:
             d = nxt.get(disagreement_key)
             d = d.reshape(d.shape[0], -1).mean(-1).to(device=device, dtype=v.dtype)
@@ -265,7 +281,7 @@ def imagine(
     if isinstance(taken, int):
         taken = torch.full((n,), taken, dtype=torch.long, device=device)
     score = best if leaf_score == "max" else last
-    score = torch.where(success, torch.ones_like(score), score)
+    score = torch.where(success, sure.to(score.dtype), score)
     disagreement = spread / taken.to(spread.dtype) if spread is not None else None
     return ImaginedRollout(
         score=score,

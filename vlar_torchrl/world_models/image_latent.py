@@ -88,6 +88,8 @@ CONTEXT = ("observation", "context")
 CONTEXT_STATE = ("observation", "context_state")
 LATENT = ("observation", "latent")
 STATE = ("observation", "state")
+#: the predicted success probability ``[..., 1]`` (the horizon search's ``success_margin``)
+SUCCESS_PROBABILITY = "success_probability"
 #: the side Dreamer's ObsEncoder / ObsDecoder work at; other sizes are resized to it
 NET_SIZE = 64
 DECODERS = ("warp", "composite", "full")
@@ -333,7 +335,8 @@ class _Transition(TensorDictModuleBase):
         self.in_keys = [LATENT, CONTEXT, "action"]
         self.in_keys += [STATE, CONTEXT_STATE] if cfg.predict_state else []
         self.out_keys = [LATENT, CONTEXT, IMAGE] + ([STATE] if cfg.predict_state else [])
-        self.out_keys += ["success", "reward", "done", "terminated", "truncated"]
+        self.out_keys += ["success", SUCCESS_PROBABILITY, "reward", "done", "terminated"]
+        self.out_keys += ["truncated"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         cfg = self.nets.config
@@ -362,6 +365,7 @@ class _Transition(TensorDictModuleBase):
         td.set(LATENT, nxt.reshape(*batch, cfg.latent_dim))
         td.set(IMAGE, image.reshape(*batch, *image.shape[-3:]))
         td.set("success", success)
+        td.set(SUCCESS_PROBABILITY, p_success.reshape(*batch, 1))
         td.set("reward", p_success.reshape(*batch, 1))
         td.set("done", success.clone())
         td.set("terminated", success.clone())
@@ -373,7 +377,8 @@ class ImageWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` imagining frames (eq. 3 on visual states).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
-    success probability; ``"success"`` and ``"done"`` are set above
+    success probability (also under ``"success_probability"``, which the horizon search's
+    ``success_margin`` reads); ``"success"`` and ``"done"`` are set above
     ``success_threshold``. Train it with ``vlar train image-world-model``; load it with
     :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the networks'
     weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
@@ -409,6 +414,7 @@ class ImageWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
         self.observation_spec = Composite(
             observation=Composite(**observation),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
+            success_probability=Bounded(0.0, 1.0, shape=(1,)),
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=config.action_shape)
         self.reward_spec = Unbounded(shape=(1,))
@@ -455,5 +461,6 @@ class ImageWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
             out.set(STATE, state.to(self.device).float().clone())
             out.set(CONTEXT_STATE, out.get(STATE).clone())
         out.set("success", torch.zeros(*batch, 1, dtype=torch.bool, device=self.device))
+        out.set(SUCCESS_PROBABILITY, torch.zeros(*batch, 1, device=self.device))
         out.update(self.full_done_spec.zero(batch))
         return out

@@ -52,6 +52,8 @@ __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
 STATE = ("observation", "state")
 STATE_STD = ("observation", "state_std")
+#: the predicted success probability ``[..., 1]`` (the horizon search's ``success_margin``)
+SUCCESS_PROBABILITY = "success_probability"
 #: the key of the instruction a task-conditioned model reads (the envs' and the LeRobot
 #: policies' key for the task string)
 INSTRUCTION = "language_instruction"
@@ -319,7 +321,8 @@ class _Transition(TensorDictModuleBase):
         super().__init__()
         self.ensemble = ensemble
         self.in_keys = [STATE, "action"] + ([INSTRUCTION] if ensemble.config.tasks else [])
-        self.out_keys = [STATE, STATE_STD, "success", "reward", "done", "terminated", "truncated"]
+        self.out_keys = [STATE, STATE_STD, "success", SUCCESS_PROBABILITY, "reward"]
+        self.out_keys += ["done", "terminated", "truncated"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         cfg = self.ensemble.config
@@ -349,6 +352,7 @@ class _Transition(TensorDictModuleBase):
         td.set(STATE, nxt.reshape(*batch, cfg.state_dim))
         td.set(STATE_STD, std.reshape(*batch, cfg.state_dim))
         td.set("success", success)
+        td.set(SUCCESS_PROBABILITY, p_success.reshape(*batch, 1))
         td.set("reward", p_success.reshape(*batch, 1))
         td.set("done", success.clone())
         td.set("terminated", success.clone())
@@ -360,7 +364,8 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` on ``("observation", "state")`` (eq. 3).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
-    success probability; ``"success"`` and ``"done"`` are set above
+    success probability (also under ``"success_probability"``, which the horizon search's
+    ``success_margin`` reads); ``"success"`` and ``"done"`` are set above
     ``success_threshold``. Train it with ``vlar train world-model``; load it with
     :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the ensemble's
     weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
@@ -395,6 +400,7 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
                 state_std=Unbounded(shape=(config.state_dim,)),
             ),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
+            success_probability=Bounded(0.0, 1.0, shape=(1,)),
         )
         if config.tasks is not None:  # passed through unchanged, as the envs give it
             self.observation_spec[INSTRUCTION] = NonTensor(shape=(), example_data=config.tasks[0])
@@ -429,5 +435,6 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
         out = tensordict.select(*keys).clone()
         out.set(STATE_STD, torch.zeros_like(out.get(STATE)))
         out.set("success", torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool))
+        out.set(SUCCESS_PROBABILITY, torch.zeros(*tensordict.batch_size, 1))
         out.update(self.full_done_spec.zero(tensordict.batch_size))
         return out
