@@ -21,6 +21,7 @@ from vlar_torchrl.trainers.policy import (
     random_shift,
     train_policy,
 )
+from vlar_torchrl.trainers.run_dir import RunDir
 from vlar_torchrl.trainers.value import auroc, final_state_auroc
 
 from vlar_torchrl.data import read_columns
@@ -182,6 +183,28 @@ def test_interrupted_training_resumes_to_the_same_weights(demos, tmp_path):
     cut = load_file(str(tmp_path / "cut" / "model.safetensors"))
     assert whole.keys() == cut.keys()
     assert all(torch.equal(whole[k], cut[k]) for k in whole)
+
+
+def test_an_interrupted_run_refuses_to_resume_on_data_that_changed(tmp_path):
+    data = tmp_path / "data"
+    (data / "meta").mkdir(parents=True)
+    (data / "meta" / "info.json").write_text('{"total_episodes": 4}')
+    options, model = {"steps": 10}, torch.nn.Linear(2, 2)
+    optimizer = torch.optim.Adam(model.parameters())
+    run = RunDir(tmp_path / "run", options, "config.json", data=(data,))
+    run.save_checkpoint(model, optimizer, torch.Generator(), 5)
+    again = RunDir(tmp_path / "run", options, "config.json", data=(data,))  # same data
+    assert again.resume(model, optimizer, torch.Generator()) == 5
+    (data / "meta" / "info.json").write_text('{"total_episodes": 6}')  # episodes added
+    with pytest.raises(FileExistsError, match=r"data changed since it started \(.*data"):
+        RunDir(tmp_path / "run", options, "config.json", data=(data,))
+    assert (tmp_path / "run.partial" / "checkpoint.pt").exists()  # nothing lost
+    # before its first checkpoint a run kept nothing: one on the new data replaces it
+    RunDir(tmp_path / "fresh", options, "config.json", data=(data,))
+    (data / "meta" / "info.json").write_text('{"total_episodes": 8}')
+    fresh = RunDir(tmp_path / "fresh", options, "config.json", data=(data,))
+    assert fresh.resume(model, optimizer, torch.Generator()) == 0
+    assert sorted(p.name for p in fresh.finish().iterdir()) == ["config.json"]
 
 
 def test_saved_policy_refuses_corrupt_folders(demos, tmp_path):

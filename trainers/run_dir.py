@@ -2,7 +2,10 @@
 
 Every trainer keeps its options (``run_config``) and its latest checkpoint in the partial
 folder, so the same command resumes an interrupted run, and refuses to resume it with
-other options. Checkpoints are written to a temporary file and renamed, so a kill never
+other options or on datasets that changed since it started (a fingerprint of each
+dataset's ``meta/`` folder, which any collection that adds or changes an episode
+rewrites: resuming would mix weights fitted to the old data with the new data's
+statistics). Checkpoints are written to a temporary file and renamed, so a kill never
 leaves a half-written one.
 """
 
@@ -20,9 +23,20 @@ from typing import Literal
 import torch
 from tqdm.auto import tqdm
 
+from .stage_inputs import fingerprint
+
 __all__ = ["RunDir", "TrainingOptions", "held_out_episodes"]
 
 CHECKPOINT = "checkpoint.pt"
+#: the fingerprints of the run's datasets, beside its options in the partial folder
+DATA_FINGERPRINTS = "data_fingerprints.json"
+
+
+def data_fingerprint(folder: str | Path) -> str:
+    """SHA-256 of a LeRobot dataset's ``meta/`` files (info, stats, tasks, episode
+    index), or of all its files where it has no ``meta/``."""
+    meta = Path(folder) / "meta"
+    return fingerprint(meta if meta.is_dir() else folder)
 
 
 @dataclass
@@ -112,20 +126,30 @@ def held_out_episodes(
     return held
 
 
-class RunDir:
-    """The folders of one run. ``config_name`` is where the run's options are saved."""
+def _saved_prints(record: Path, prints: dict) -> dict:
+    """The fingerprints an interrupted run recorded (``prints`` for a run made before
+    they were recorded: not checked)."""
+    return json.loads(record.read_text()) if record.exists() else prints
 
-    def __init__(self, out: str | Path, run_config: dict, config_name: str):
+
+class RunDir:
+    """The folders of one run. ``config_name`` is where the run's options are saved;
+    ``data`` the dataset folders it trains on (one or several), fingerprinted."""
+
+    def __init__(self, out: str | Path, run_config: dict, config_name: str, data=()):
         self.out = Path(out)
+        data = [data] if isinstance(data, (str, Path)) else list(data)
+        prints = {str(folder): data_fingerprint(folder) for folder in data}
         self.partial = Path(str(out) + ".partial")
         if self.out.exists():
             raise FileExistsError(f"{self.out} already exists; choose another --out or delete it")
         path = self.partial / config_name
-        if path.exists() and [p.name for p in self.partial.iterdir()] == [config_name]:
+        record = self.partial / DATA_FINGERPRINTS
+        if path.exists() and {p.name for p in self.partial.iterdir()} <= {path.name, record.name}:
             # a run that failed before it wrote anything but its options (bad input, say)
             # kept nothing: it does not block its corrected rerun
             saved = json.loads(path.read_text())
-            if saved != run_config:
+            if saved != run_config or _saved_prints(record, prints) != prints:
                 print(
                     f"vlar: {self.partial} holds only the options of a run that stopped "
                     "before its first checkpoint; replacing it with this run",
@@ -142,8 +166,17 @@ class RunDir:
                     f"{self.partial} holds an interrupted run with other options "
                     f"({', '.join(diff)}); resume it with the same options or delete it"
                 )
+            saved = _saved_prints(record, prints)
+            changed = sorted(k for k in set(saved) | set(prints) if saved.get(k) != prints.get(k))
+            if changed:
+                raise FileExistsError(
+                    f"{self.partial} holds an interrupted run whose data changed since it "
+                    f"started ({', '.join(changed)}: episodes added or rewritten); delete it "
+                    "to train on the data as it is now"
+                )
         else:
             self.partial.mkdir(parents=True, exist_ok=True)
+            record.write_text(json.dumps(prints, indent=2))
             path.write_text(json.dumps(run_config, indent=2))
 
     def resume(self, model, optimizer, generator: torch.Generator) -> int:
@@ -206,7 +239,9 @@ class RunDir:
         tmp.replace(self.partial / CHECKPOINT)
 
     def finish(self) -> Path:
-        """Drop the checkpoint and publish the folder under ``out``."""
+        """Drop the checkpoint (and the data's fingerprints, its guard) and publish the
+        folder under ``out``."""
         (self.partial / CHECKPOINT).unlink(missing_ok=True)
+        (self.partial / DATA_FINGERPRINTS).unlink(missing_ok=True)
         shutil.move(str(self.partial), str(self.out))
         return self.out

@@ -387,7 +387,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     outcome = cfg.target == "outcome"
     if outcome:
         _check_failures(cfg)
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG)
+    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=(cfg.data, *cfg.rollouts, *cfg.siblings))
     t0 = time.perf_counter()
     if outcome:
         cols = _outcome_data(cfg)
