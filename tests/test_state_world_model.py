@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,6 +15,7 @@ from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.world_model import (
     TrainWorldModelConfig,
     _labelled_steps,
+    _step_sampler,
     train_world_model,
 )
 
@@ -114,6 +116,44 @@ def test_weighted_successes_raise_the_success_heads_recall(demos, tmp_path):
     assert p_success(10.0) > p_success(1.0) + 0.1
     with pytest.raises(ValueError, match="success_weight must be > 0"):
         TrainWorldModelConfig(data=(demos,), success_weight=0.0).validate()
+
+
+def test_dataset_weights_draw_each_folder_by_its_weight_not_its_size():
+    # 900 training steps of folder 0 (the demonstrations, say), 100 of folder 1
+    cols = {"dataset_index": torch.cat([torch.zeros(900), torch.ones(100)]).long()}
+    t_train = torch.arange(1000)
+
+    def draws(weights, seed=0):
+        cfg = TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=weights)
+        cfg.validate()
+        g = torch.Generator().manual_seed(seed)
+        return _step_sampler(cfg, cols, t_train, g, (5, 4000))()
+
+    uniform, equal, only = draws(()), draws((1.0, 1.0)), draws((0.0, 2.0))
+    for idx in (uniform, equal, only):
+        assert idx.shape == (5, 4000) and int(idx.min()) >= 0 and int(idx.max()) < 1000
+    share = lambda idx: float((idx >= 900).float().mean())  # noqa: E731
+    assert abs(share(uniform) - 0.1) < 0.02  # by size
+    assert abs(share(equal) - 0.5) < 0.03  # by weight
+    assert share(only) == 1.0
+    assert len(torch.unique(equal[equal >= 900])) == 100  # every step of the folder drawn
+    assert torch.equal(draws((1.0, 1.0)), equal) and not torch.equal(draws((1.0, 1.0), 1), equal)
+    for weights, match in [
+        ((1.0,), "2 data folders"),
+        ((1.0, -1.0), ">= 0"),
+        ((0.0, 0.0), "not all 0"),
+        ((1.0, float("nan")), "finite"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=weights).validate()
+    with pytest.raises(ValueError, match="unroll 1"):
+        TrainWorldModelConfig(
+            data=(Path("a"), Path("b")), dataset_weights=(1.0, 1.0), unroll=2
+        ).validate()
+    cfg = TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=(1.0, 1.0))
+    empty = {"dataset_index": torch.zeros(1000).long()}
+    with pytest.raises(ValueError, match=r"\['b'\], which hold no training step"):
+        _step_sampler(cfg, empty, t_train, torch.Generator(), (2, 3))
 
 
 def test_chunked_model_and_bad_input(demos, tmp_path):

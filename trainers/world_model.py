@@ -18,6 +18,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -60,6 +61,13 @@ class TrainWorldModelConfig(TrainingOptions):
             averaged, so the model learns to keep its errors from compounding over the
             search's ``H + R`` steps. 1 (the default): one-step targets. Starts need K
             more steps in their episode; ``model.chunk_size`` must be unset.
+        dataset_weights: one weight per ``data`` folder: a training step is drawn from
+            folder ``i`` with probability ``w_i / sum(w)``, whatever its size (the
+            demonstrations hold most of the steps, the base's failures, where the search
+            needs the model, a few percent). Empty (the default): every training step
+            equally likely, i.e. each folder in proportion to its steps. Around ACT, the
+            six folders of BENCHMARKS.md section 1 (session 15) weighted equally changed
+            the development layouts' 20 fixed / 1 broken to 21 / 0: not the pipeline's.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
@@ -69,6 +77,7 @@ class TrainWorldModelConfig(TrainingOptions):
     per_task: bool = True
     success_weight: float = 1.0
     unroll: int = 1
+    dataset_weights: tuple[float, ...] = ()
 
     def validate(self) -> None:
         self.model.validate()
@@ -77,6 +86,20 @@ class TrainWorldModelConfig(TrainingOptions):
             raise ValueError(f"success_weight must be > 0, got {self.success_weight}")
         if self.unroll < 1:
             raise ValueError(f"unroll must be >= 1, got {self.unroll}")
+        weights = tuple(self.dataset_weights)
+        if weights:
+            folders = 1 if isinstance(self.data, (str, Path)) else len(self.data)
+            if len(weights) != folders:
+                raise ValueError(
+                    f"dataset_weights has {len(weights)} weights for {folders} data folders: "
+                    "give one per --data folder, in the same order"
+                )
+            if not all(math.isfinite(w) and w >= 0 for w in weights) or not sum(weights) > 0:
+                raise ValueError(
+                    f"dataset_weights must be finite numbers >= 0, not all 0, got {weights}"
+                )
+            if self.unroll > 1:
+                raise ValueError("dataset_weights draws one-step targets: use it with unroll 1")
         if self.unroll > 1 and self.model.chunk_size is not None:
             raise ValueError(
                 "unroll > 1 rolls a one-action model out over recorded actions; a chunked "
@@ -172,6 +195,30 @@ def _with_tasks(mc: StateEnsembleConfig, cols: dict):
     return replace(mc, tasks=tasks), index[cols["task_index"].long().reshape(-1)]
 
 
+def _step_sampler(cfg: TrainWorldModelConfig, cols: dict, t_train, g, shape: tuple):
+    """A function drawing ``shape`` indices into the training steps ``t_train``: uniform,
+    or by ``cfg.dataset_weights`` (each folder's weight spread over its own steps)."""
+    n = t_train.shape[0]
+    if not cfg.dataset_weights:
+        return lambda: torch.randint(0, n, shape, generator=g)
+    source = cols["dataset_index"].reshape(-1)[t_train].long()
+    weights = torch.tensor(cfg.dataset_weights, dtype=torch.float64)
+    counts = torch.bincount(source, minlength=weights.numel()).double()
+    roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
+    empty = [str(roots[i]) for i in range(weights.numel()) if counts[i] == 0 and weights[i] > 0]
+    if empty:
+        raise ValueError(
+            f"dataset_weights gives weight to {empty}, which hold no training step (every "
+            "episode held out, or too short): give it weight 0 or add episodes"
+        )
+    # inverse-CDF draws: torch.multinomial over 1e5 rows would rebuild its table every step
+    cdf = torch.cumsum(weights[source] / counts[source], 0)
+    cdf = cdf / cdf[-1]
+    return lambda: torch.searchsorted(cdf, torch.rand(shape, generator=g, dtype=cdf.dtype)).clamp(
+        max=n - 1
+    )
+
+
 def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
     """Train (or resume) the world model; returns held-out errors, times and the folder."""
     cfg.validate()
@@ -226,9 +273,11 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     g = torch.Generator().manual_seed(cfg.seed + 1)
     pos_weight = torch.tensor(cfg.success_weight)
 
+    draw = _step_sampler(cfg, cols, t_train, g, (mc.members, cfg.batch_size))
+
     def one_step_loss():
         # one bootstrap batch per member: [E, batch]
-        idx = torch.randint(0, t_train.shape[0], (mc.members, cfg.batch_size), generator=g)
+        idx = draw()
         delta_pred, logit = ens.member_outputs(inputs[idx])
         w = weight[idx]
         squared = ((delta_pred - target[idx]) ** 2).mean(-1)
