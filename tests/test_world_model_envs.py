@@ -106,6 +106,7 @@ def test_the_state_ensemble_is_a_torchrl_env_given_initial_states():
             STATE,
             ("observation", "state_std"),
             "success",
+            "success_probability",
             "done",
             "terminated",
         }

@@ -363,8 +363,7 @@ class HorizonPlanner(RootPlannerBase):
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
-        # a predicted success scores 1 - m (1 - p) (out.score is p there, 1 without it),
-        # any other leaf its weighted value
+        # a predicted success: 1 - m (1 - p) (out.score is p, or 1); another: w * value
         sure = 1.0 - cfg.success_margin * (1.0 - out.score)
         score = torch.where(out.success, sure, cfg.value_weight * out.score)
         if out.disagreement is not None:  # leaves the model is unsure of score lower
