@@ -207,6 +207,29 @@ def test_an_interrupted_run_refuses_to_resume_on_data_that_changed(tmp_path):
     assert sorted(p.name for p in fresh.finish().iterdir()) == ["config.json"]
 
 
+def test_a_run_interrupted_before_an_option_existed_resumes_at_its_default(tmp_path):
+    model = torch.nn.Linear(2, 2)
+    optimizer = torch.optim.Adam(model.parameters())
+    old = {"steps": 10, "model": {"hidden": 8}}  # saved before "unroll" and "model.layers"
+    now = {"steps": 10, "unroll": 1, "model": {"hidden": 8, "layers": 2}}
+    defaults = {"steps": 3000, "unroll": 1, "model": {"hidden": 256, "layers": 2}}
+    RunDir(tmp_path / "run", old, "config.json").save_checkpoint(
+        model, optimizer, torch.Generator(), 5
+    )
+    run = RunDir(tmp_path / "run", now, "config.json", defaults=defaults)
+    assert run.resume(model, optimizer, torch.Generator()) == 5
+    for changed, name in [
+        ({"unroll": 4}, "unroll"),
+        ({"model": {"hidden": 8, "layers": 3}}, "model.layers"),
+    ]:
+        with pytest.raises(FileExistsError, match=rf"other options \({name}\)"):
+            RunDir(tmp_path / "run", {**now, **changed}, "config.json", defaults=defaults)
+    with pytest.raises(
+        FileExistsError, match=r"other options \(model.layers, unroll\)"
+    ):  # no defaults
+        RunDir(tmp_path / "run", now, "config.json")
+
+
 def test_saved_policy_refuses_corrupt_folders(demos, tmp_path):
     policy = VisuomotorPolicy(VisuomotorConfig(instructions=[REACH], image_size=32, hidden=32))
     policy.save_pretrained(tmp_path / "ok")

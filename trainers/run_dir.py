@@ -126,6 +126,21 @@ def held_out_episodes(
     return held
 
 
+def _changed(saved: dict, now: dict, defaults: dict, prefix: str = "") -> list:
+    """The options (``model.NAME`` for nested ones) whose saved value differs from this
+    run's, an option the saved run lacks read at its default."""
+    out = []
+    for key in sorted(set(saved) | set(now)):
+        default = defaults.get(key)
+        old, new = saved.get(key, default), now.get(key, default)
+        if isinstance(old, dict) and isinstance(new, dict):
+            nested = default if isinstance(default, dict) else {}
+            out += _changed(old, new, nested, f"{prefix}{key}.")
+        elif old != new:
+            out.append(prefix + key)
+    return out
+
+
 def _saved_prints(record: Path, prints: dict) -> dict:
     """The fingerprints an interrupted run recorded (``prints`` for a run made before
     they were recorded: not checked)."""
@@ -134,10 +149,13 @@ def _saved_prints(record: Path, prints: dict) -> dict:
 
 class RunDir:
     """The folders of one run. ``config_name`` is where the run's options are saved;
-    ``data`` the dataset folders it trains on (one or several), fingerprinted."""
+    ``data`` the dataset folders it trains on (one or several), fingerprinted;
+    ``defaults`` the options' defaults (as ``run_config``): an interrupted run saved
+    before an option existed resumes where this run has it at its default."""
 
-    def __init__(self, out: str | Path, run_config: dict, config_name: str, data=()):
+    def __init__(self, out: str | Path, run_config: dict, config_name: str, data=(), defaults=None):
         self.out = Path(out)
+        defaults = defaults or {}
         data = [data] if isinstance(data, (str, Path)) else list(data)
         prints = {str(folder): data_fingerprint(folder) for folder in data}
         self.partial = Path(str(out) + ".partial")
@@ -149,7 +167,7 @@ class RunDir:
             # a run that failed before it wrote anything but its options (bad input, say)
             # kept nothing: it does not block its corrected rerun
             saved = json.loads(path.read_text())
-            if saved != run_config or _saved_prints(record, prints) != prints:
+            if _changed(saved, run_config, defaults) or _saved_prints(record, prints) != prints:
                 print(
                     f"vlar: {self.partial} holds only the options of a run that stopped "
                     "before its first checkpoint; replacing it with this run",
@@ -157,11 +175,8 @@ class RunDir:
                 )
                 shutil.rmtree(self.partial)
         if path.exists():
-            saved = json.loads(path.read_text())
-            if saved != run_config:
-                diff = sorted(
-                    k for k in set(saved) | set(run_config) if saved.get(k) != run_config.get(k)
-                )
+            diff = _changed(json.loads(path.read_text()), run_config, defaults)
+            if diff:
                 raise FileExistsError(
                     f"{self.partial} holds an interrupted run with other options "
                     f"({', '.join(diff)}); resume it with the same options or delete it"
