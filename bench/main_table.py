@@ -173,6 +173,7 @@ def run(args: argparse.Namespace) -> None:
         world_model_success_weight=args.world_model_success_weight,
         world_model_lr_schedule=args.world_model_lr_schedule,
         world_model_success_head=args.world_model_success_head,
+        branch_roots_per_task=args.branch_roots_per_task,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -265,6 +266,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         choices=["shared", "separate"],
         default=defaults.world_model_success_head,
         help="the world model's success head (the pipeline's world_model_success_head)",
+    )
+    p.add_argument(
+        "--branch-roots-per-task",
+        type=int,
+        default=defaults.branch_roots_per_task,
+        help="states per task from which the world model's own branches are replayed in "
+        "the simulator to tune its success head (the pipeline's branch_roots_per_task; 0: "
+        "off)",
     )
     p.add_argument(
         "--search-rounds",

@@ -120,6 +120,12 @@ class PipelineConfig:
             trains on everything so far. Round 1 writes ``search-episodes`` (and, when it
             is not the last, ``world-model-round-1``), round ``r > 1``
             ``search-episodes-round-r``; the last round's model is ``world-model``.
+        branch_roots_per_task: states per task (of the base's failed episodes, from
+            ``branch_episodes_per_task`` layouts) from which the final world model's own
+            search branches are replayed in the simulator and its separate success head
+            fine-tuned on their real outcomes (``collect-branches``,
+            ``train-success-head``: :mod:`vlar_torchrl.trainers.branch_replay`); the
+            learned column searches with ``world-model-tuned``. 0: off.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -189,6 +195,8 @@ class PipelineConfig:
     success_region_episodes_per_task: int = 25
     search_episodes_per_task: int = 5
     search_rounds: int = 1
+    branch_roots_per_task: int = 0
+    branch_episodes_per_task: int = 16
     value_target: Literal["progress", "outcome"] = "progress"
     # the horizon search, gated: a correction replaces the base's action only where the
     # value mixed with the outcome (value_weight 0.5) gains more than 0.1. Ungated it
@@ -223,6 +231,13 @@ class PipelineConfig:
         if self.search_episodes_per_task < 0:
             raise ValueError(
                 f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
+            )
+        if self.branch_roots_per_task < 0 or self.branch_episodes_per_task < 1:
+            raise ValueError("branch_roots_per_task must be >= 0, branch_episodes_per_task >= 1")
+        if self.branch_roots_per_task and self.world_model_success_head != "separate":
+            raise ValueError(
+                "branch_roots_per_task tunes a separate success head: set "
+                "world_model_success_head='separate'"
             )
         if self.train_threads < 1:
             raise ValueError(f"train_threads must be >= 1, got {self.train_threads}")
@@ -272,6 +287,8 @@ class PipelineConfig:
             for r in range(1, self.search_rounds + 1):
                 suffix = round_suffix(r)
                 learn += (f"collect-search-episodes{suffix}", f"retrain-world-model{suffix}")
+        if self.branch_roots_per_task:
+            learn += ("collect-branches", "train-success-head")
         evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
         return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 

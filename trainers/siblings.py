@@ -51,6 +51,8 @@ from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.search.counter_rng import stream_key
 from vlar_torchrl.search.horizon import HorizonConfig
 
+from .task_parts import collect_task_parts, publish_task_parts
+
 __all__ = [
     "CollectSiblingsConfig",
     "SiblingRecorder",
@@ -169,7 +171,7 @@ class SiblingRecorder:
         self.states = torch.full((rows, steps, dim), float("nan"))
         self.labels = torch.full((rows, steps), float("nan"))
 
-    def __call__(self, t: int, rows: torch.Tensor, next_states) -> None:
+    def __call__(self, t: int, rows: torch.Tensor, next_states, step=None) -> None:
         if self.states is None:
             raise RuntimeError("SiblingRecorder.start() was not called before the rollout")
         rows = rows.cpu()
@@ -212,45 +214,23 @@ def _task(cfg: CollectSiblingsConfig, task: str, index: int, spec: ReasonerSpec)
 
 def collect_siblings(cfg: CollectSiblingsConfig, *, progress: bool = True) -> dict:
     """Record the siblings of every task of ``cfg.suite`` into ``cfg.out`` (resumable)."""
-    from safetensors.torch import load_file, save_file
-    from tqdm.auto import tqdm
-
     cfg.validate()
-    out, partial = Path(cfg.out), Path(str(cfg.out) + ".partial")
-    if out.exists():
-        raise FileExistsError(f"{out} already exists; choose another --out or delete it")
-    saved = partial / RUN_CONFIG
-    if saved.exists() and json.loads(saved.read_text()) != cfg.to_json():
-        raise FileExistsError(
-            f"{partial} holds an interrupted collection with other options; resume it with "
-            "the same options or delete it"
-        )
-    partial.mkdir(parents=True, exist_ok=True)
-    saved.write_text(json.dumps(cfg.to_json(), indent=2))
     tasks, spec = resolve_tasks(cfg.suite), cfg.spec()
-    bar = tqdm(tasks, desc="siblings", unit="task", disable=not progress)
-    for index, task in enumerate(bar):
-        path = partial / f"task-{index:03d}.safetensors"
-        if path.exists():
-            continue
-        part = _task(cfg, task, index, spec)
-        if part is None:
-            bar.write(f"{task}: no failed episode among {cfg.episodes_per_task}; no roots")
-            part = {"empty": torch.zeros(0)}
-        tmp = path.with_suffix(".tmp")
-        save_file({k: v.contiguous() for k, v in part.items()}, str(tmp))
-        tmp.rename(path)  # a task's file is whole or absent
-    pieces = [load_file(str(partial / f"task-{i:03d}.safetensors")) for i in range(len(tasks))]
-    pieces = [p for p in pieces if "states" in p]
-    if not pieces:
+    partial, merged = collect_task_parts(
+        cfg.out,
+        cfg.to_json(),
+        RUN_CONFIG,
+        tasks,
+        lambda task, index: _task(cfg, task, index, spec),
+        desc="siblings",
+        empty_message=f"no failed episode among {cfg.episodes_per_task}; no roots",
+        progress=progress,
+    )
+    if merged is None:
         raise ValueError(
             f"no task of {cfg.suite} had a failed episode among {cfg.episodes_per_task}: "
             "there is nothing to rank; raise --episodes-per-task or use a weaker base"
         )
-    merged = {key: torch.cat([p[key] for p in pieces]) for key in pieces[0]}
-    save_file(merged, str(partial / FILE))
-    for i in range(len(tasks)):
-        (partial / f"task-{i:03d}.safetensors").unlink()
     info = {
         "tasks": list(tasks),
         "roots": int(merged["states"].shape[0]),
@@ -258,8 +238,7 @@ def collect_siblings(cfg: CollectSiblingsConfig, *, progress: bool = True) -> di
         "steps": int(merged["states"].shape[2]),
         "states": int(torch.isfinite(merged["labels"]).sum()),
     }
-    (partial / "info.json").write_text(json.dumps(info, indent=2))
-    partial.rename(out)
+    out = publish_task_parts(partial, cfg.out, FILE, merged, info)
     return {"out": str(out), **info}
 
 

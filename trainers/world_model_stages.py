@@ -6,8 +6,12 @@ the rollout policy's episodes. With ``search_episodes_per_task`` that model is
 ``world-model-first``, and each of ``search_rounds`` rounds runs the reasoner on the
 last model (``collect-search-episodes``, :mod:`vlar_torchrl.trainers.search_episodes`)
 and trains the next on everything so far (``retrain-world-model``); the last is
-``world-model``. A folder that exists is kept only if it was trained on the same data
-(paths and episode counts), per task or not as asked, with the same success weight.
+``world-model``. With ``branch_roots_per_task``, the last model's own branches are
+replayed in the simulator (``collect-branches``, on layouts from ``seed + 60000``) and
+its success head is fine-tuned on them into ``world-model-tuned``
+(``train-success-head``), the model the learned column searches with. A folder that
+exists is kept only if it was trained on the same data (paths and episode counts), per
+task or not as asked, with the same success weight.
 
 Example:
     >>> from vlar_torchrl.trainers.world_model_stages import world_model_folders
@@ -25,7 +29,9 @@ from vlar_torchrl.benchmarks import get_benchmark
 from vlar_torchrl.data import dataset_episodes
 from vlar_torchrl.world_models import StateEnsembleConfig
 
+from .branch_replay import CollectBranchesConfig, collect_branches
 from .search_episodes import collect_search_episodes
+from .success_head import TrainSuccessHeadConfig, train_success_head
 from .world_model import TrainWorldModelConfig, train_world_model
 
 __all__ = [
@@ -33,6 +39,7 @@ __all__ = [
     "round_suffix",
     "train_stage_world_model",
     "train_world_models",
+    "tune_success_head",
     "world_model_folders",
     "worse_than_copying",
 ]
@@ -204,7 +211,74 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
         print(warning, file=sys.stderr)
 
 
+#: the layouts of the world model's replayed branches start at the run's seed plus this
+BRANCHES_SEED_OFFSET = 60_000
+
+
+def _kept(folder: Path, config_name: str, options: dict, stage: str) -> bool:
+    """Whether ``folder`` is a finished run of ``options`` (skip it); a run with other
+    options is refused, naming the folder."""
+    saved = folder / config_name
+    if not saved.exists():
+        return False
+    if json.loads(saved.read_text()) != options:
+        raise FileExistsError(
+            f"[{stage}] {folder} was made with other options (another world model or "
+            f"collection): move it aside (or delete it) to make it again"
+        )
+    print(f"[{stage}] {folder} exists, skipping")
+    return True
+
+
+def tune_success_head(cfg, out: Path, world_model: Path, reasoner_args: dict, progress) -> Path:
+    """``collect-branches`` and ``train-success-head`` of the pipeline ``cfg`` on
+    ``world_model``; returns the tuned model's folder."""
+    branches = CollectBranchesConfig(
+        world_model=world_model,
+        reasoner_args=json.dumps({k: v for k, v in reasoner_args.items() if k != "world_model"}),
+        suite=cfg.suite,
+        episodes_per_task=cfg.branch_episodes_per_task,
+        roots_per_task=cfg.branch_roots_per_task,
+        max_steps=cfg.max_steps,
+        seed=cfg.seed + BRANCHES_SEED_OFFSET,
+        out=out / "branches",
+    )
+    if not _kept(
+        branches.out, "collect_branches_config.json", branches.to_json(), "collect-branches"
+    ):
+        info = collect_branches(branches, progress=progress)
+        print(
+            f"[collect-branches] {info['branches']} branches replayed: {info['real_successes']} "
+            f"succeed, the model says {info['predicted_successes']} ({info['both']} both) -> "
+            f"{branches.out}"
+        )
+    tuned = TrainSuccessHeadConfig(
+        world_model=world_model, branches=(branches.out,), out=out / "world-model-tuned"
+    )
+    if not _kept(
+        tuned.out, "train_success_head_config.json", tuned.to_json(), "train-success-head"
+    ):
+        info = train_success_head(tuned, progress=progress)
+        b, a = info["val_before"], info["val_after"]
+        print(
+            f"[train-success-head] held-out branches: step BCE {b['bce']:.4f} -> {a['bce']:.4f}, "
+            f"said to succeed {b['branches_said']} -> {a['branches_said']} of {a['branches']} "
+            f"({a['branches_real']} do) -> {tuned.out}"
+        )
+    return tuned.out
+
+
 def train_world_models(cfg, out: Path, data: tuple, reasoner_args: dict, progress: bool) -> Path:
+    """The world model the learned column searches with: :func:`_train_world_models`'s,
+    with its success head tuned on its own replayed branches where
+    ``cfg.branch_roots_per_task`` asks for it."""
+    world_model = _train_world_models(cfg, out, data, reasoner_args, progress)
+    if not cfg.branch_roots_per_task:
+        return world_model
+    return tune_success_head(cfg, out, world_model, reasoner_args, progress)
+
+
+def _train_world_models(cfg, out: Path, data: tuple, reasoner_args: dict, progress: bool) -> Path:
     """Train ``out/world-model`` on ``data`` and return its folder (``cfg``: the run's
     :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`, which imports this module);
     with ``cfg.search_episodes_per_task``, through

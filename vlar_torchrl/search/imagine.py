@@ -143,11 +143,13 @@ def imagine(
             chunk and acts its first action at every step).
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
-        trace: ``None``, or a callable ``trace(t, rows, next_states)`` called after each
-            step's value, with the step index ``t``, the indices into ``[0, N)`` of the rows
-            that stepped and their next states (the value's output set): what a caller
+        trace: ``None``, or a callable ``trace(t, rows, next_states, step)`` called after
+            each step's value, with the step index ``t``, the indices into ``[0, N)`` of
+            the rows that stepped, their next states (the value's output set) and the
+            step's input (the states stepped from and the executed action): what a caller
             records of the imagined rollouts (the value's training siblings,
-            :mod:`vlar_torchrl.trainers.siblings`). Not called in the search.
+            :mod:`vlar_torchrl.trainers.siblings`; the world model's own branches,
+            :mod:`vlar_torchrl.trainers.branch_replay`). Not called in the search.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -201,7 +203,7 @@ def imagine(
         value_time += time.perf_counter() - t1
         model_time += t1 - t0
         if trace is not None:
-            trace(t, torch.arange(n, device=device) if rows is None else rows, nxt)
+            trace(t, torch.arange(n, device=device) if rows is None else rows, nxt, sub)
         v = nxt.get(value_key).reshape(-1).to(device=device, dtype=torch.get_default_dtype())
         ended = nxt.get("done").reshape(-1).to(device=device, dtype=torch.bool)
         hit = nxt.get(success_key, None)

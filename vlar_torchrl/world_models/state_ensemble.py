@@ -320,6 +320,8 @@ class _Transition(TensorDictModuleBase):
     def __init__(self, ensemble: StateEnsemble):
         super().__init__()
         self.ensemble = ensemble
+        #: ``False``: no row is ever predicted to succeed (see ``ends_on_success``)
+        self.ends_on_success = True
         self.in_keys = [STATE, "action"] + ([INSTRUCTION] if ensemble.config.tasks else [])
         self.out_keys = [STATE, STATE_STD, "success", SUCCESS_PROBABILITY, "reward"]
         self.out_keys += ["done", "terminated", "truncated"]
@@ -349,6 +351,8 @@ class _Transition(TensorDictModuleBase):
             task = self.ensemble.task_index(instruction)
         nxt, std, p_success = self.ensemble(state, action, task)
         success = (p_success >= cfg.success_threshold).reshape(*batch, 1)
+        if not self.ends_on_success:
+            success = torch.zeros_like(success)
         td.set(STATE, nxt.reshape(*batch, cfg.state_dim))
         td.set(STATE_STD, std.reshape(*batch, cfg.state_dim))
         td.set("success", success)
@@ -419,6 +423,18 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     @property
     def ensemble(self) -> StateEnsemble:
         return self.world_model.ensemble
+
+    @property
+    def ends_on_success(self) -> bool:
+        """Whether a step predicted to succeed (probability >= ``success_threshold``) sets
+        ``"success"`` and ``"done"`` (default). ``False``: never (the probability is still
+        written), so an imagined branch runs its full length: how ``vlar collect-branches``
+        records whole branches to label the success head by the simulator."""
+        return self.world_model.ends_on_success
+
+    @ends_on_success.setter
+    def ends_on_success(self, value: bool) -> None:
+        self.world_model.ends_on_success = bool(value)
 
     def _pretrained_module(self) -> StateEnsemble:
         return self.ensemble
