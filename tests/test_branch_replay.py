@@ -82,6 +82,12 @@ def test_collect_branches_records_whole_branches_and_their_real_outcome(tmp_path
     assert torch.equal(first, first[:, :1].expand(-1, 3, -1))
     assert not torch.equal(data["actions"][0::3, 0], data["actions"][2::3, 0])
     assert data["child"].tolist() == [0, 1, 2] * 4 and data["root"].tolist()[:4] == [0, 0, 0, 1]
+    # what was recorded is what the model stepped: its next state is the next step's input
+    ens = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm").ensemble
+    with torch.no_grad():
+        nxt, _, p = ens(data["states"][:, 0], data["actions"][:, 0])
+    assert torch.allclose(nxt, data["states"][:, 1], atol=1e-5)
+    assert torch.allclose(p, data["predicted"][:, 0], atol=1e-6)
     # the labels are the simulator's: the same actions replayed from the exact root
     # (4 steps from a failed episode's state do not reach the goal)
     assert data["labels"].dtype == torch.bool and not data["labels"].any()
