@@ -174,6 +174,7 @@ def run(args: argparse.Namespace) -> None:
         world_model_lr_schedule=args.world_model_lr_schedule,
         world_model_success_head=args.world_model_success_head,
         branch_roots_per_task=args.branch_roots_per_task,
+        branch_episodes_per_task=args.branch_episodes_per_task,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -274,6 +275,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="states per task from which the world model's own branches are replayed in "
         "the simulator to tune its success head (the pipeline's branch_roots_per_task; 0: "
         "off)",
+    )
+    p.add_argument(
+        "--branch-episodes-per-task",
+        type=int,
+        default=defaults.branch_episodes_per_task,
+        help="ACT's or BC's episodes per task whose failures give those states (the "
+        "pipeline's branch_episodes_per_task)",
     )
     p.add_argument(
         "--search-rounds",
