@@ -125,7 +125,8 @@ class PipelineConfig:
             search branches are replayed in the simulator and its separate success head
             fine-tuned on their real outcomes (``collect-branches``,
             ``train-success-head``: :mod:`vlar_torchrl.trainers.branch_replay`); the
-            learned column searches with ``world-model-tuned``. 0: off.
+            learned column searches with ``world-model-tuned`` (around ACT on the main
+            table +6.8 and +5.0 points in two builds, +4.8 untuned). 0: off.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
