@@ -49,9 +49,10 @@ from vlar_torchrl.envs import resolve_tasks
 from vlar_torchrl.components import ReasonerPolicyArgs, SimulatorWorldModelSpec
 from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.world_models import StateEnsembleWorldModel
+from vlar_torchrl.world_models.state_ensemble import SUCCESS_PROBABILITY
 
 from .siblings import failed_states, search_roots
-from .task_parts import collect_task_parts, publish_task_parts
+from .task_parts import collect_task_parts, load_task_parts, publish_task_parts
 
 __all__ = [
     "BranchRecorder",
@@ -127,15 +128,19 @@ class CollectBranchesConfig:
 class BranchRecorder:
     """:func:`~vlar_torchrl.search.imagine.imagine`'s ``trace``: the world model's input
     at every step of every row (the state it steps from under ``state_key``, the executed
-    action), for one rollout of ``rows`` rows and ``steps`` steps (:meth:`start` first)."""
+    action) and the success probability it predicted from them (``probability_key`` of
+    the next state), for one rollout of ``rows`` rows and ``steps`` steps (:meth:`start`
+    first)."""
 
-    def __init__(self, state_key=STATE, action_key="action"):
+    def __init__(self, state_key=STATE, action_key="action", probability_key=SUCCESS_PROBABILITY):
         self.state_key, self.action_key = state_key, action_key
-        self.states = self.actions = None
+        self.probability_key = probability_key
+        self.states = self.actions = self.predicted = None
 
     def start(self, rows: int, steps: int, state_dim: int, action_dim: int) -> None:
         self.states = torch.full((rows, steps, state_dim), float("nan"))
         self.actions = torch.full((rows, steps, action_dim), float("nan"))
+        self.predicted = torch.full((rows, steps), float("nan"))
 
     def __call__(self, t: int, rows: torch.Tensor, next_states, step) -> None:
         if self.states is None:
@@ -144,6 +149,7 @@ class BranchRecorder:
         n = rows.numel()
         self.states[rows, t] = step.get(self.state_key).reshape(n, -1).float().cpu()
         self.actions[rows, t] = step.get(self.action_key).reshape(n, -1).float().cpu()
+        self.predicted[rows, t] = next_states.get(self.probability_key).reshape(n).float().cpu()
 
 
 def replay_in_simulator(simulator, sim_states: torch.Tensor, actions: torch.Tensor):
@@ -203,9 +209,8 @@ def _task(cfg: CollectBranchesConfig, task: str, index: int, specs) -> dict | No
             parts["labels"].append(replay_in_simulator(simulator, exact, recorder.actions))
             parts["states"].append(recorder.states)
             parts["actions"].append(recorder.actions)
-            task_index = _model_task(model, batch, k)
-            parts["predicted"].append(_predicted(model, recorder, task_index))
-            parts["model_task"].append(task_index)
+            parts["predicted"].append(recorder.predicted)
+            parts["model_task"].append(_model_task(model, batch, k))
             parts["root"].append(torch.arange(start, start + batch.shape[0]).repeat_interleave(k))
             parts["child"].append(torch.arange(k).repeat(batch.shape[0]))
     finally:
@@ -225,16 +230,6 @@ def _model_task(model, batch, k: int) -> torch.Tensor:
     if ens.config.tasks is None:
         return torch.full((batch.shape[0] * k,), -1, dtype=torch.long)
     return ens.task_index(batch.get("language_instruction")).repeat_interleave(k)
-
-
-def _predicted(model, recorder: BranchRecorder, task_index: torch.Tensor) -> torch.Tensor:
-    """The model's success probability at every recorded step ``[rows, T]``."""
-    rows, steps, dim = recorder.states.shape
-    task = None if int(task_index[0]) < 0 else task_index.repeat_interleave(steps)
-    flat = recorder.actions.reshape(rows * steps, -1)
-    with torch.no_grad():
-        _, _, p = model.ensemble(recorder.states.reshape(-1, dim), flat, task)
-    return p.reshape(rows, steps)
 
 
 def collect_branches(cfg: CollectBranchesConfig, *, progress: bool = True) -> dict:
@@ -274,20 +269,12 @@ def collect_branches(cfg: CollectBranchesConfig, *, progress: bool = True) -> di
 
 def load_branches(root: str | Path) -> tuple[dict, dict]:
     """The tensors and ``info.json`` of a ``collect_branches`` folder, checked."""
-    from safetensors.torch import load_file
-
-    root = Path(root)
-    path = root / FILE
-    if not path.exists():
-        unfinished = Path(str(root) + ".partial").exists()
-        hint = " (an unfinished collection: rerun its command)" if unfinished else ""
-        raise FileNotFoundError(
-            f"{root} holds no {FILE}: not a `vlar collect-branches` folder{hint}"
-        )
-    data = load_file(str(path))
-    info = json.loads((root / "info.json").read_text())
+    data = load_task_parts(root, FILE, "vlar collect-branches")
+    info = json.loads((Path(root) / "info.json").read_text())
     g, t = data["labels"].shape
     for key, shape in (("states", (g, t)), ("actions", (g, t)), ("predicted", (g, t))):
         if tuple(data[key].shape[:2]) != shape:
-            raise ValueError(f"{path}: {key} {tuple(data[key].shape)} do not match labels {(g, t)}")
+            raise ValueError(
+                f"{Path(root) / FILE}: {key} {tuple(data[key].shape)} do not match labels {(g, t)}"
+            )
     return data, info

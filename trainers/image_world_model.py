@@ -153,7 +153,7 @@ def train_image_world_model(cfg: TrainImageWorldModelConfig, *, progress: bool =
     """Train (or resume) the image world model; returns held-out errors, times and the
     folder."""
     cfg.validate()
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=cfg.data, defaults=type(cfg)().to_json())
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
     t0 = time.perf_counter()
     cols = read_images(
         cfg.data, "observation.image", extra=["observation.state", "action", "next.success"]

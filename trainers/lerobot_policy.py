@@ -393,7 +393,7 @@ def train_lerobot(cfg: TrainLeRobotConfig, *, progress: bool = True) -> dict:
             "`vlar collect --out DIR`"
         )
     check_dataset_files(data)  # a missing or truncated file: named, not "cannot download"
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=cfg.data, defaults=type(cfg)().to_json())
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
     model_dir, metrics_path = run.partial / "pretrained_model", run.partial / METRICS
     if not (metrics_path.is_file() and model_dir.is_dir()):  # else: done, killed at the end
         _train_into(cfg, run.partial, progress)

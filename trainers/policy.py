@@ -162,7 +162,7 @@ def _data(cfg: TrainPolicyConfig) -> dict:
 def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
     """Train (or resume) the policy; returns held-out errors, times and the folder."""
     cfg.validate()
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=cfg.data, defaults=type(cfg)().to_json())
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
     t0 = time.perf_counter()
     cols = _data(cfg)
     state, action = cols["observation.state"], cols["action"]

@@ -194,6 +194,13 @@ class RunDir:
             record.write_text(json.dumps(prints, indent=2))
             path.write_text(json.dumps(run_config, indent=2))
 
+    @classmethod
+    def for_config(cls, cfg, config_name: str, data=()) -> RunDir:
+        """The run of the trainer config ``cfg`` (a dataclass with ``out`` and
+        ``to_json()`` whose fields all have defaults): its options, and their defaults
+        read from ``type(cfg)()``."""
+        return cls(cfg.out, cfg.to_json(), config_name, data=data, defaults=type(cfg)().to_json())
+
     def resume(self, model, optimizer, generator: torch.Generator) -> int:
         """Load the last checkpoint into the model, optimiser and batch generator, if any;
         returns the step to continue from (0 for a fresh run)."""

@@ -51,7 +51,7 @@ from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.search.counter_rng import stream_key
 from vlar_torchrl.search.horizon import HorizonConfig
 
-from .task_parts import collect_task_parts, publish_task_parts
+from .task_parts import collect_task_parts, load_task_parts, publish_task_parts
 
 __all__ = [
     "CollectSiblingsConfig",
@@ -244,20 +244,11 @@ def collect_siblings(cfg: CollectSiblingsConfig, *, progress: bool = True) -> di
 
 def load_siblings(root: str | Path) -> dict:
     """The tensors of a ``collect_siblings`` folder (see the module docstring), checked."""
-    from safetensors.torch import load_file
-
-    root = Path(root)
-    path = root / FILE
-    if not path.exists():
-        unfinished = Path(str(root) + ".partial").exists()
-        hint = " (an unfinished collection: rerun its command)" if unfinished else ""
-        raise FileNotFoundError(
-            f"{root} holds no {FILE}: not a `vlar collect-siblings` folder{hint}"
-        )
-    data = load_file(str(path))
+    data = load_task_parts(root, FILE, "vlar collect-siblings")
     shape = data["states"].shape
     if data["labels"].shape != shape[:3]:
         raise ValueError(
-            f"{path}: labels {tuple(data['labels'].shape)} do not match states {tuple(shape)}"
+            f"{Path(root) / FILE}: labels {tuple(data['labels'].shape)} do not match states "
+            f"{tuple(shape)}"
         )
     return data

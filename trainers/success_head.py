@@ -167,7 +167,7 @@ def train_success_head(cfg: TrainSuccessHeadConfig, *, progress: bool = True) ->
     x, y, group, names = _branch_inputs(ens, cfg.branches)
     # bad input is refused above, before the run's folder exists
     data = [*episodes, *map(str, cfg.branches)]
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=data, defaults=type(cfg)().to_json())
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=data)
     g = torch.Generator().manual_seed(cfg.seed)
     roots = torch.unique(group)
     held = roots[
@@ -184,20 +184,15 @@ def train_success_head(cfg: TrainSuccessHeadConfig, *, progress: bool = True) ->
     if episodes:
         cols = read_columns(episodes, ["observation.state", "action", "next.success"])
         task = None
-        if ens.config.tasks is not None:
-            names_by_index = list(cols["tasks"])
-            task = ens.task_index(
-                [names_by_index[i] for i in cols["task_index"].reshape(-1).tolist()]
-            )
+        if ens.config.tasks is not None:  # the datasets' task names as the model's indices
+            task = ens.task_index(list(cols["tasks"]))[cols["task_index"].long().reshape(-1)]
         data_x = ens.inputs(cols["observation.state"], cols["action"], task)
         data_y = (cols["next.success"].reshape(-1) > 0.5).float()
 
     def probabilities(rows) -> torch.Tensor:
         with torch.no_grad():
             _, logit = ens.member_outputs(x[rows].reshape(-1, x.shape[-1]))
-        p = torch.sigmoid(logit)
-        p = p.amin(0) if ens.config.success_rule == "min" else p.mean(0)
-        return p.reshape(-1, x.shape[1])
+        return ens.success_probability(logit).reshape(-1, x.shape[1])
 
     threshold = ens.config.success_threshold
     before = head_metrics(probabilities(val), y[val], threshold)

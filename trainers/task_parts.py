@@ -29,7 +29,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["collect_task_parts", "publish_task_parts"]
+__all__ = ["collect_task_parts", "load_task_parts", "publish_task_parts"]
 
 
 def _part(partial: Path, index: int) -> Path:
@@ -95,3 +95,17 @@ def publish_task_parts(partial: Path, out: str | Path, file: str, merged: dict, 
     (partial / "info.json").write_text(json.dumps(info, indent=2))
     partial.rename(out)
     return Path(out)
+
+
+def load_task_parts(root: str | Path, file: str, command: str) -> dict:
+    """The tensors of ``file`` in the finished collection ``root`` (made by ``command``,
+    named in the error when ``root`` holds none)."""
+    from safetensors.torch import load_file
+
+    root = Path(root)
+    path = root / file
+    if not path.exists():
+        unfinished = Path(str(root) + ".partial").exists()
+        hint = " (an unfinished collection: rerun its command)" if unfinished else ""
+        raise FileNotFoundError(f"{root} holds no {file}: not a `{command}` folder{hint}")
+    return load_file(str(path))

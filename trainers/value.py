@@ -387,13 +387,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     outcome = cfg.target == "outcome"
     if outcome:
         _check_failures(cfg)
-    run = RunDir(
-        cfg.out,
-        cfg.to_json(),
-        RUN_CONFIG,
-        data=(cfg.data, *cfg.rollouts, *cfg.siblings),
-        defaults=type(cfg)().to_json(),
-    )
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=(cfg.data, *cfg.rollouts, *cfg.siblings))
     t0 = time.perf_counter()
     if outcome:
         cols = _outcome_data(cfg)

@@ -222,7 +222,7 @@ def _step_sampler(cfg: TrainWorldModelConfig, cols: dict, t_train, g, shape: tup
 def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
     """Train (or resume) the world model; returns held-out errors, times and the folder."""
     cfg.validate()
-    run = RunDir(cfg.out, cfg.to_json(), RUN_CONFIG, data=cfg.data, defaults=type(cfg)().to_json())
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
     t0 = time.perf_counter()
     cols = read_columns(cfg.data, ["observation.state", "action", "next.success"])
     state, action = cols["observation.state"], cols["action"]

@@ -311,9 +311,13 @@ class StateEnsemble(nn.Module):
         (the members' mean, or their least, by ``config.success_rule``)."""
         delta, logit = self.members_forward(state, action, task)
         nxt = state + delta * self.delta_std + self.delta_mean
+        return nxt.mean(0), nxt.std(0, correction=0), self.success_probability(logit)
+
+    def success_probability(self, logit: torch.Tensor) -> torch.Tensor:
+        """The success probability ``[N]`` of the members' logits ``[E, N]``: their
+        probabilities' mean, or their least (``config.success_rule``)."""
         p = torch.sigmoid(logit)
-        p = p.amin(0) if self.config.success_rule == "min" else p.mean(0)
-        return nxt.mean(0), nxt.std(0, correction=0), p
+        return p.amin(0) if self.config.success_rule == "min" else p.mean(0)
 
 
 class _Transition(TensorDictModuleBase):
