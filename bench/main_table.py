@@ -175,6 +175,7 @@ def run(args: argparse.Namespace) -> None:
         world_model_success_head=args.world_model_success_head,
         branch_roots_per_task=args.branch_roots_per_task,
         branch_episodes_per_task=args.branch_episodes_per_task,
+        branch_rounds=args.branch_rounds,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -282,6 +283,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=defaults.branch_episodes_per_task,
         help="ACT's or BC's episodes per task whose failures give those states (the "
         "pipeline's branch_episodes_per_task)",
+    )
+    p.add_argument(
+        "--branch-rounds",
+        type=int,
+        default=defaults.branch_rounds,
+        help="rounds of that tuning: each later one replays branches from where the "
+        "reasoner with the last tuned model still fails (the pipeline's branch_rounds)",
     )
     p.add_argument(
         "--search-rounds",

@@ -17,13 +17,14 @@ from vlar_torchrl.trainers.branch_replay import (
     load_branches,
     replay_in_simulator,
 )
+from vlar_torchrl.trainers.siblings import failed_states
 from vlar_torchrl.trainers.success_head import (
     TrainSuccessHeadConfig,
     head_metrics,
     train_success_head,
 )
 
-from vlar_torchrl.components import SimulatorWorldModelSpec
+from vlar_torchrl.components import ReasonerPolicyArgs, SimulatorWorldModelSpec
 from vlar_torchrl.policies import ScriptedExpert
 from vlar_torchrl.values import ProgressValue
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
@@ -100,6 +101,28 @@ def test_collect_branches_records_whole_branches_and_their_real_outcome(tmp_path
         collect_branches(_small(tmp_path, tmp_path / "wm", out=out), progress=False)
 
 
+def test_roots_from_the_reasoner_are_states_its_own_search_reached():
+    # the simulator and the oracle value: the reasoner's corrections move its episodes
+    # away from the base's; every frame of two failed 15-step episodes is a root
+    horizon = {"horizon": 2, "continuation": 2, "num_children": 3}
+    spec = ReasonerPolicyArgs.from_dict({"horizon": horizon}).to_spec()
+    frames = {}
+    for acting in (None, spec):
+        _, roots = failed_states("reach", 2, 30, 15, 5, spec, acting=acting)
+        order = (
+            roots.get("episode_seed").reshape(-1) * 100 + roots.get("step_count").reshape(-1)
+        ).argsort()
+        frames[acting is None] = roots[order]
+    base, own = frames[True], frames[False]
+    assert base.shape == own.shape == (30,)
+    assert ("reasoner", "search", "chosen") not in base.keys(True, True)
+    chosen = own.get(("reasoner", "search", "chosen"))
+    assert bool((chosen > 0).any())  # the search replaced the base's action somewhere
+    state = ("observation", "state")
+    assert torch.equal(base.get(state)[[0, 15]], own.get(state)[[0, 15]])  # same layouts
+    assert not torch.allclose(base.get(state), own.get(state))
+
+
 def test_bad_collection_options_are_named(tmp_path):
     with pytest.raises(ValueError, match="roots_per_search"):
         _small(tmp_path, "wm", roots_per_search=0).validate()
@@ -107,6 +130,8 @@ def test_bad_collection_options_are_named(tmp_path):
         CollectBranchesConfig(reasoner_args='{"world_model": "simulator"}').validate()
     with pytest.raises(ValueError, match="unknown task"):
         _small(tmp_path, "wm", suite="reach,flying").validate()
+    with pytest.raises(ValueError, match="roots_from must be one of"):
+        _small(tmp_path, "wm", roots_from="expert").validate()
     with pytest.raises(FileNotFoundError, match="not a `vlar collect-branches` folder"):
         load_branches(tmp_path)
     with pytest.raises(RuntimeError, match="start"):
@@ -230,7 +255,12 @@ def test_the_pipeline_stages_tune_once_and_refuse_another_model(tmp_path, capsys
     torch.manual_seed(0)
     ProgressValue().save_pretrained(tmp_path / "value")
     cfg = SimpleNamespace(
-        suite="reach", branch_episodes_per_task=2, branch_roots_per_task=3, max_steps=15, seed=0
+        suite="reach",
+        branch_episodes_per_task=2,
+        branch_roots_per_task=3,
+        branch_rounds=1,
+        max_steps=15,
+        seed=0,
     )
     args = {
         "value": str(tmp_path / "value"),
@@ -248,9 +278,28 @@ def test_the_pipeline_stages_tune_once_and_refuse_another_model(tmp_path, capsys
     assert capsys.readouterr().out.count("exists, skipping") == 2
     with pytest.raises(FileExistsError, match="branches was made with other options"):
         tune_success_head(cfg, out, tmp_path / "other", args, progress=False)
+    # a second round: branches from the reasoner's own failures with round 1's model,
+    # then the untuned model's head tuned on both rounds' branches
+    cfg.branch_rounds, two = 2, tmp_path / "two"
+    assert tune_success_head(cfg, two, tmp_path / "wm", args, progress=False) == (
+        two / "world-model-tuned"
+    )
+    second = json.loads((two / "branches-round-2" / "collect_branches_config.json").read_text())
+    assert second["roots_from"] == "reasoner" and second["seed"] == 61_000
+    assert second["world_model"] == str(two / "world-model-tuned-round-1")
+    final = json.loads((two / "world-model-tuned" / "train_success_head_config.json").read_text())
+    assert final["world_model"] == str(tmp_path / "wm")
+    assert final["branches"] == [str(two / "branches"), str(two / "branches-round-2")]
     # the pipeline runs the two stages only around a separate success head
     stages = PipelineConfig(branch_roots_per_task=4, world_model_success_head="separate").stages
     assert stages.index("train-success-head") == stages.index("collect-branches") + 1
     assert "collect-branches" not in PipelineConfig().stages
+    two = PipelineConfig(
+        branch_roots_per_task=4, branch_rounds=2, world_model_success_head="separate"
+    ).stages
+    assert two[two.index("train-success-head") + 1 :][:2] == (
+        "collect-branches-round-2",
+        "train-success-head-round-2",
+    )
     with pytest.raises(ValueError, match="tunes a separate success head"):
         PipelineConfig(branch_roots_per_task=4)

@@ -44,7 +44,8 @@ def test_a_stage_whose_part_changed_is_refused_until_moved_aside(tmp_path):
     options = {"world_model": str(model), "horizon": {"value_weight": 0.5}}
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # starts afresh
     record = json.loads((tmp_path / "inputs" / "eval-reasoner-learned.json").read_text())
-    assert record["world_model"] == {"path": str(model), "sha256": fingerprint(model)}
+    assert record["parts"]["world_model"] == {"path": str(model), "sha256": fingerprint(model)}
+    assert record["settings"] == {"horizon.value_weight": 0.5}
     stage.mkdir()
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # resumes
     _part(model, 2.0)  # trained again into the same folder
@@ -60,10 +61,28 @@ def test_a_stage_whose_part_changed_is_refused_until_moved_aside(tmp_path):
     extra = {**options, "value": str(other)}
     with pytest.raises(FileExistsError, match=r"value \(.*other\) is new to this run's"):
         check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, extra)
+    # another option (not a part) is a change too, named with both values
+    margin = {**options, "horizon": {"value_weight": 0.5, "success_margin": 0.05}}
+    with pytest.raises(FileExistsError, match=r"success_margin was '\(unset\)', is now 0.05"):
+        check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, margin)
     stage.rename(tmp_path / "aside")
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # afresh
     stage.mkdir()
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)
+
+
+def test_a_record_made_before_the_options_were_recorded_checks_the_parts_only(tmp_path):
+    model = _part(tmp_path / "world-model", 1.0)
+    stage = tmp_path / "collect-search-episodes"
+    stage.mkdir()
+    (tmp_path / "inputs").mkdir()
+    old = {"world_model": {"path": str(model), "sha256": fingerprint(model)}}
+    (tmp_path / "inputs" / "collect-search-episodes.json").write_text(json.dumps(old))
+    options = {"world_model": str(model), "horizon": {"success_margin": 0.05}}
+    check_stage_inputs(tmp_path, "collect-search-episodes", stage, options)
+    _part(model, 2.0)
+    with pytest.raises(FileExistsError, match="changed"):
+        check_stage_inputs(tmp_path, "collect-search-episodes", stage, options)
 
 
 def test_a_folder_made_before_the_record_is_not_checked(tmp_path):

@@ -7,7 +7,8 @@ several steps into a branch, and there it says "success" where the real branch w
 (around ACT, the base's own child of peg-insert-side in most decisions, which blocks every
 correction) and misses corrections that do succeed. This stage records what the head is
 asked: from states the base policy visits in episodes it fails (``episodes_per_task``
-layouts from ``seed``; ``roots_per_task`` live states drawn among their frames), the
+layouts from ``seed``; ``roots_per_task`` live states drawn among their frames; with
+``roots_from="reasoner"`` the episodes are the reasoner's own, searching with the model), the
 reasoner's horizon search imagines its k root children for ``H + R`` steps in the learned
 model, which for the recording never ends a branch at predicted success
 (:attr:`~vlar_torchrl.world_models.StateEnsembleWorldModel.ends_on_success`), so every
@@ -65,6 +66,7 @@ __all__ = [
 FILE = "branches.safetensors"
 RUN_CONFIG = "collect_branches_config.json"
 STATE = ("observation", "state")
+ROOTS_FROM = ("base", "reasoner")
 
 
 @dataclass
@@ -78,7 +80,12 @@ class CollectBranchesConfig:
             the ``reasoner`` policy's ``prior``, ``base``, ``base_args``, ``value``,
             ``rollout_policy``, ``horizon``...), as the evaluation passes them.
         suite: the tasks (a suite name or comma-separated tasks).
-        episodes_per_task: base-policy episodes per task, searched for failures.
+        episodes_per_task: episodes per task, searched for failures.
+        roots_from: who acts in those episodes: ``"base"`` (the base policy alone: the
+            states the base fails from) or ``"reasoner"`` (the reasoner itself, searching
+            with ``world_model``: the states it still fails from, where a model tuned
+            once is wrong now; a second round of the tuning, as DAgger collects where the
+            learner goes).
         roots_per_task: states searched from per task (fewer when its episodes fail less).
         roots_per_search: roots searched together (one batched rollout).
         max_steps: length of the base policy's episodes.
@@ -90,6 +97,7 @@ class CollectBranchesConfig:
     reasoner_args: str = "{}"
     suite: str = "mw-dev"
     episodes_per_task: int = 16
+    roots_from: str = "base"
     roots_per_task: int = 64
     roots_per_search: int = 16
     max_steps: int = 300
@@ -100,6 +108,8 @@ class CollectBranchesConfig:
         for name in ("episodes_per_task", "roots_per_task", "roots_per_search", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.roots_from not in ROOTS_FROM:
+            raise ValueError(f"roots_from must be one of {ROOTS_FROM}, got {self.roots_from!r}")
         args = parse_json_object(self.reasoner_args, "reasoner_args")
         if "world_model" in args:
             raise ValueError(
@@ -174,7 +184,13 @@ def replay_in_simulator(simulator, sim_states: torch.Tensor, actions: torch.Tens
 def _task(cfg: CollectBranchesConfig, task: str, index: int, specs) -> dict | None:
     learned, simulated = specs
     env, roots = failed_states(
-        task, cfg.episodes_per_task, cfg.roots_per_task, cfg.max_steps, cfg.seed, simulated
+        task,
+        cfg.episodes_per_task,
+        cfg.roots_per_task,
+        cfg.max_steps,
+        cfg.seed,
+        simulated,
+        acting=learned if cfg.roots_from == "reasoner" else None,
     )
     if roots is None:
         env.close()

@@ -125,8 +125,9 @@ class PipelineConfig:
             search branches are replayed in the simulator and its separate success head
             fine-tuned on their real outcomes (``collect-branches``,
             ``train-success-head``: :mod:`vlar_torchrl.trainers.branch_replay`); the
-            learned column searches with ``world-model-tuned`` (around ACT on the main
-            table +6.8 and +5.0 points in two builds, +4.8 untuned). 0: off.
+            learned column searches with ``world-model-tuned``. 0: off.
+        branch_rounds: rounds of that tuning; round ``r > 1`` replays branches from
+            where the reasoner with round ``r - 1``'s model still fails, and tunes on all.
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -198,6 +199,7 @@ class PipelineConfig:
     search_rounds: int = 1
     branch_roots_per_task: int = 0
     branch_episodes_per_task: int = 16
+    branch_rounds: int = 1
     value_target: Literal["progress", "outcome"] = "progress"
     # the horizon search, gated: a correction replaces the base's action only where the
     # value mixed with the outcome (value_weight 0.5) gains more than 0.1. Ungated it
@@ -233,8 +235,14 @@ class PipelineConfig:
             raise ValueError(
                 f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
             )
-        if self.branch_roots_per_task < 0 or self.branch_episodes_per_task < 1:
-            raise ValueError("branch_roots_per_task must be >= 0, branch_episodes_per_task >= 1")
+        if (
+            self.branch_roots_per_task < 0
+            or min(self.branch_episodes_per_task, self.branch_rounds) < 1
+        ):
+            raise ValueError(
+                "branch_roots_per_task must be >= 0, branch_episodes_per_task and "
+                "branch_rounds >= 1"
+            )
         if self.branch_roots_per_task and self.world_model_success_head != "separate":
             raise ValueError(
                 "branch_roots_per_task tunes a separate success head: set "
@@ -288,8 +296,9 @@ class PipelineConfig:
             for r in range(1, self.search_rounds + 1):
                 suffix = round_suffix(r)
                 learn += (f"collect-search-episodes{suffix}", f"retrain-world-model{suffix}")
-        if self.branch_roots_per_task:
-            learn += ("collect-branches", "train-success-head")
+        for r in range(1, self.branch_rounds + 1 if self.branch_roots_per_task else 1):
+            suffix = round_suffix(r)
+            learn += (f"collect-branches{suffix}", f"train-success-head{suffix}")
         evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
         return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 

@@ -7,7 +7,8 @@ same folder (a world model retrained on more of the search's episodes, say) leav
 options as they were: the folder would resume, or be reported, with episodes of the old
 part and the new mixed. Each stage therefore records, in ``out/inputs/<stage>.json``,
 the content hash of every trained part its options name (every folder among their
-values), and a stage whose folder exists is refused when one of them has changed since.
+values) and its other options as they are, and a stage whose folder exists is refused
+when one of them has changed since.
 Folders made before the record existed are not checked. Neither TorchRL nor LeRobot
 tracks what a run directory was made from, hence this module.
 
@@ -22,7 +23,7 @@ import hashlib
 import json
 from pathlib import Path
 
-__all__ = ["check_stage_inputs", "fingerprint", "parts_of"]
+__all__ = ["check_stage_inputs", "fingerprint", "parts_of", "settings_of"]
 
 
 def parts_of(options: dict, prefix: str = "") -> dict[str, str]:
@@ -64,36 +65,64 @@ def _what_changed(name: str, saved: dict, now: dict) -> str:
     return f"{name} ({now[name]['path']}) changed since (trained again?)"
 
 
+def settings_of(options: dict, prefix: str = "") -> dict:
+    """The options that are not trained parts, flat by dotted name (what
+    :func:`check_stage_inputs` compares as they are; the parts it compares by content)."""
+    flat = {}
+    for key, value in options.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(settings_of(value, prefix=f"{name}."))
+        elif not (isinstance(value, str) and Path(value).is_dir()):
+            flat[name] = value
+    return flat
+
+
 def check_stage_inputs(out: Path, stage: str, folder: Path, options: dict) -> None:
     """Refuse to go on with ``folder`` (stage ``stage`` of the run in ``out``) if a trained
-    part its ``options`` name has changed since the stage first ran; record the parts
-    when the stage starts afresh (``folder`` absent).
+    part its ``options`` name has changed since the stage first ran, or another of its
+    options (:func:`settings_of`); record both when the stage starts afresh (``folder``
+    absent). Records made before the options were recorded check the parts only.
 
     Raises:
-        FileExistsError: naming the parts that changed and the folder to move aside.
+        FileExistsError: naming the parts or options that changed and the folder to move
+            aside.
     """
     record = out / "inputs" / f"{stage}.json"
     now = {
         name: {"path": path, "sha256": fingerprint(path)}
         for name, path in parts_of(options).items()
     }
+    settings = json.loads(json.dumps(settings_of(options), default=str))
     if folder.exists():
         if not record.exists():  # made before the record existed: not checked
             return
         saved = json.loads(record.read_text())
+        saved_settings = None
+        if saved.get("format") == 2:
+            saved, saved_settings = saved["parts"], saved["settings"]
         changed = sorted(
             name
             for name in set(saved) | set(now)
             if saved.get(name, {}).get("sha256") != now.get(name, {}).get("sha256")
         )
-        if changed:
-            described = "; ".join(_what_changed(name, saved, now) for name in changed)
+        described = [_what_changed(name, saved, now) for name in changed]
+        if saved_settings is not None:
+            described += [
+                f"{name} was {saved_settings.get(name, '(unset)')!r}, is now "
+                f"{settings.get(name, '(unset)')!r}"
+                for name in sorted(set(saved_settings) | set(settings))
+                if saved_settings.get(name) != settings.get(name)
+            ]
+        if described:
             raise FileExistsError(
-                f"[{stage}] {folder} ran with other trained parts than this run's: "
-                f"{described}. Move {folder} aside (or delete it) to run it again with them"
+                f"[{stage}] {folder} ran with other trained parts or options than this "
+                f"run's: {'; '.join(described)}. Move {folder} aside (or delete it) to run "
+                "it again with them"
             )
         return
     record.parent.mkdir(parents=True, exist_ok=True)
     tmp = record.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(now, indent=2, sort_keys=True) + "\n")
+    body = {"format": 2, "parts": now, "settings": settings}
+    tmp.write_text(json.dumps(body, indent=2, sort_keys=True) + "\n")
     tmp.replace(record)

@@ -9,7 +9,9 @@ and trains the next on everything so far (``retrain-world-model``); the last is
 ``world-model``. With ``branch_roots_per_task``, the last model's own branches are
 replayed in the simulator (``collect-branches``, on layouts from ``seed + 60000``) and
 its success head is fine-tuned on them into ``world-model-tuned``
-(``train-success-head``), the model the learned column searches with. A folder that
+(``train-success-head``), the model the learned column searches with; with
+``branch_rounds`` > 1, each later round replays the branches from where the reasoner
+searching with the last tuned model still fails, and tunes again on all of them. A folder that
 exists is kept only if it was trained on the same data (paths and episode counts), per
 task or not as asked, with the same success weight.
 
@@ -213,15 +215,18 @@ def train_stage_world_model(cfg, folder: Path, data: tuple, stage: str, progress
 
 #: the layouts of the world model's replayed branches start at the run's seed plus this
 BRANCHES_SEED_OFFSET = 60_000
+#: layouts between two rounds' branch collections
+BRANCH_ROUND_SEEDS = 1_000
 
 
-def _kept(folder: Path, config_name: str, options: dict, stage: str) -> bool:
+def _kept(folder: Path, config_name: str, options: dict, stage: str, added=None) -> bool:
     """Whether ``folder`` is a finished run of ``options`` (skip it); a run with other
-    options is refused, naming the folder."""
+    options is refused, naming the folder. ``added``: options newer than some folders,
+    with the value a folder that does not record them was made with."""
     saved = folder / config_name
     if not saved.exists():
         return False
-    if json.loads(saved.read_text()) != options:
+    if {**(added or {}), **json.loads(saved.read_text())} != options:
         raise FileExistsError(
             f"[{stage}] {folder} was made with other options (another world model or "
             f"collection): move it aside (or delete it) to make it again"
@@ -232,40 +237,61 @@ def _kept(folder: Path, config_name: str, options: dict, stage: str) -> bool:
 
 def tune_success_head(cfg, out: Path, world_model: Path, reasoner_args: dict, progress) -> Path:
     """``collect-branches`` and ``train-success-head`` of the pipeline ``cfg`` on
-    ``world_model``; returns the tuned model's folder."""
-    branches = CollectBranchesConfig(
-        world_model=world_model,
-        reasoner_args=json.dumps({k: v for k, v in reasoner_args.items() if k != "world_model"}),
-        suite=cfg.suite,
-        episodes_per_task=cfg.branch_episodes_per_task,
-        roots_per_task=cfg.branch_roots_per_task,
-        max_steps=cfg.max_steps,
-        seed=cfg.seed + BRANCHES_SEED_OFFSET,
-        out=out / "branches",
-    )
-    if not _kept(
-        branches.out, "collect_branches_config.json", branches.to_json(), "collect-branches"
-    ):
-        info = collect_branches(branches, progress=progress)
-        print(
-            f"[collect-branches] {info['branches']} branches replayed: {info['real_successes']} "
-            f"succeed, the model says {info['predicted_successes']} ({info['both']} both) -> "
-            f"{branches.out}"
+    ``world_model``, for each of ``cfg.branch_rounds`` rounds; returns the last tuned
+    model's folder.
+
+    Round 1 replays the branches searched from the base's failed states; round ``r > 1``
+    from the states where the reasoner itself, searching with round ``r - 1``'s tuned
+    model, still fails (``roots_from="reasoner"``, on layouts of its own), as DAgger
+    collects where the learner goes. Every round tunes ``world_model``'s head on all the
+    rounds' branches so far."""
+    branch_args = json.dumps({k: v for k, v in reasoner_args.items() if k != "world_model"})
+    collected, searcher = [], world_model
+    for r in range(1, cfg.branch_rounds + 1):
+        suffix = round_suffix(r)
+        branches = CollectBranchesConfig(
+            world_model=searcher,
+            reasoner_args=branch_args,
+            suite=cfg.suite,
+            episodes_per_task=cfg.branch_episodes_per_task,
+            roots_from="base" if r == 1 else "reasoner",
+            roots_per_task=cfg.branch_roots_per_task,
+            max_steps=cfg.max_steps,
+            seed=cfg.seed + BRANCHES_SEED_OFFSET + (r - 1) * BRANCH_ROUND_SEEDS,
+            out=out / f"branches{suffix}",
         )
-    tuned = TrainSuccessHeadConfig(
-        world_model=world_model, branches=(branches.out,), out=out / "world-model-tuned"
-    )
-    if not _kept(
-        tuned.out, "train_success_head_config.json", tuned.to_json(), "train-success-head"
-    ):
-        info = train_success_head(tuned, progress=progress)
-        b, a = info["val_before"], info["val_after"]
-        print(
-            f"[train-success-head] held-out branches: step BCE {b['bce']:.4f} -> {a['bce']:.4f}, "
-            f"said to succeed {b['branches_said']} -> {a['branches_said']} of {a['branches']} "
-            f"({a['branches_real']} do) -> {tuned.out}"
+        stage = f"collect-branches{suffix}"
+        if not _kept(
+            branches.out,
+            "collect_branches_config.json",
+            branches.to_json(),
+            stage,
+            added={"roots_from": "base"},  # every collection before the option
+        ):
+            info = collect_branches(branches, progress=progress)
+            print(
+                f"[{stage}] {info['branches']} branches replayed: {info['real_successes']} "
+                f"succeed, the model says {info['predicted_successes']} ({info['both']} "
+                f"both) -> {branches.out}"
+            )
+        collected.append(branches.out)
+        last = r == cfg.branch_rounds
+        tuned = TrainSuccessHeadConfig(
+            world_model=world_model,
+            branches=tuple(collected),
+            out=out / ("world-model-tuned" if last else f"world-model-tuned-round-{r}"),
         )
-    return tuned.out
+        stage = f"train-success-head{suffix}"
+        if not _kept(tuned.out, "train_success_head_config.json", tuned.to_json(), stage):
+            info = train_success_head(tuned, progress=progress)
+            b, a = info["val_before"], info["val_after"]
+            print(
+                f"[{stage}] held-out branches: step BCE {b['bce']:.4f} -> {a['bce']:.4f}, "
+                f"said to succeed {b['branches_said']} -> {a['branches_said']} of "
+                f"{a['branches']} ({a['branches_real']} do) -> {tuned.out}"
+            )
+        searcher = tuned.out
+    return searcher
 
 
 def train_world_models(cfg, out: Path, data: tuple, reasoner_args: dict, progress: bool) -> Path:
