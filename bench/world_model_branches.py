@@ -6,7 +6,8 @@ search has something to correct), the reasoner's horizon search runs twice per r
 the same prior, value, rollout policy and root children (their correction streams are
 keyed by the root, never by the model; checked): once in the simulator (exact branches),
 once in the learned world model. With ``value_weight`` below 1 a child scoring 1 is one
-whose branch reached success (the simulator's real success, or the model's success head),
+whose branch reached success (the simulator's real success, or the model's success head;
+with ``success_margin`` m, a child scoring at least 1 - m),
 so per task, over the roots' k children:
 
 * ``real`` / ``said``: the share of children whose branch reaches success in the
@@ -59,6 +60,12 @@ from vlar_torchrl.components import ReasonerPolicyArgs  # noqa: E402
 SUCCESS_SCORE = 1.0 - 1e-6
 
 
+def success_floor(horizon) -> float:
+    """The lowest score of a leaf predicted to succeed, ``1 - m (1 - p)`` at ``p = 0``
+    (``success_margin`` m; 1 at m = 0), less the rounding guard."""
+    return SUCCESS_SCORE - horizon.success_margin
+
+
 def specs(reasoner_args: dict, world_models: list[str]):
     """The simulator's reasoner spec and one per learned world model (the same but it)."""
     sim = ReasonerPolicyArgs.from_dict({**reasoner_args, "world_model": "simulator"})
@@ -68,6 +75,11 @@ def specs(reasoner_args: dict, world_models: list[str]):
             "this compares the horizon search's leaves that reach success, which score 1 "
             "only with horizon.value_weight < 1: pass e.g. "
             '{"horizon": {"value_weight": 0.5}} in --reasoner-args'
+        )
+    if horizon.success_margin >= 1.0 - horizon.value_weight:
+        raise ValueError(
+            f"horizon.success_margin {horizon.success_margin} must stay below 1 - value_weight "
+            f"({1.0 - horizon.value_weight}) so that a predicted success outscores every value"
         )
     if horizon.num_expansions != 1:
         raise ValueError(f"horizon.num_expansions must be 1, got {horizon.num_expansions}")
@@ -92,13 +104,15 @@ def state_errors(sim: SiblingRecorder, learned: SiblingRecorder, hold: int) -> d
     return out
 
 
-def compare(sim, learned) -> dict:
-    """Counts over the roots of two searches from the same roots (see the docstring)."""
+def compare(sim, learned, floor: float = SUCCESS_SCORE) -> dict:
+    """Counts over the roots of two searches from the same roots (see the docstring); a
+    child whose score reaches ``floor`` reached success (``1 - success_margin``, less a
+    rounding guard: the lowest a predicted success scores)."""
     if not torch.equal(sim.get("child_correction"), learned.get("child_correction")):
         raise RuntimeError("the two searches expanded different root children")
     ok = ~(sim.get("fallback") | learned.get("fallback"))
-    real = sim.get("child_value")[ok] >= SUCCESS_SCORE
-    said = learned.get("child_value")[ok] >= SUCCESS_SCORE
+    real = sim.get("child_value")[ok] >= floor
+    said = learned.get("child_value")[ok] >= floor
     c_sim, c_wm = sim.get("chosen")[ok], learned.get("chosen")[ok]
     rows = torch.arange(c_sim.numel())
     sim_fix, wm_fix = c_sim > 0, c_wm > 0
@@ -152,7 +166,7 @@ def measure_task(
             trace.start(batch.shape[0] * k, steps, dim)
         reference = search_roots(batch, sim)
         for total, model, trace in zip(counts, models, traces[1:]):
-            c = compare(reference, search_roots(batch, model))
+            c = compare(reference, search_roots(batch, model), success_floor(horizon))
             c.update(state_errors(traces[0], trace, horizon.horizon))
             _add(total, c)
     env.close()

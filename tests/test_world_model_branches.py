@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from bench_scripts import load_bench_script
@@ -52,6 +54,11 @@ def test_counts_of_two_searches_on_hand_built_roots():
     r = bench.row(c | {"hand_1": [0.1], "hand_h": [0.5], "hand_end": [1.0, 3.0], "obj_end": []})
     assert (r["recall"], r["precision"], r["said 0"]) == (1.0, 1 / 3, 1.0)
     assert r["hand end"] in (1.0, 3.0) and r["obj end"] != r["obj end"]  # NaN: none
+    # with success_margin 0.05 a predicted success scores 1 - 0.05 (1 - p): 0.97 counts
+    margin = _stats([[0.97, 0.97, 0.1], [0.1, 0.2, 0.96]], [0, 2])
+    floor = bench.success_floor(SimpleNamespace(success_margin=0.05))
+    assert bench.compare(sim, margin, floor) == c
+    assert bench.compare(sim, margin)["said"] == 0  # read as if every success scored 1
     other = _stats([[0.2, 1.0, 0.3], [0.1, 0.2, 0.3]], [1, 0])
     other.set("child_correction", torch.ones(2, 3, 4))
     with pytest.raises(RuntimeError, match="different root children"):
