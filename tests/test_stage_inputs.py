@@ -91,3 +91,28 @@ def test_a_folder_made_before_the_record_is_not_checked(tmp_path):
     stage.mkdir()
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, {"world_model": str(model)})
     assert not (tmp_path / "inputs").exists()
+
+
+def test_rollout_policy_episodes_of_another_correction_rate_are_refused(tmp_path, capsys):
+    from types import SimpleNamespace
+
+    from vlar_torchrl.trainers.imagination import collect_rollout_policy_episodes
+
+    out = tmp_path / "rollout-policy-episodes"
+    policy = _part(tmp_path / "rollout-policy", 1.0)
+    rollout = {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(policy)}}
+
+    def run(rate):
+        cfg = SimpleNamespace(
+            rollout_policy_episodes_per_task=2, rollout_policy_correction_rate=rate
+        )
+        return collect_rollout_policy_episodes(cfg, rollout, {}, out, progress=False)
+
+    # the record of a collection without corrections, as a first run leaves it
+    alone = {"policy": "visuomotor", "policy_args": rollout["rollout_policy_args"]}
+    check_stage_inputs(tmp_path, "collect-rollout-policy-episodes", out, alone)
+    (out / "meta").mkdir(parents=True)
+    (out / "meta" / "info.json").write_text("{}")
+    assert run(0.0) == out and "exists, skipping" in capsys.readouterr().out
+    with pytest.raises(FileExistsError, match=r"policy was 'visuomotor', is now 'held-correction'"):
+        run(0.5)

@@ -31,6 +31,7 @@ from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 
 from .collect import collect
 from .policy import TrainPolicyConfig, train_policy
+from .stage_inputs import check_stage_inputs
 
 __all__ = [
     "ROLLOUT_POLICY_SEED_OFFSET",
@@ -161,14 +162,18 @@ def collect_rollout_policy_episodes(
         why = "no rollout policy" if not rollout_args else "rollout_policy_episodes_per_task 0"
         print(f"[collect-rollout-policy-episodes] not needed ({why})")
         return None
-    if (out / "meta" / "info.json").exists():
-        print(f"[collect-rollout-policy-episodes] {out} exists, skipping")
-        return out
     policy, policy_args = rollout_args["rollout_policy"], rollout_args["rollout_policy_args"]
     if cfg.rollout_policy_correction_rate > 0:
         options = correction_options(reasoner_args, cfg.rollout_policy_correction_rate)
         policy_args = {"policy": policy, "policy_args": policy_args, **options}
         policy = "held-correction"
+    # a folder collected with another rollout policy or correction rate is refused
+    stage = "collect-rollout-policy-episodes"
+    asked = {"policy": policy, "policy_args": policy_args}
+    check_stage_inputs(out.parent, stage, out, asked)
+    if (out / "meta" / "info.json").exists():
+        print(f"[{stage}] {out} exists, skipping")
+        return out
     info = collect(
         cfg.episodes_config(
             policy,
