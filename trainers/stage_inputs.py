@@ -26,17 +26,20 @@ from pathlib import Path
 __all__ = ["check_stage_inputs", "fingerprint", "parts_of", "settings_of"]
 
 
-def parts_of(options: dict, prefix: str = "") -> dict[str, str]:
-    """The trained parts ``options`` names: each value (nested options included) that is
-    an existing folder, keyed by its dotted option name (``base_args.path``)."""
-    parts = {}
+def _leaves(options: dict, prefix: str = ""):
+    """``(dotted name, value, is a folder)`` of every non-dict value of ``options``."""
     for key, value in options.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):
-            parts.update(parts_of(value, prefix=f"{name}."))
-        elif isinstance(value, str) and Path(value).is_dir():
-            parts[name] = value
-    return parts
+            yield from _leaves(value, prefix=f"{name}.")
+        else:
+            yield name, value, isinstance(value, str) and Path(value).is_dir()
+
+
+def parts_of(options: dict) -> dict[str, str]:
+    """The trained parts ``options`` names: each value (nested options included) that is
+    an existing folder, keyed by its dotted option name (``base_args.path``)."""
+    return {name: value for name, value, part in _leaves(options) if part}
 
 
 def fingerprint(folder: str | Path) -> str:
@@ -65,17 +68,10 @@ def _what_changed(name: str, saved: dict, now: dict) -> str:
     return f"{name} ({now[name]['path']}) changed since (trained again?)"
 
 
-def settings_of(options: dict, prefix: str = "") -> dict:
+def settings_of(options: dict) -> dict:
     """The options that are not trained parts, flat by dotted name (what
     :func:`check_stage_inputs` compares as they are; the parts it compares by content)."""
-    flat = {}
-    for key, value in options.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            flat.update(settings_of(value, prefix=f"{name}."))
-        elif not (isinstance(value, str) and Path(value).is_dir()):
-            flat[name] = value
-    return flat
+    return {name: value for name, value, part in _leaves(options) if not part}
 
 
 def check_stage_inputs(out: Path, stage: str, folder: Path, options: dict) -> None:
