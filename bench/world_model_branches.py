@@ -148,7 +148,9 @@ def measure_task(
     """The counts of :func:`compare` and :func:`state_errors` of each learned spec against
     the simulator's on ``task``, summed over up to ``roots`` states of the base's failed
     episodes (``episodes`` layouts from ``seed``); ``None`` when every episode succeeded."""
-    env, states = failed_states(task, episodes, roots, max_steps, seed, sim_spec)
+    env, states = failed_states(
+        task, episodes, roots, max_steps, seed, sim_spec, also=tuple(learned_specs)
+    )
     if states is None:
         env.close()
         return None

@@ -25,7 +25,8 @@ that uses the tuned model never sees it.
 success by that step), ``predicted`` ``[G, T]`` (the model's success probability there),
 and per branch ``root`` (its root's index within the task), ``child``, ``episode_seed``,
 ``step``, ``task`` (an index into ``info.json``'s ``tasks``) and ``model_task`` (into the
-model's ``config.tasks``; -1 for a task-blind model). The stage writes into
+model's ``config.tasks``; -1 for a task-blind model); for a model that reads the previous
+states and actions, ``histories`` ``[G, T, K * (S + A)]`` as well. The stage writes into
 ``<out>.partial`` task by task (:mod:`~vlar_torchrl.trainers.task_parts`); the same
 command resumes an interrupted collection at its next task.
 
@@ -51,6 +52,7 @@ from vlar_torchrl.components import ReasonerPolicyArgs, SimulatorWorldModelSpec
 from vlar_torchrl.policies.registry import parse_json_object
 from vlar_torchrl.world_models import StateEnsembleWorldModel
 from vlar_torchrl.world_models.state_ensemble import SUCCESS_PROBABILITY
+from vlar_torchrl.world_models.state_history import HISTORY
 
 from .siblings import failed_states, search_roots
 from .task_parts import collect_task_parts, load_task_parts, publish_task_parts
@@ -145,12 +147,19 @@ class BranchRecorder:
     def __init__(self, state_key=STATE, action_key="action", probability_key=SUCCESS_PROBABILITY):
         self.state_key, self.action_key = state_key, action_key
         self.probability_key = probability_key
-        self.states = self.actions = self.predicted = None
+        self.states = self.actions = self.predicted = self.histories = None
 
-    def start(self, rows: int, steps: int, state_dim: int, action_dim: int) -> None:
+    def start(
+        self, rows: int, steps: int, state_dim: int, action_dim: int, history_dim: int = 0
+    ) -> None:
+        """Empty records for ``rows`` rows of ``steps`` steps (``history_dim``: the width
+        of the model's ``("observation", "history")`` input, recorded as well; 0: none)."""
         self.states = torch.full((rows, steps, state_dim), float("nan"))
         self.actions = torch.full((rows, steps, action_dim), float("nan"))
         self.predicted = torch.full((rows, steps), float("nan"))
+        self.histories = (
+            torch.full((rows, steps, history_dim), float("nan")) if history_dim else None
+        )
 
     def __call__(self, t: int, rows: torch.Tensor, next_states, step) -> None:
         if self.states is None:
@@ -160,6 +169,8 @@ class BranchRecorder:
         self.states[rows, t] = step.get(self.state_key).reshape(n, -1).float().cpu()
         self.actions[rows, t] = step.get(self.action_key).reshape(n, -1).float().cpu()
         self.predicted[rows, t] = next_states.get(self.probability_key).reshape(n).float().cpu()
+        if self.histories is not None:
+            self.histories[rows, t] = step.get(HISTORY).reshape(n, -1).float().cpu()
 
 
 def replay_in_simulator(simulator, sim_states: torch.Tensor, actions: torch.Tensor):
@@ -191,6 +202,7 @@ def _task(cfg: CollectBranchesConfig, task: str, index: int, specs) -> dict | No
         cfg.seed,
         simulated,
         acting=learned if cfg.roots_from == "reasoner" else None,
+        also=(learned,),
     )
     if roots is None:
         env.close()
@@ -218,7 +230,9 @@ def _task(cfg: CollectBranchesConfig, task: str, index: int, specs) -> dict | No
             range(0, roots.shape[0], cfg.roots_per_search), roots.split(cfg.roots_per_search)
         ):
             rows = batch.shape[0] * k
-            recorder.start(rows, steps, cfg_model.state_dim, cfg_model.action_dim)
+            recorder.start(
+                rows, steps, cfg_model.state_dim, cfg_model.action_dim, cfg_model.history_dim
+            )
             search_roots(batch, reasoner)
             # rows are root-major: row r * k + c is child c of root r
             exact = batch.get("sim_state").repeat_interleave(k, 0)
@@ -226,6 +240,8 @@ def _task(cfg: CollectBranchesConfig, task: str, index: int, specs) -> dict | No
             parts["states"].append(recorder.states)
             parts["actions"].append(recorder.actions)
             parts["predicted"].append(recorder.predicted)
+            if recorder.histories is not None:
+                parts.setdefault("histories", []).append(recorder.histories)
             parts["model_task"].append(_model_task(model, batch, k))
             parts["root"].append(torch.arange(start, start + batch.shape[0]).repeat_interleave(k))
             parts["child"].append(torch.arange(k).repeat(batch.shape[0]))
@@ -288,8 +304,8 @@ def load_branches(root: str | Path) -> tuple[dict, dict]:
     data = load_task_parts(root, FILE, "vlar collect-branches")
     info = json.loads((Path(root) / "info.json").read_text())
     g, t = data["labels"].shape
-    for key, shape in (("states", (g, t)), ("actions", (g, t)), ("predicted", (g, t))):
-        if tuple(data[key].shape[:2]) != shape:
+    for key in ("states", "actions", "predicted", "histories"):
+        if key in data and tuple(data[key].shape[:2]) != (g, t):
             raise ValueError(
                 f"{Path(root) / FILE}: {key} {tuple(data[key].shape)} do not match labels {(g, t)}"
             )

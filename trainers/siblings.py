@@ -120,17 +120,19 @@ class CollectSiblingsConfig:
 
 
 def failed_states(
-    task: str, episodes: int, roots: int, max_steps: int, seed: int, spec, acting=None
+    task: str, episodes: int, roots: int, max_steps: int, seed: int, spec, acting=None, also=()
 ):
     """``(env, roots)``: up to ``roots`` live states of the base policy's failed episodes
     (``episodes`` layouts from ``seed``), drawn with ``seed``; ``roots`` is ``None`` when
     every episode succeeded. ``spec`` is the :class:`ReasonerSpec` whose base acts, and
     whose environment requirements the episodes meet; ``acting``, a
     :class:`ReasonerSpec` too, makes its whole reasoner act instead of ``spec``'s base
-    (the states the reasoner itself reaches and fails from)."""
+    (the states the reasoner itself reaches and fails from); the env also meets the
+    requirements of the specs ``also`` (the reasoners that will search from the roots)."""
     needs = {"render": False, **spec.env_requirements()}  # frames only where read
-    if acting is not None:
-        needs.update({key: value for key, value in acting.env_requirements().items() if value})
+    for other in (acting, *also):
+        if other is not None:
+            needs.update({key: value for key, value in other.env_requirements().items() if value})
     env = make_batched_env(task, episodes, MetaWorldConfig(max_steps=max_steps, **needs))
     policy = spec.base.build(task, env) if acting is None else acting.build(task, env)
     seeds = torch.arange(seed, seed + episodes).reshape(-1, 1)

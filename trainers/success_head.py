@@ -37,6 +37,7 @@ import torch
 
 from vlar_torchrl.data import read_columns
 from vlar_torchrl.world_models import StateEnsembleWorldModel
+from vlar_torchrl.world_models.state_history import episode_history
 
 from .branch_replay import load_branches
 from .run_dir import RunDir, TrainingOptions
@@ -137,8 +138,22 @@ def _branch_inputs(ens, folders) -> tuple:
         if ens.config.tasks is not None and bool((task < 0).any()):
             raise ValueError(f"{folder} was recorded with a task-blind model; this one is not")
         flat_task = None if ens.config.tasks is None else task.repeat_interleave(t)
+        history = data.get("histories")
+        if (history is None) != (not ens.config.history) or (
+            history is not None and history.shape[-1] != ens.config.history_dim
+        ):
+            width = 0 if history is None else history.shape[-1]
+            raise ValueError(
+                f"{folder} holds a history of {width} values per step; the model reads "
+                f"{ens.config.history_dim}: collect the branches with this world model"
+            )
+        if history is not None:
+            history = history.reshape(g * t, -1)
         x = ens.inputs(
-            data["states"].reshape(g * t, s), data["actions"].reshape(g * t, -1), flat_task
+            data["states"].reshape(g * t, s),
+            data["actions"].reshape(g * t, -1),
+            flat_task,
+            history,
         )
         xs.append(x.reshape(g, t, -1))
         ys.append(data["labels"].float())
@@ -186,7 +201,16 @@ def train_success_head(cfg: TrainSuccessHeadConfig, *, progress: bool = True) ->
         task = None
         if ens.config.tasks is not None:  # the datasets' task names as the model's indices
             task = ens.task_index(list(cols["tasks"]))[cols["task_index"].long().reshape(-1)]
-        data_x = ens.inputs(cols["observation.state"], cols["action"], task)
+        history = None
+        if ens.config.history:  # rebuilt from the episodes, as the model was trained
+            history, _ = episode_history(
+                cols["observation.state"],
+                cols["action"],
+                cols["episode_index"],
+                cols["frame_index"],
+                ens.config.history,
+            )
+        data_x = ens.inputs(cols["observation.state"], cols["action"], task, history)
         data_y = (cols["next.success"].reshape(-1) > 0.5).float()
 
     def probabilities(rows) -> torch.Tensor:

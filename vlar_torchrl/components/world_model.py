@@ -133,6 +133,17 @@ class StateEnsembleWorldModelSpec(WorldModelSpec):
 
     path: str
 
+    def env_requirements(self) -> dict:
+        """A model that reads the previous states and actions needs the env to give
+        them (``state_history``, read from the folder's ``config.json``; an unreadable
+        folder is reported when it is loaded)."""
+        try:
+            meta = json.loads((Path(self.path) / "config.json").read_text())
+            history = int(meta["config"].get("history", 0))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return {}
+        return {"state_history": history} if history else {}
+
     def build(self, task: str, env=None, *, chunk_size: int | None = None):
         return _load(self.path, StateEnsembleWorldModel, "state-ensemble")
 

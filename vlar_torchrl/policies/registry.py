@@ -190,12 +190,19 @@ def reads_frames(folder) -> bool:
 
 
 def reasoner_env_requirements(kwargs: dict) -> dict:
-    """What the reasoner needs (exact states, and camera frames when its world model or
-    value reads them) and what its base policy needs."""
+    """What the reasoner needs (exact states, camera frames when its world model or
+    value reads them, the previous states and actions a state world model reads) and
+    what its base policy needs."""
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
     required = factory_env_requirements(base, kwargs.get("base_args"))
     frames = any(reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
-    return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
+    history = _saved_config(kwargs.get("world_model"))[1].get("history")
+    return {
+        **required,
+        **REASONER_ENV_REQUIREMENTS,
+        **({"render": True} if frames else {}),
+        **({"state_history": int(history)} if isinstance(history, int) and history else {}),
+    }
 
 
 def _check_reasoner_args(kwargs: dict) -> None:

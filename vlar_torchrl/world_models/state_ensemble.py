@@ -34,7 +34,6 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDictBase
@@ -47,6 +46,8 @@ from vlar_torchrl.checks import check_device
 from vlar_torchrl.pretrained import PretrainedMixin
 
 from .initial_states import SampledReset
+from .state_ensemble_config import StateEnsembleConfig
+from .state_history import HISTORY, shift_history
 
 __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
@@ -57,122 +58,6 @@ SUCCESS_PROBABILITY = "success_probability"
 #: the key of the instruction a task-conditioned model reads (the envs' and the LeRobot
 #: policies' key for the task string)
 INSTRUCTION = "language_instruction"
-#: how the members' success probabilities combine (:attr:`StateEnsembleConfig.success_rule`)
-SUCCESS_RULES = ("mean", "min")
-#: where the success logit comes from (:attr:`StateEnsembleConfig.success_head`)
-SUCCESS_HEADS = ("shared", "separate")
-
-
-@dataclass
-class StateEnsembleConfig:
-    """Architecture of a :class:`StateEnsembleWorldModel`.
-
-    Attributes:
-        state_dim: width of ``("observation", "state")``.
-        action_dim: width of one action.
-        chunk_size: H, actions per step (``None``: one action per step).
-        members: ensemble size.
-        hidden: width of each member's hidden layers.
-        layers: hidden layers per member.
-        success_threshold: predicted success probability at which a branch ends.
-        success_rule: how the members' success probabilities combine: ``"mean"`` (their
-            mean), or ``"min"`` (the least confident member's: success only where every
-            member predicts it). A search takes the best of many imagined branches, so
-            a head that is wrong on a few percent of them is wrong on the one it picks;
-            ``"min"`` trades recall for fewer false successes.
-        tasks: the instructions the model is conditioned on, in the order of its one-hot
-            input (``None``: task-blind, no instruction read).
-        success_head: ``"shared"``: the success logit is one more output of each
-            member's dynamics MLP; ``"separate"``: each member has a success MLP of its
-            own (``hidden`` wide, ``layers`` deep) on the same input plus the
-            ``relative_positions`` features.
-        relative_positions: pairs ``(i, j)`` of state dims where two 3-D positions
-            start; the separate success head also reads ``state[i:i+3] - state[j:j+3]``
-            and its length, for each pair (Meta-World's:
-            :data:`vlar_torchrl.envs.metaworld_scene.RELATIVE_POSITIONS`).
-    """
-
-    state_dim: int = 39
-    action_dim: int = 4
-    chunk_size: int | None = None
-    members: int = 5
-    hidden: int = 256
-    layers: int = 2
-    success_threshold: float = 0.5
-    tasks: tuple[str, ...] | None = None
-    success_rule: str = "mean"
-    success_head: str = "shared"
-    relative_positions: tuple[tuple[int, int], ...] = ()
-
-    def __post_init__(self):
-        if self.tasks is not None and not isinstance(self.tasks, str):
-            self.tasks = tuple(self.tasks)  # a JSON list when loaded
-        if not isinstance(self.relative_positions, str):  # JSON lists when loaded
-            self.relative_positions = tuple(
-                tuple(pair) if isinstance(pair, (list, tuple)) else pair
-                for pair in self.relative_positions
-            )
-
-    def validate(self) -> None:
-        for name in ("state_dim", "action_dim", "members", "hidden", "layers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.chunk_size is not None and self.chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
-        if not 0.0 < self.success_threshold < 1.0:
-            raise ValueError(f"success_threshold must be in (0, 1), got {self.success_threshold}")
-        if self.success_rule not in SUCCESS_RULES:
-            raise ValueError(
-                f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
-            )
-        if self.success_head not in SUCCESS_HEADS:
-            raise ValueError(
-                f"success_head must be one of {SUCCESS_HEADS}, got {self.success_head!r}"
-            )
-        pairs = self.relative_positions
-        if pairs and self.success_head != "separate":
-            raise ValueError(
-                "relative_positions feed the separate success head: set success_head "
-                '"separate", or leave relative_positions empty'
-            )
-        last = self.state_dim - 3
-        for pair in (pairs,) if isinstance(pairs, str) else pairs:
-            if (
-                not isinstance(pair, tuple)
-                or len(pair) != 2
-                or not all(isinstance(d, int) and not isinstance(d, bool) for d in pair)
-                or not all(0 <= d <= last for d in pair)
-            ):
-                raise ValueError(
-                    f"relative_positions must be pairs (i, j) of state dims in [0, {last}] "
-                    f"where a 3-D position starts (state_dim {self.state_dim}), got {pair!r}"
-                )
-        if self.tasks is not None:
-            tasks = self.tasks
-            if (
-                isinstance(tasks, str)
-                or not tasks
-                or not all(isinstance(t, str) and t for t in tasks)
-                or len(set(tasks)) != len(tasks)
-            ):
-                raise ValueError(
-                    f"tasks must be a non-empty list of distinct instruction strings (or None "
-                    f"for a task-blind model), got {tasks!r}"
-                )
-
-    @property
-    def num_tasks(self) -> int:
-        return 0 if self.tasks is None else len(self.tasks)
-
-    @property
-    def input_dim(self) -> int:
-        return self.state_dim + self.action_dim * (self.chunk_size or 1) + self.num_tasks
-
-    @property
-    def success_input_dim(self) -> int:
-        """Width of the separate success head's input: the model's input, then an offset
-        (3) and its length (1) per relative position."""
-        return self.input_dim + 4 * len(self.relative_positions)
 
 
 class _EnsembleLinear(nn.Module):
@@ -278,11 +163,27 @@ class StateEnsemble(nn.Module):
         return torch.tensor([lookup[x] for x in flat], dtype=torch.long)
 
     def inputs(
-        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        task: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The raw input ``[N, in]``: the state, the flat action and, for a task-conditioned
+        """The raw input ``[N, in]``: the state, the flat action, for a model with a
+        ``history`` the previous pairs ``[N, history_dim]`` and, for a task-conditioned
         model, the one-hot of ``task`` ``[N]`` (indices in ``config.tasks``)."""
         parts = [state, action.reshape(action.shape[0], -1)]
+        if self.config.history:
+            width = self.config.history_dim
+            if history is None or history.shape != (state.shape[0], width):
+                got = None if history is None else tuple(history.shape)
+                raise ValueError(
+                    f"this world model reads the {self.config.history} previous (state, "
+                    f"action) pairs: pass history [{state.shape[0]}, {width}], got {got} "
+                    "(an env gives them with state_history="
+                    f"{self.config.history})"
+                )
+            parts.append(history.to(state.dtype))
         if self.config.tasks is not None:
             if task is None:
                 raise ValueError(
@@ -298,18 +199,26 @@ class StateEnsemble(nn.Module):
         return torch.cat(parts, -1)
 
     def members_forward(
-        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        task: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
     ) -> tuple:
         """:meth:`member_outputs` of ``state`` ``[N, S]``, ``action`` ``[N, ...]`` and, for
-        a task-conditioned model, ``task`` ``[N]``."""
-        return self.member_outputs(self.inputs(state, action, task))
+        a task-conditioned model, ``task`` ``[N]`` (``history``: see :meth:`inputs`)."""
+        return self.member_outputs(self.inputs(state, action, task, history))
 
     def forward(
-        self, state: torch.Tensor, action: torch.Tensor, task: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        task: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
     ) -> tuple:
         """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``
         (the members' mean, or their least, by ``config.success_rule``)."""
-        delta, logit = self.members_forward(state, action, task)
+        delta, logit = self.members_forward(state, action, task, history)
         nxt = state + delta * self.delta_std + self.delta_mean
         return nxt.mean(0), nxt.std(0, correction=0), self.success_probability(logit)
 
@@ -328,6 +237,9 @@ class _Transition(TensorDictModuleBase):
         self.ends_on_success = True
         self.in_keys = [STATE, "action"] + ([INSTRUCTION] if ensemble.config.tasks else [])
         self.out_keys = [STATE, STATE_STD, "success", SUCCESS_PROBABILITY, "reward"]
+        if ensemble.config.history:
+            self.in_keys.append(HISTORY)
+            self.out_keys.append(HISTORY)
         self.out_keys += ["done", "terminated", "truncated"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -353,7 +265,15 @@ class _Transition(TensorDictModuleBase):
                     "hold it"
                 )
             task = self.ensemble.task_index(instruction)
-        nxt, std, p_success = self.ensemble(state, action, task)
+        history = None
+        if cfg.history:
+            history = td.get(HISTORY, None)
+            if history is None:
+                raise KeyError(_history_message(cfg.history))
+            history = history.reshape(state.shape[0], -1).float()
+        nxt, std, p_success = self.ensemble(state, action, task, history)
+        if history is not None:
+            td.set(HISTORY, shift_history(history, state, action).reshape(*batch, -1))
         success = (p_success >= cfg.success_threshold).reshape(*batch, 1)
         if not self.ends_on_success:
             success = torch.zeros_like(success)
@@ -410,6 +330,8 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool),
             success_probability=Bounded(0.0, 1.0, shape=(1,)),
         )
+        if config.history:
+            self.observation_spec["observation", "history"] = Unbounded(shape=(config.history_dim,))
         if config.tasks is not None:  # passed through unchanged, as the envs give it
             self.observation_spec[INSTRUCTION] = NonTensor(shape=(), example_data=config.tasks[0])
         shape = (
@@ -446,6 +368,10 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     def _reset(self, tensordict=None, **kwargs):
         tensordict = self._roots(tensordict, STATE, "the states to start from under " + str(STATE))
         keys = [STATE] + ([INSTRUCTION] if self.config.tasks is not None else [])
+        if self.config.history:
+            if HISTORY not in tensordict.keys(True, True):
+                raise KeyError(_history_message(self.config.history))
+            keys.append(HISTORY)
         missing = [key for key in keys if key not in tensordict.keys(True, True)]
         if missing:
             raise KeyError(
@@ -458,3 +384,11 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
         out.set(SUCCESS_PROBABILITY, torch.zeros(*tensordict.batch_size, 1))
         out.update(self.full_done_spec.zero(tensordict.batch_size))
         return out
+
+
+def _history_message(length: int) -> str:
+    return (
+        f"this world model reads the {length} previous (state, action) pairs under "
+        f"{HISTORY}: start it from an env made with state_history={length} "
+        "(MetaWorldConfig.state_history), whose states hold them"
+    )

@@ -1,0 +1,205 @@
+"""The previous states and actions beside the state: the env's ``state_history``, the
+state world model that reads and carries them, its training and its branches."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
+from vlar_torchrl.trainers.branch_replay import collect_branches, load_branches
+from vlar_torchrl.trainers.collect import CollectConfig, collect
+from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_success_head
+from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
+
+from vlar_torchrl.components import StateEnsembleWorldModelSpec
+from vlar_torchrl.values import ProgressValue
+from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
+from vlar_torchrl.world_models.state_history import HISTORY, episode_history, shift_history
+
+S, A = 39, 4
+
+
+def test_episode_history_is_the_previous_pairs_latest_first_padded_at_rest():
+    state = torch.arange(10.0).reshape(5, 2)  # S = 2
+    action = torch.tensor([[0.5], [3.0], [-0.25], [0.125], [-4.0]])  # A = 1
+    episode = torch.tensor([0, 0, 0, 1, 1])
+    frame = torch.tensor([0, 1, 2, 0, 1])
+    history, complete = episode_history(state, action, episode, frame, 2)
+    s0, s1, s3 = [0.0, 1.0], [2.0, 3.0], [6.0, 7.0]
+    rest0, rest3 = s0 + [0.0], s3 + [0.0]
+    assert history.tolist() == [
+        rest0 + rest0,
+        s0 + [0.5] + rest0,
+        s1 + [1.0] + s0 + [0.5],  # the action as executed: clipped to [-1, 1]
+        rest3 + rest3,  # a new episode starts at rest again
+        s3 + [0.125] + rest3,
+    ]
+    assert complete.tolist() == [False, False, True, False, False]
+    # the model's own step: the pair stepped from first, the oldest dropped
+    assert shift_history(history[2:3], state[2:3], action[2:3]).tolist() == [
+        [4.0, 5.0, -0.25] + s1 + [1.0]
+    ]
+    with pytest.raises(ValueError, match="not contiguous"):
+        episode_history(state, action, episode, torch.tensor([0, 2, 3, 0, 1]), 2)
+    with pytest.raises(ValueError, match="whole number"):
+        shift_history(torch.zeros(1, 5), state[:1], action[:1])
+
+
+def test_env_history_holds_the_previous_states_and_executed_actions():
+    env = make_env("reach", render=False, state_history=2, return_sim_state=True)
+    check_env_specs(env)
+    td = env.reset(TensorDict({"episode_seed": torch.tensor([4])}, []))
+    h = td["observation", "history"]
+    assert h.shape == (2 * (S + A),)
+    assert torch.equal(h[:S], td["observation", "state"]) and not h[S : S + A].any()
+    actions = torch.tensor([[2.0, -0.5, 0.3, 1.0], [0.2, 0.1, -3.0, 0.0], [0.0, 0.4, 0.0, -1.0]])
+    states, histories = [td["observation", "state"]], []
+    for a in actions:
+        td = env.step(td.set("action", a))["next"]
+        states.append(td["observation", "state"])
+        histories.append(td["observation", "history"])
+    clipped = actions.clamp(-1, 1)
+    last = histories[-1]
+    assert torch.equal(last[:S], states[2]) and torch.equal(last[S : S + A], clipped[2])
+    assert torch.equal(last[S + A : 2 * S + A], states[1]) and torch.equal(last[-A:], clipped[1])
+    # a restore keeps the history it is given; a reset by seed starts at rest again
+    restored = env.reset(td.select("sim_state", ("observation", "history")))
+    assert torch.equal(restored["observation", "history"], last)
+    again = env.reset(TensorDict({"episode_seed": torch.tensor([4])}, []))
+    assert torch.equal(again["observation", "history"], h)
+    batched = make_batched_env("reach", 2, MetaWorldConfig(render=False, state_history=1))
+    traj = batched.rollout(3)
+    assert traj["next", "observation", "history"].shape == (2, 3, S + A)
+    assert torch.equal(
+        traj["next", "observation", "history"][:, 1, :S], traj["observation", "state"][:, 1]
+    )
+    with pytest.raises(ValueError, match="state_history must be >= 0"):
+        make_env("reach", render=False, state_history=-1)
+
+
+def test_world_model_reads_and_carries_the_history_and_names_the_env_option(tmp_path):
+    torch.manual_seed(0)
+    config = StateEnsembleConfig(hidden=16, history=2)
+    model = StateEnsembleWorldModel(config)
+    env = make_batched_env("reach", 2, MetaWorldConfig(render=False, state_history=2))
+    root = env.reset()
+    start = model.reset(root)
+    assert torch.equal(start[HISTORY], root["observation", "history"])
+    action = torch.rand(2, A) * 4 - 2
+    out = model.step(start.set("action", action))["next"]
+    expected = shift_history(root["observation", "history"], root["observation", "state"], action)
+    assert torch.equal(out[HISTORY], expected)
+    check_env_specs(
+        StateEnsembleWorldModel(config, initial_states=root.select(*start.keys(True, True)))
+    )
+    # without the env's history, the error names the option that gives it
+    bare = make_batched_env("reach", 2, MetaWorldConfig(render=False)).reset()
+    with pytest.raises(KeyError, match="state_history=2"):
+        model.reset(bare)
+    with pytest.raises(ValueError, match="history \\[3, 86\\]"):
+        model.ensemble(torch.zeros(3, S), torch.zeros(3, A), None, torch.zeros(3, 43))
+    with pytest.raises(ValueError, match="chunk_size"):
+        StateEnsembleConfig(history=1, chunk_size=4).validate()
+    # the reasoner's env is asked for the history the folder's model reads
+    model.save_pretrained(tmp_path / "wm")
+    assert StateEnsembleWorldModelSpec(str(tmp_path / "wm")).env_requirements() == {
+        "state_history": 2
+    }
+    StateEnsembleWorldModel(StateEnsembleConfig(hidden=16)).save_pretrained(tmp_path / "plain")
+    assert StateEnsembleWorldModelSpec(str(tmp_path / "plain")).env_requirements() == {}
+
+
+@pytest.fixture(scope="module")
+def lagged_episodes(tmp_path_factory):
+    """A LeRobot dataset of a point whose step is the action before last: ``s_{t+1} =
+    s_t + 0.1 a_{t-1}`` under random actions (a target that leads the point, as
+    Meta-World's mocap leads the hand). The state alone cannot say where it goes."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path_factory.mktemp("history") / "lagged"
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    dataset = LeRobotDataset.create("vlar/lagged", 10, features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        state, previous = rng.uniform(-1, 1, 2).astype(np.float32), np.zeros(2, np.float32)
+        for _ in range(40):
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+            dataset.add_frame(
+                {
+                    "observation.state": state.copy(),
+                    "action": action,
+                    "next.success": np.zeros(1, bool),
+                    "task": "follow",
+                }
+            )
+            state, previous = state + 0.1 * previous, action
+        dataset.save_episode()
+    dataset.finalize()
+    return root
+
+
+def test_a_model_with_history_predicts_what_the_state_hides(lagged_episodes, tmp_path):
+    def run(history):
+        cfg = TrainWorldModelConfig(
+            data=(lagged_episodes,),
+            out=tmp_path / f"wm{history}",
+            steps=400,
+            per_task=False,
+            model=StateEnsembleConfig(state_dim=2, action_dim=2, hidden=64, history=history),
+        )
+        return train_world_model(cfg, progress=False)
+
+    plain, with_history = run(0), run(1)
+    # the plain model can only guess the step's mean: its error is the step's variance
+    assert plain["val_mse_1"] > 0.5 * plain["val_mse_1_copy_last"]
+    assert with_history["val_mse_1"] < 0.1 * plain["val_mse_1"]
+    assert with_history["val_mse_5"] < 0.2 * plain["val_mse_5"]
+    model = StateEnsembleWorldModel.from_pretrained(with_history["out"])
+    assert model.config.history == 1
+    with pytest.raises(ValueError, match="--unroll 1 with --model.history"):
+        TrainWorldModelConfig(unroll=4, model=StateEnsembleConfig(history=2)).validate()
+
+
+def test_branches_record_the_history_and_the_head_tunes_on_it(tmp_path):
+    torch.manual_seed(0)
+    ProgressValue().save_pretrained(tmp_path / "value")
+    StateEnsembleWorldModel(
+        StateEnsembleConfig(hidden=16, success_head="separate", history=1)
+    ).save_pretrained(tmp_path / "wm")
+    from test_branch_replay import _small
+
+    out = tmp_path / "branches"
+    collect_branches(_small(tmp_path, tmp_path / "wm", out=out), progress=False)
+    data, _ = load_branches(out)
+    assert data["histories"].shape == (12, 4, S + A)
+    # the first step's history is the root's own; then the step taken from it
+    assert torch.equal(data["histories"][:, 1, :S], data["states"][:, 0])
+    assert torch.equal(data["histories"][:, 1, S:], data["actions"][:, 0].clamp(-1, 1))
+    ens = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm").ensemble
+    with torch.no_grad():
+        nxt, _, _ = ens(data["states"][:, 0], data["actions"][:, 0], None, data["histories"][:, 0])
+    assert torch.allclose(nxt, data["states"][:, 1], atol=1e-5)
+    cfg = TrainSuccessHeadConfig(
+        world_model=tmp_path / "wm", branches=(out,), data_weight=0.0, out=tmp_path / "t", steps=20
+    )
+    assert train_success_head(cfg, progress=False)["val_after"]["bce"] >= 0
+    # branches of a model without history cannot tune one with it, and back
+    StateEnsembleWorldModel(
+        StateEnsembleConfig(hidden=16, success_head="separate")
+    ).save_pretrained(tmp_path / "plain")
+    wrong = TrainSuccessHeadConfig(
+        world_model=tmp_path / "plain", branches=(out,), data_weight=0.0, out=tmp_path / "w"
+    )
+    with pytest.raises(ValueError, match="history of 43 values"):
+        train_success_head(wrong, progress=False)
+    assert not (tmp_path / "w").exists()
+    assert json.loads((tmp_path / "wm" / "config.json").read_text())["config"]["history"] == 1
