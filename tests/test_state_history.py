@@ -11,7 +11,6 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
 from vlar_torchrl.trainers.branch_replay import collect_branches, load_branches
-from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_success_head
 from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
@@ -100,6 +99,18 @@ def test_world_model_reads_and_carries_the_history_and_names_the_env_option(tmp_
     bare = make_batched_env("reach", 2, MetaWorldConfig(render=False)).reset()
     with pytest.raises(KeyError, match="state_history=2"):
         model.reset(bare)
+    # the network reads the history's states as the steps between them
+    x = model.ensemble.inputs(
+        root["observation", "state"], action, None, root["observation", "history"]
+    )
+    first = root["observation", "state"]
+    assert torch.equal(x[:, S + A : 2 * S + A], first - first)  # at rest: no step yet
+    later = out[HISTORY]
+    x = model.ensemble.inputs(out["observation", "state"], action, None, later)
+    steps = out["observation", "state"] - later[:, :S], later[:, :S] - later[:, S + A : 2 * S + A]
+    assert torch.allclose(x[:, S + A : 2 * S + A], steps[0])
+    assert torch.equal(x[:, 2 * S + A : 2 * S + 2 * A], later[:, S : S + A])
+    assert torch.allclose(x[:, 2 * S + 2 * A : 3 * S + 2 * A], steps[1])
     with pytest.raises(ValueError, match="history \\[3, 86\\]"):
         model.ensemble(torch.zeros(3, S), torch.zeros(3, A), None, torch.zeros(3, 43))
     with pytest.raises(ValueError, match="chunk_size"):
@@ -148,21 +159,33 @@ def lagged_episodes(tmp_path_factory):
 
 
 def test_a_model_with_history_predicts_what_the_state_hides(lagged_episodes, tmp_path):
-    def run(history):
+    def run(history, linear_skip=False):
+        model = StateEnsembleConfig(
+            state_dim=2, action_dim=2, hidden=64, history=history, linear_skip=linear_skip
+        )
+        out = tmp_path / f"wm{history}{linear_skip}"
         cfg = TrainWorldModelConfig(
-            data=(lagged_episodes,),
-            out=tmp_path / f"wm{history}",
-            steps=400,
-            per_task=False,
-            model=StateEnsembleConfig(state_dim=2, action_dim=2, hidden=64, history=history),
+            data=(lagged_episodes,), out=out, steps=400, per_task=False, model=model
         )
         return train_world_model(cfg, progress=False)
 
-    plain, with_history = run(0), run(1)
+    plain, with_history, linear = run(0), run(1), run(1, linear_skip=True)
     # the plain model can only guess the step's mean: its error is the step's variance
     assert plain["val_mse_1"] > 0.5 * plain["val_mse_1_copy_last"]
     assert with_history["val_mse_1"] < 0.1 * plain["val_mse_1"]
     assert with_history["val_mse_5"] < 0.2 * plain["val_mse_5"]
+    assert linear["val_mse_1"] < 0.1 * plain["val_mse_1"]
+    # the linear path adds to the MLP's delta: with the MLP's output zeroed, the delta
+    # is the linear map of the normalised input
+    ens = StateEnsembleWorldModel.from_pretrained(linear["out"]).ensemble
+    with torch.no_grad():
+        ens.out.weight.zero_()
+        ens.out.bias.zero_()
+        x = ens.inputs(torch.rand(3, 2), torch.rand(3, 2), None, torch.rand(3, 4))
+        delta, _ = ens.member_outputs(x)
+        z = (x - ens.input_mean) / ens.input_std
+        expected = torch.einsum("ni,eio->eno", z, ens.linear.weight) + ens.linear.bias
+    assert torch.allclose(delta, expected, atol=1e-6) and delta.abs().sum() > 0
     model = StateEnsembleWorldModel.from_pretrained(with_history["out"])
     assert model.config.history == 1
     with pytest.raises(ValueError, match="--unroll 1 with --model.history"):

@@ -87,6 +87,10 @@ class StateEnsemble(nn.Module):
         self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.separate = config.success_head == "separate"
         self.out = _EnsembleLinear(e, dims[-1], config.state_dim + (0 if self.separate else 1))
+        #: the linear path from the (normalised) input to the delta, beside the MLP
+        self.linear = (
+            _EnsembleLinear(e, config.input_dim, config.state_dim) if config.linear_skip else None
+        )
         self.register_buffer("input_mean", torch.zeros(config.input_dim))
         self.register_buffer("input_std", torch.ones(config.input_dim))
         self.register_buffer("delta_mean", torch.zeros(config.state_dim))
@@ -117,10 +121,13 @@ class StateEnsemble(nn.Module):
         ``[E, N, in]`` (one batch per member, as in bootstrapped training)."""
         e = self.config.members
         x = (inputs - self.input_mean) / self.input_std
-        x = x.expand(e, *x.shape[-2:])
+        x = x0 = x.expand(e, *x.shape[-2:])
         for layer in self.hidden:
             x = nn.functional.silu(layer(x))
         out = self.out(x)
+        if self.linear is not None:
+            skip = self.linear(x0)
+            out = torch.cat([out[..., : skip.shape[-1]] + skip, out[..., skip.shape[-1] :]], -1)
         if not self.separate:
             return out[..., :-1], out[..., -1]
         y = (self.success_inputs(inputs) - self.success_input_mean) / self.success_input_std
@@ -183,7 +190,7 @@ class StateEnsemble(nn.Module):
                     "(an env gives them with state_history="
                     f"{self.config.history})"
                 )
-            parts.append(history.to(state.dtype))
+            parts.append(_as_differences(history.to(state.dtype), state, self.config))
         if self.config.tasks is not None:
             if task is None:
                 raise ValueError(
@@ -392,3 +399,16 @@ def _history_message(length: int) -> str:
         f"{HISTORY}: start it from an env made with state_history={length} "
         "(MetaWorldConfig.state_history), whose states hold them"
     )
+
+
+def _as_differences(history: torch.Tensor, state: torch.Tensor, config) -> torch.Tensor:
+    """The history's states as the steps between them, ``s_t - s_{t-1}``, ``s_{t-1} -
+    s_{t-2}``... (its actions as they are): the same information, but a velocity of a
+    fraction of a centimetre is then an input of its own, not the difference of two
+    positions tens of centimetres large that the network would have to compute from
+    their normalised values."""
+    n, width = history.shape[0], config.state_dim
+    pairs = history.reshape(n, config.history, width + config.action_dim)
+    states = pairs[..., :width]  # s_{t-1}, s_{t-2}, ...
+    newer = torch.cat([state.unsqueeze(1), states[:, :-1]], 1)  # s_t, s_{t-1}, ...
+    return torch.cat([newer - states, pairs[..., width:]], -1).reshape(n, -1)

@@ -48,7 +48,12 @@ class StateEnsembleConfig:
             :data:`vlar_torchrl.envs.metaworld_scene.RELATIVE_POSITIONS`).
         history: K, the previous ``(state, action)`` pairs the model reads beside the
             state (``("observation", "history")``, :mod:`.state_history`), and carries
-            along a branch; the env must give them (``state_history=K``). 0: none.
+            along a branch; the env must give them (``state_history=K``). The network
+            reads the history's states as the steps between them (velocities). 0: none.
+        linear_skip: each member's state delta also has a linear path from its
+            normalised input, beside the MLP: the hand follows its actions nearly
+            linearly, and around ACT a least-squares fit of the hand's step predicted it
+            better (0.050 cm) than the MLP (0.072).
     """
 
     state_dim: int = 39
@@ -63,6 +68,7 @@ class StateEnsembleConfig:
     success_head: str = "shared"
     relative_positions: tuple[tuple[int, int], ...] = ()
     history: int = 0
+    linear_skip: bool = False
 
     def __post_init__(self):
         if self.tasks is not None and not isinstance(self.tasks, str):
