@@ -173,6 +173,8 @@ def run(args: argparse.Namespace) -> None:
         world_model_success_weight=args.world_model_success_weight,
         world_model_lr_schedule=args.world_model_lr_schedule,
         world_model_success_head=args.world_model_success_head,
+        world_model_history=args.world_model_history,
+        world_model_linear_skip=args.world_model_linear_skip,
         branch_roots_per_task=args.branch_roots_per_task,
         branch_episodes_per_task=args.branch_episodes_per_task,
         branch_rounds=args.branch_rounds,
@@ -268,6 +270,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         choices=["shared", "separate"],
         default=defaults.world_model_success_head,
         help="the world model's success head (the pipeline's world_model_success_head)",
+    )
+    p.add_argument(
+        "--world-model-history",
+        type=int,
+        default=defaults.world_model_history,
+        help="previous (state, action) pairs the world model reads (world_model_history)",
+    )
+    p.add_argument(
+        "--world-model-linear-skip",
+        action="store_true",
+        help="a linear path beside the world model's MLP (world_model_linear_skip)",
     )
     p.add_argument(
         "--branch-roots-per-task",

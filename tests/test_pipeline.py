@@ -140,6 +140,11 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     # or another success head (a model saved before the option: "shared")
     with pytest.raises(FileExistsError, match="model.success_head shared.*with separate"):
         run_pipeline(replace(cfg, world_model_success_head="separate"), progress=False)
+    # or one that reads no history where this run's reads the previous pairs
+    with pytest.raises(FileExistsError, match="model.history 0.*with 2"):
+        run_pipeline(replace(cfg, world_model_history=2), progress=False)
+    with pytest.raises(ValueError, match="world_model_history must be >= 0"):
+        replace(cfg, world_model_history=-1)
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:

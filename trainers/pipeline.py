@@ -85,6 +85,10 @@ class PipelineConfig:
             (22 fixed / 0 broken) and +3.5 (14 / 0) in two builds, against the shared
             head's +4.0 (17 / 1); not measured around BC there, so not the default
             (BENCHMARKS.md section 1, "A success head of its own").
+        world_model_history, world_model_linear_skip: the state world model reads the
+            previous ``(state, action)`` pairs (``vlar train world-model --model.history``;
+            every env of the reasoner then gives them) and has a linear path beside its
+            MLP (``--model.linear-skip``). 0 and off: neither.
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -186,6 +190,8 @@ class PipelineConfig:
     world_model_success_weight: float = 1.0
     world_model_lr_schedule: Literal["constant", "cosine"] = "constant"
     world_model_success_head: Literal["shared", "separate"] = "shared"
+    world_model_history: int = 0
+    world_model_linear_skip: bool = False
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
@@ -219,22 +225,16 @@ class PipelineConfig:
     skip: tuple[str, ...] = ()
 
     def __post_init__(self):
-        if self.rollout_policy_episodes_per_task < 0:
-            raise ValueError(
-                "rollout_policy_episodes_per_task must be >= 0, got "
-                f"{self.rollout_policy_episodes_per_task}"
-            )
-        if self.success_region_episodes_per_task < 0:
-            raise ValueError(
-                "success_region_episodes_per_task must be >= 0, got "
-                f"{self.success_region_episodes_per_task}"
-            )
+        for name in (
+            "rollout_policy_episodes_per_task",
+            "success_region_episodes_per_task",
+            "search_episodes_per_task",
+            "world_model_history",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         # before any stage runs, not after the base is trained
         check_success_region_benchmark(self.success_region_episodes_per_task, self.benchmark)
-        if self.search_episodes_per_task < 0:
-            raise ValueError(
-                f"search_episodes_per_task must be >= 0, got {self.search_episodes_per_task}"
-            )
         if (
             self.branch_roots_per_task < 0
             or min(self.branch_episodes_per_task, self.branch_rounds) < 1

@@ -156,6 +156,8 @@ CHECKED_OPTIONS = (
     "lr_schedule",
     "model.success_head",
     "model.relative_positions",
+    "model.history",
+    "model.linear_skip",
 )
 
 
@@ -173,7 +175,10 @@ def stage_config(cfg, folder: Path, data: tuple) -> TrainWorldModelConfig:
         success_weight=cfg.world_model_success_weight,
         lr_schedule=cfg.world_model_lr_schedule,
         model=StateEnsembleConfig(
-            success_head=cfg.world_model_success_head, relative_positions=tuple(pairs)
+            success_head=cfg.world_model_success_head,
+            relative_positions=tuple(pairs),
+            history=cfg.world_model_history,
+            linear_skip=cfg.world_model_linear_skip,
         ),
     )
 
