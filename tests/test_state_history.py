@@ -15,6 +15,7 @@ from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_suc
 from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
 from vlar_torchrl.components import StateEnsembleWorldModelSpec
+from vlar_torchrl.policies.registry import reasoner_env_requirements
 from vlar_torchrl.values import ProgressValue
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
 from vlar_torchrl.world_models.state_history import HISTORY, episode_history, shift_history
@@ -122,6 +123,12 @@ def test_world_model_reads_and_carries_the_history_and_names_the_env_option(tmp_
     }
     StateEnsembleWorldModel(StateEnsembleConfig(hidden=16)).save_pretrained(tmp_path / "plain")
     assert StateEnsembleWorldModelSpec(str(tmp_path / "plain")).env_requirements() == {}
+    # and so is the env of `vlar eval --policy reasoner`
+    wanted = reasoner_env_requirements({"world_model": str(tmp_path / "wm")})
+    assert wanted["state_history"] == 2 and wanted["return_sim_state"] is True
+    assert "state_history" not in reasoner_env_requirements(
+        {"world_model": str(tmp_path / "plain")}
+    )
 
 
 @pytest.fixture(scope="module")
