@@ -54,24 +54,19 @@ def padded_episodes(cols: dict, success: torch.Tensor | None = None, history: in
     states, actions = torch.zeros(len(rows), t, state_dim), torch.zeros(len(rows), t, action_dim)
     outcome = torch.zeros(len(rows), dtype=torch.bool)
     reached = torch.zeros(len(rows), t, dtype=torch.bool)
+    data = {STATE: states, "action": actions}
+    if history:
+        episode, frame = cols["episode_index"], cols["frame_index"]
+        past = episode_history(cols["observation.state"], cols["action"], episode, frame, history)
+        data[HISTORY] = torch.zeros(len(rows), t, past[0].shape[-1])
     for i, r in enumerate(rows):
         states[i, : len(r)] = cols["observation.state"][r]
         actions[i, : len(r)] = cols["action"][r]
+        if history:
+            data[HISTORY][i, : len(r)] = past[0][r]
         if success is not None:
             outcome[i] = bool(success[r].any())
             reached[i, : len(r)] = success[r]
-    data = {STATE: states, "action": actions}
-    if history:
-        past = episode_history(
-            cols["observation.state"],
-            cols["action"],
-            cols["episode_index"],
-            cols["frame_index"],
-            history,
-        )[0]
-        data[HISTORY] = torch.zeros(len(rows), t, past.shape[-1])
-        for i, r in enumerate(rows):
-            data[HISTORY][i, : len(r)] = past[r]
     if success is not None:
         data["success"] = reached  # after each step's action, for the success agreement
     trajectories = TensorDict(data, [len(rows), t])

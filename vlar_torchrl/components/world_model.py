@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vlar_torchrl.envs import make_env
+from vlar_torchrl.policies.registry import history_requirements
 from vlar_torchrl.world_models import (
     ImageWorldModel,
     SimulatorWorldModel,
@@ -137,12 +138,7 @@ class StateEnsembleWorldModelSpec(WorldModelSpec):
         """A model that reads the previous states and actions needs the env to give
         them (``state_history``, read from the folder's ``config.json``; an unreadable
         folder is reported when it is loaded)."""
-        try:
-            meta = json.loads((Path(self.path) / "config.json").read_text())
-            history = int(meta["config"].get("history", 0))
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            return {}
-        return {"state_history": history} if history else {}
+        return history_requirements(self.path)
 
     def build(self, task: str, env=None, *, chunk_size: int | None = None):
         return _load(self.path, StateEnsembleWorldModel, "state-ensemble")

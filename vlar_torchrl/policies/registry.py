@@ -196,13 +196,20 @@ def reasoner_env_requirements(kwargs: dict) -> dict:
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
     required = factory_env_requirements(base, kwargs.get("base_args"))
     frames = any(reads_frames(kwargs.get(key)) for key in ("world_model", "value"))
-    history = _saved_config(kwargs.get("world_model"))[1].get("history")
     return {
         **required,
         **REASONER_ENV_REQUIREMENTS,
         **({"render": True} if frames else {}),
-        **({"state_history": int(history)} if isinstance(history, int) and history else {}),
+        **history_requirements(kwargs.get("world_model")),
     }
+
+
+def history_requirements(folder) -> dict:
+    """``{"state_history": K}`` for the saved state world model in ``folder`` that reads
+    the K previous states and actions; ``{}`` for one that reads none, a name or an
+    unreadable folder (whatever loads it then reports the folder)."""
+    history = _saved_config(folder)[1].get("history")
+    return {"state_history": history} if isinstance(history, int) and history > 0 else {}
 
 
 def _check_reasoner_args(kwargs: dict) -> None:
