@@ -59,16 +59,15 @@ from .base import (
     RootPlannerBase,
     policy_state_keys,
     repeat_rows,
-    roots_with_model_state,
     strings,
     unravel,
-    world_model_keys,
 )
 from .bounds import action_bounds
 from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
 from .corrections import direction_corrections, kde_corrections
-from .horizon_checks import check_disagreement, check_rollout_policy
+from .horizon_checks import check_prior, correction_mask
+from .horizon_members import horizon_members, members_roots, recorded_states
 from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
@@ -93,7 +92,9 @@ class HorizonPlanner(RootPlannerBase):
 
     Args:
         world_model: a ``ModelBasedEnvBase`` with batch size ``()`` whose action is one
-            control step.
+            control step, or a :class:`~vlar_torchrl.world_models.committee.
+            WorldModelCommittee` of them: each child is imagined in every member and
+            scored by the members' scores combined (``max_depth`` 1).
         rollout_policy: the policy that acts inside the world model: the frozen base
             policy when the world model produces its inputs, or a policy distilled from
             it. A stateful one (LeRobot's action queue) keeps its state in the tree and
@@ -141,11 +142,15 @@ class HorizonPlanner(RootPlannerBase):
         super().__init__()
         config = config or HorizonConfig()
         config.validate()
-        if world_model.batch_size != torch.Size([]):
-            raise ValueError(
-                "the world model must have batch size () so it accepts [B, k] inputs, got "
-                f"{tuple(world_model.batch_size)}"
-            )
+        self.members, self.state_keys, self.non_tensor_keys = horizon_members(
+            world_model,
+            rollout_policy,
+            instruction_key=instruction_key,
+            context_keys=context_keys,
+            max_depth=config.max_depth,
+            disagreement_penalty=config.disagreement_penalty,
+            disagreement_key=disagreement_key,
+        )
         self.world_model = world_model
         self.rollout_policy = rollout_policy
         self.value = value
@@ -159,41 +164,13 @@ class HorizonPlanner(RootPlannerBase):
                 "chunk_size (an edge of H steps replaces the chunk)"
             )
         self.action_dim = self.action_shape[0]
-        dims = torch.zeros(self.action_dim, dtype=torch.bool)
-        chosen = (
-            range(self.action_dim) if config.correction_dims is None else config.correction_dims
-        )
-        for d in chosen:
-            if not 0 <= int(d) < self.action_dim:
-                raise ValueError(
-                    f"correction_dims {config.correction_dims} index an action of "
-                    f"{self.action_dim} dims"
-                )
-            dims[int(d)] = True
-        self.register_buffer("_dims", dims)
-        if config.source == "kde":
-            if prior is None:
-                raise ValueError('source "kde" needs a prior (a KDEPrior over single actions)')
-            if prior.dim != self.action_dim:
-                raise ValueError(
-                    f"the prior models {prior.dim}-dim actions but a tree edge holds a "
-                    f"{self.action_dim}-dim correction of one control step; fit the prior on "
-                    "single actions (chunk_size 1)"
-                )
+        self.register_buffer("_dims", correction_mask(config, self.action_dim))
+        check_prior(config, prior, self.action_dim)
         spec = action_spec if action_spec is not None else world_model.action_spec
         low, high = action_bounds(spec)
         self.register_buffer("_low", low)
         self.register_buffer("_high", high)
-        self.state_keys, non_tensor_keys = world_model_keys(world_model)
-        # the instruction does not change along a branch: a world model that does not
-        # predict it (a state model) gets the root's, as the rollout policy reads it
-        if unravel(instruction_key) not in {unravel(k) for k in non_tensor_keys}:
-            non_tensor_keys = [*non_tensor_keys, instruction_key]
-        self.non_tensor_keys = non_tensor_keys
-        provided = [*self.state_keys, *self.non_tensor_keys, *context_keys]
-        check_rollout_policy(rollout_policy, world_model, provided)
         self.policy_state_keys = policy_state_keys(rollout_policy, self.state_keys)
-        check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
         self.success_probability_key = success_probability_key
         self.context_keys = tuple(context_keys)
@@ -247,7 +224,7 @@ class HorizonPlanner(RootPlannerBase):
         device = self._dims.device
         if self.proposal_key not in roots.keys(True, True):
             raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
+        roots = members_roots(self.members, roots)
         keys = roots.keys(True, True)
         proposal = roots.get(self.proposal_key).reshape(batch, -1).float().to(device)
         if proposal.shape[-1] != self.action_dim:
@@ -338,40 +315,19 @@ class HorizonPlanner(RootPlannerBase):
         starts = tree.states.apply(repeat_rows(rows, leaf_rows, k), batch_size=[r * k])
         for key, values in state.non_tensor.items():
             starts.set(key, state.repeated(key, values, rows))
-        out = imagine(
-            self.world_model,
-            self.rollout_policy,
-            self.value,
-            starts,
-            cfg.horizon + cfg.continuation,
-            correction=corrections.reshape(r * k, -1),
-            correction_steps=cfg.horizon
-            + (cfg.continuation if cfg.continue_with == "correction" else 0),
-            record_at=cfg.horizon,
-            state_keys=state.state_leaves,
-            context_keys=self.context_keys,
-            value_key=self.value_key,
-            success_probability_key=(
-                self.success_probability_key if cfg.success_margin > 0 else None
-            ),
-            disagreement_key=self.disagreement_key,
-            policy_state_keys=tuple(self.policy_state_keys),
-            leaf_score=cfg.leaf_score,
-            low=self._low,
-            high=self._high,
-            trace=self.trace,
-        )
-        state.model_time += out.model_time_s
-        state.value_time += out.value_time_s
-        # a predicted success: 1 - m (1 - p) (out.score is p, or 1); another: w * value
-        sure = 1.0 - cfg.success_margin * (1.0 - out.score)
-        score = torch.where(out.success, sure, cfg.value_weight * out.score)
-        if out.disagreement is not None:  # leaves the model is unsure of score lower
-            score = score - cfg.disagreement_penalty * out.disagreement
+        # every member imagines the same children (one batched rollout each); a
+        # committee combines their scores
+        outs = [
+            self._imagine(member, starts, corrections.reshape(r * k, -1), state, first=i == 0)
+            for i, member in enumerate(self.members)
+        ]
+        scores = torch.stack([score for score, _ in outs])
+        score = scores[0] if len(outs) == 1 else self.world_model.combine_scores(scores)
         score = score.reshape(r, k)
-        state.wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
+        out = outs[0][1]
+        state.wm_steps[rows] += sum(o.steps for _, o in outs).reshape(r, k).sum(-1)
         terminal = out.recorded_done.reshape(r, k)
-        recorded = [out.recorded.get(key) for key in state.state_leaves]
+        recorded = recorded_states([o.recorded for _, o in outs], state.state_leaves)
         recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
         ok = torch.isfinite(score).all(-1)
         if not bool(ok.all()):
@@ -385,6 +341,42 @@ class HorizonPlanner(RootPlannerBase):
             log_prior, score, terminal = log_prior[keep], score[keep], terminal[keep]
             recorded = [x[keep] for x in recorded]
         return rows, leaf_rows, corrections, log_prior, score, terminal, recorded
+
+    def _imagine(self, member, starts, corrections, state, *, first: bool):
+        """One member's closed-loop rollout of the children, scored: a predicted success
+        ``1 - m (1 - p)`` (``out.score`` is p, or 1), another ``w * value``, less the
+        disagreement penalty; ``(score [N], out)``."""
+        cfg = self.config
+        out = imagine(
+            member.model,
+            self.rollout_policy,
+            self.value,
+            starts.exclude(*member.foreign) if member.foreign else starts,
+            cfg.horizon + cfg.continuation,
+            correction=corrections,
+            correction_steps=cfg.horizon
+            + (cfg.continuation if cfg.continue_with == "correction" else 0),
+            record_at=cfg.horizon,
+            state_keys=member.leaves(state.state_leaves),
+            context_keys=self.context_keys,
+            value_key=self.value_key,
+            success_probability_key=(
+                self.success_probability_key if cfg.success_margin > 0 else None
+            ),
+            disagreement_key=self.disagreement_key,
+            policy_state_keys=tuple(self.policy_state_keys),
+            leaf_score=cfg.leaf_score,
+            low=self._low,
+            high=self._high,
+            trace=self.trace if first else None,
+        )
+        state.model_time += out.model_time_s
+        state.value_time += out.value_time_s
+        sure = 1.0 - cfg.success_margin * (1.0 - out.score)
+        score = torch.where(out.success, sure, cfg.value_weight * out.score)
+        if out.disagreement is not None:  # leaves the model is unsure of score lower
+            score = score - cfg.disagreement_penalty * out.disagreement
+        return score, out
 
     def _backward(
         self,

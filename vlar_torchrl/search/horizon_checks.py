@@ -17,9 +17,11 @@ Example:
 
 from __future__ import annotations
 
+import torch
+
 from .base import unravel
 
-__all__ = ["check_disagreement", "check_rollout_policy"]
+__all__ = ["check_disagreement", "check_prior", "check_rollout_policy", "correction_mask"]
 
 
 def check_rollout_policy(rollout_policy, world_model, provided) -> None:
@@ -49,4 +51,32 @@ def check_disagreement(penalty: float, world_model, disagreement_key) -> None:
             f"{disagreement_key!r}, which {type(world_model).__name__} does not predict: "
             "leave disagreement_penalty at 0, or use a learned ensemble world model (the "
             'reasoner\'s "world_model" option: a `vlar train world-model` folder)'
+        )
+
+
+def correction_mask(config, action_dim: int) -> torch.Tensor:
+    """``[A]``: the action dims a correction moves (``config.correction_dims``, or all),
+    refusing a dim outside the action."""
+    dims = torch.zeros(action_dim, dtype=torch.bool)
+    chosen = range(action_dim) if config.correction_dims is None else config.correction_dims
+    for d in chosen:
+        if not 0 <= int(d) < action_dim:
+            raise ValueError(
+                f"correction_dims {config.correction_dims} index an action of {action_dim} dims"
+            )
+        dims[int(d)] = True
+    return dims
+
+
+def check_prior(config, prior, action_dim: int) -> None:
+    """Refuse ``source="kde"`` without a prior over single actions of ``action_dim``."""
+    if config.source != "kde":
+        return
+    if prior is None:
+        raise ValueError('source "kde" needs a prior (a KDEPrior over single actions)')
+    if prior.dim != action_dim:
+        raise ValueError(
+            f"the prior models {prior.dim}-dim actions but a tree edge holds a "
+            f"{action_dim}-dim correction of one control step; fit the prior on "
+            "single actions (chunk_size 1)"
         )
