@@ -175,6 +175,7 @@ def run(args: argparse.Namespace) -> None:
         world_model_success_head=args.world_model_success_head,
         world_model_history=args.world_model_history,
         world_model_linear_skip=args.world_model_linear_skip,
+        world_model_committee=tuple(args.world_model_committee),
         branch_roots_per_task=args.branch_roots_per_task,
         branch_episodes_per_task=args.branch_episodes_per_task,
         branch_rounds=args.branch_rounds,
@@ -281,6 +282,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--world-model-linear-skip",
         action="store_true",
         help="a linear path beside the world model's MLP (world_model_linear_skip)",
+    )
+    p.add_argument(
+        "--world-model-committee",
+        nargs="*",
+        default=[],
+        help="world-model folders of earlier runs (relative to each base's run folder) the "
+        "learned column asks beside the model built here (world_model_committee)",
     )
     p.add_argument(
         "--branch-roots-per-task",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -145,6 +146,22 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         run_pipeline(replace(cfg, world_model_history=2), progress=False)
     with pytest.raises(ValueError, match="world_model_history must be >= 0"):
         replace(cfg, world_model_history=-1)
+    # a committee: the learned column asks another run's model beside this run's
+    with pytest.raises(FileNotFoundError, match="world_model_committee names .*nowhere"):
+        run_pipeline(replace(cfg, world_model_committee=("nowhere",)), progress=False)
+    shutil.copytree(out / "world-model", out / "world-model-other")
+    asked = replace(
+        cfg, world_model_committee=(Path("world-model-other"),), skip=("eval-reasoner",)
+    )
+    with pytest.raises(FileExistsError, match="world_model.0 .* is new to this run's options"):
+        run_pipeline(asked, progress=False)  # the column of one model is not resumed
+    shutil.move(out / "eval-reasoner-learned", tmp_path / "eval-reasoner-learned-alone")
+    run_pipeline(asked, progress=False)
+    learned = json.loads((out / "eval-reasoner-learned" / "results.json").read_text())
+    members = json.loads(learned["config"]["policy_args"])["world_model"]
+    assert members == [str(out / "world-model"), str(out / "world-model-other")]
+    shutil.rmtree(out / "eval-reasoner-learned")
+    shutil.move(tmp_path / "eval-reasoner-learned-alone", out / "eval-reasoner-learned")
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:

@@ -7,7 +7,12 @@ import json
 import pytest
 import torch
 from safetensors.torch import save_file
-from vlar_torchrl.trainers.stage_inputs import check_stage_inputs, fingerprint, parts_of
+from vlar_torchrl.trainers.stage_inputs import (
+    check_stage_inputs,
+    fingerprint,
+    parts_of,
+    settings_of,
+)
 
 
 def _part(folder, value: float):
@@ -27,6 +32,10 @@ def test_parts_are_the_folders_the_options_name(tmp_path):
         "horizon": {"value_weight": 0.5},
     }
     assert parts_of(options) == {"world_model": str(model), "base_args.path": str(policy)}
+    # a committee's folders are each a part; a list of other values is a setting
+    committee = {"world_model": [str(model), str(policy)], "suite": ["reach", "push"]}
+    assert parts_of(committee) == {"world_model.0": str(model), "world_model.1": str(policy)}
+    assert settings_of(committee) == {"suite": ["reach", "push"]}
 
 
 def test_the_fingerprint_follows_the_weights_not_the_logs(tmp_path):

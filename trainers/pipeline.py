@@ -50,7 +50,7 @@ from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .success_region import check_success_region_benchmark, collect_success_region
 from .value import TrainValueConfig, train_value
-from .world_model_stages import round_suffix, train_world_models
+from .world_model_stages import committee_folders, round_suffix, train_world_models
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -132,6 +132,9 @@ class PipelineConfig:
             learned column searches with ``world-model-tuned``. 0: off.
         branch_rounds: rounds of that tuning; round ``r > 1`` replays branches from
             where the reasoner with round ``r - 1``'s model still fails, and tunes on all.
+        world_model_committee: world-model folders of other runs (relative to ``out``) the
+            learned column asks beside this run's model: a committee (the scores' mean,
+            :class:`~vlar_torchrl.world_models.committee.WorldModelCommittee`).
         value_target: the value's label (``vlar train value --target``): ``"progress"``
             (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
             of the demonstrations' and the base's rollouts' frames).
@@ -151,13 +154,11 @@ class PipelineConfig:
         workers: worker processes (or Ray tasks) of the evaluations, and processes of the
             training-data collections (their tasks side by side: the same episodes for
             any number).
-        train_threads: math threads of this process, where the training stages run one
-            after another (the workers take their share of the cores, see
-            :func:`~vlar_torchrl.worker_processes.worker_threads`). Fixed, not the
-            machine's core count, so that a run trains the same weights on any machine
-            of the same kind: the weights differ in the last digits between thread
-            counts (BC at 1 and 2 threads, by 3.2e-7 after 300 steps), and 2 trained BC
-            1.47 times as fast as 1 on 2 cores (``bench/pipeline_cores.py``).
+        train_threads: math threads of the training stages (the workers take their share,
+            :func:`~vlar_torchrl.worker_processes.worker_threads`). Fixed, not the core
+            count, so a run trains the same weights on any machine of its kind (BC's
+            differ by 3.2e-7 between 1 and 2 threads; 2 trained 1.47 times as fast on
+            2 cores, ``bench/pipeline_cores.py``).
         out: folder of the run; each stage writes a sub-folder.
         demos: an existing demonstration dataset (LeRobot folder, ``vlar collect``) to
             use instead of collecting ``demos_per_task`` into ``out/demos``: several
@@ -206,6 +207,7 @@ class PipelineConfig:
     branch_roots_per_task: int = 0
     branch_episodes_per_task: int = 16
     branch_rounds: int = 1
+    world_model_committee: tuple[Path, ...] = ()
     value_target: Literal["progress", "outcome"] = "progress"
     # the horizon search, gated: a correction replaces the base's action only where the
     # value mixed with the outcome (value_weight 0.5) gains more than 0.1. Ungated it
@@ -358,7 +360,7 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
         json.dumps({**dataclasses.asdict(cfg), "out": str(cfg.out)}, indent=2, default=str)
     )
     report: dict = {}
-
+    committee = committee_folders(out, cfg.world_model_committee)  # checked before any stage
     demos = out / "demos" if cfg.demos is None else Path(cfg.demos)
     if cfg.demos is not None and not (demos / "meta" / "info.json").exists():
         raise FileNotFoundError(
@@ -482,14 +484,12 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     # the simulator's branches: continued by the rollout policy or by the base itself
     simulator = {**parts, **simulator_options(cfg.simulator_continuation, rollout_args)}
 
+    learned = [str(world_model), *committee] if committee else str(world_model)
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     columns = {
         "eval-base": (cfg.base_policy, base_args),
         "eval-reasoner": ("reasoner", {**simulator, "value": str(value), **reasoner_args}),
-        "eval-reasoner-learned": (
-            "reasoner",
-            {**common, "world_model": str(world_model), **reasoner_args},
-        ),
+        "eval-reasoner-learned": ("reasoner", {**common, "world_model": learned, **reasoner_args}),
     }
     if cfg.eval_oracle:
         columns["eval-reasoner-oracle"] = (

@@ -32,8 +32,16 @@ def _leaves(options: dict, prefix: str = ""):
         name = f"{prefix}{key}"
         if isinstance(value, dict):
             yield from _leaves(value, prefix=f"{name}.")
+        elif isinstance(value, (list, tuple)) and value and all(_is_folder(v) for v in value):
+            # folders in a list (a committee of world models): each a part
+            for i, folder in enumerate(value):
+                yield f"{name}.{i}", folder, True
         else:
-            yield name, value, isinstance(value, str) and Path(value).is_dir()
+            yield name, value, _is_folder(value)
+
+
+def _is_folder(value) -> bool:
+    return isinstance(value, str) and Path(value).is_dir()
 
 
 def parts_of(options: dict) -> dict[str, str]:

@@ -38,6 +38,7 @@ from .world_model import TrainWorldModelConfig, train_world_model
 
 __all__ = [
     "check_trained_on",
+    "committee_folders",
     "round_suffix",
     "train_stage_world_model",
     "train_world_models",
@@ -51,6 +52,20 @@ def round_suffix(search_round: int) -> str:
     """What the stages and folders of round ``search_round`` (from 1) end with: nothing
     for the first (today's names), ``-round-r`` after it."""
     return "" if search_round == 1 else f"-round-{search_round}"
+
+
+def committee_folders(out: Path, committee) -> list[str]:
+    """The folders of ``world_model_committee`` (relative ones inside ``out``), each
+    checked to hold a saved world model before any stage runs."""
+    folders = [Path(p) if Path(p).is_absolute() else Path(out) / p for p in committee]
+    missing = [str(f) for f in folders if not (f / "config.json").is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"world_model_committee names {missing}, which hold no saved world model: give "
+            "the folders of other runs' world models (relative to the run's folder, or "
+            "absolute), e.g. a build moved aside as world-model-tuned-nohist"
+        )
+    return [str(f) for f in folders]
 
 
 def world_model_folders(out: Path, rounds: int) -> list[Path]:
