@@ -63,6 +63,9 @@ def test_each_child_is_scored_by_every_member_combined(parts):
     assert torch.allclose(mean["child_q"], (h["child_q"] + p["child_q"]) / 2)
     assert torch.allclose(least["child_q"], torch.minimum(h["child_q"], p["child_q"]))
     assert torch.equal(mean["world_model_steps"], h["world_model_steps"] + p["world_model_steps"])
+    budget = HorizonPlanner(hist, policy, value, CFG).world_model_steps_per_control_step
+    committee = HorizonPlanner(WorldModelCommittee([hist, plain]), policy, value, CFG)
+    assert committee.world_model_steps_per_control_step == 2 * budget
     # the member without history is given the roots without it, in either order
     assert torch.allclose(search(WorldModelCommittee([plain, hist]))["child_q"], mean["child_q"])
     # the same seed, the same search

@@ -194,8 +194,10 @@ class HorizonPlanner(RootPlannerBase):
 
     @property
     def world_model_steps_per_control_step(self) -> float:
-        """The budget: most world-model steps of a decision over the H steps it serves."""
-        return self.config.world_model_steps_per_decision / self.config.horizon
+        """The budget: most world-model steps of a decision (in every member of a
+        committee) over the H steps it serves."""
+        steps = len(self.members) * self.config.world_model_steps_per_decision
+        return steps / self.config.horizon
 
     # ------------------------------------------------------------------- search
     @torch.no_grad()

@@ -12,6 +12,9 @@ scores each child by the members' scores combined (:meth:`WorldModelCommittee.co
 * ``"min"``: the lowest. A child is scored as a success only when every member
   calls it one (the pessimistic committee).
 
+A committee of M members costs M times one model's world-model steps per decision (the
+search's ``world_model_steps`` counts them all).
+
 Nothing here is in the paper. It is a variance-reduction device of the same kind as
 the ensemble inside :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`, but
 across models with different inputs, so it cannot be one ensemble.
