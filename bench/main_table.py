@@ -41,6 +41,10 @@ there).
 ``--bases`` runs some bases only (``bc``, ``act``; ACT is trained only when it runs) and
 ``--skip`` leaves evaluation columns out of this run (the pipeline's ``skip``); the same
 command without them adds what they left out, on the same layouts.
+``--world-model-committee FOLDER...`` has each base's learned column ask other world
+models beside the one built here (folders inside the base's run folder, e.g. an
+earlier build moved aside): the committee of BENCHMARKS.md section 1, which around ACT
+took that column from +6.8 to +8.2 points.
 """
 
 from __future__ import annotations

@@ -84,6 +84,12 @@ class WorldModelCommittee(nn.Module):
                     f"committee member {i} has batch size {tuple(model.batch_size)}; every "
                     "member must have batch size () so it accepts [B, k] inputs"
                 )
+        devices = {torch.device(model.device) for model in members}
+        if len(devices) > 1:
+            raise ValueError(
+                f"the committee's members are on different devices {sorted(map(str, devices))}: "
+                "build every member with the same device="
+            )
         shape = tuple(members[0].action_spec.shape)
         for i, model in enumerate(members[1:], start=1):
             if tuple(model.action_spec.shape) != shape:
