@@ -326,9 +326,10 @@ class HorizonPlanner(RootPlannerBase):
         scores = torch.stack([score for score, _ in outs])
         score = scores[0] if len(outs) == 1 else self.world_model.combine_scores(scores)
         score = score.reshape(r, k)
-        out = outs[0][1]
         state.wm_steps[rows] += sum(o.steps for _, o in outs).reshape(r, k).sum(-1)
-        terminal = out.recorded_done.reshape(r, k)
+        # ended within the edge: the primary member says (a committee's children are
+        # never expanded, max_depth 1)
+        terminal = outs[0][1].recorded_done.reshape(r, k)
         recorded = recorded_states([o.recorded for _, o in outs], state.state_leaves)
         recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
         ok = torch.isfinite(score).all(-1)
