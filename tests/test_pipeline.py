@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -347,3 +349,15 @@ def test_a_world_model_worse_than_copying_is_named_in_a_warning():
     assert line.startswith("vlar: warning: [retrain-world-model]")
     assert "rollouts (0.0218 against 0.00103)" in line and "search (0.005 against 0.003)" in line
     assert "demos" not in line  # better than copying there
+
+
+def test_every_pipeline_option_has_its_own_help_entry():
+    # tyro reads `vlar run --help` from the Attributes section; a field without an entry
+    # of its own there shows a stray comment or nothing at all
+    doc = PipelineConfig.__doc__
+    missing = [
+        f.name
+        for f in dataclasses.fields(PipelineConfig)
+        if not re.search(rf"^ {{8}}{f.name}:", doc, re.M)
+    ]
+    assert not missing, f"PipelineConfig's Attributes lack entries for {missing}"

@@ -85,10 +85,11 @@ class PipelineConfig:
             (22 fixed / 0 broken) and +3.5 (14 / 0) in two builds, against the shared
             head's +4.0 (17 / 1); not measured around BC there, so not the default
             (BENCHMARKS.md section 1, "A success head of its own").
-        world_model_history, world_model_linear_skip: the state world model reads the
-            previous ``(state, action)`` pairs (``vlar train world-model --model.history``;
-            every env of the reasoner then gives them) and has a linear path beside its
-            MLP (``--model.linear-skip``). 0 and off: neither.
+        world_model_history: the state world model reads this many previous ``(state,
+            action)`` pairs (``vlar train world-model --model.history``; every env of the
+            reasoner then gives them). 0: none.
+        world_model_linear_skip: a linear path beside the world model's MLP
+            (``--model.linear-skip``).
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -130,6 +131,7 @@ class PipelineConfig:
             fine-tuned on their real outcomes (``collect-branches``,
             ``train-success-head``: :mod:`vlar_torchrl.trainers.branch_replay`); the
             learned column searches with ``world-model-tuned``. 0: off.
+        branch_episodes_per_task: the base's episodes per task the branch roots come from.
         branch_rounds: rounds of that tuning; round ``r > 1`` replays branches from
             where the reasoner with round ``r - 1``'s model still fails, and tunes on all.
         world_model_committee: world-model folders of other runs (relative to ``out``) the
@@ -196,11 +198,9 @@ class PipelineConfig:
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
-    # 0.5 lowered the world model's success recall and broke more than it fixed on the
-    # development layouts (BENCHMARKS.md section 5): off by default
+    # 0.5 broke more than it fixed on the development layouts (BENCHMARKS.md section 5)
     rollout_policy_correction_rate: float = 0.0
-    # the gated recipe of BENCHMARKS.md section 5 ("The main job with the gated search and
-    # the success region"): 25 and 5 per task, chosen on the development layouts
+    # 25 and 5: the gated recipe of BENCHMARKS.md section 5, chosen on development layouts
     success_region_episodes_per_task: int = 25
     search_episodes_per_task: int = 5
     search_rounds: int = 1
