@@ -22,6 +22,7 @@ import json
 import os
 import signal
 import sys
+from typing import Annotated, Any, Union
 
 import tyro
 
@@ -63,8 +64,6 @@ def _as_base(cfg):
 
 
 def _commands(benchmark: str | None = None):
-    from typing import Annotated, Union
-
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.evaluation.inspect_run import InspectConfig
     from vlar_torchrl.evaluation.report import ReportConfig
@@ -135,8 +134,15 @@ def _main(argv: list[str] | None) -> int:
     except (ValueError, TypeError) as err:  # an unknown --benchmark
         print(f"vlar: error: {err}", file=sys.stderr)
         return 2
-    cfg = tyro.extras.subcommand_cli_from_dict(
-        commands,
+    # tyro.extras.subcommand_cli_from_dict, with a description of our own for each command:
+    # it would describe `train` (a Union of subcommands) by typing.Union's docstring
+    described = {"train": "Train a part: the value, a world model, a policy, the prior."}
+    choices = [
+        Annotated[Any, tyro.conf.subcommand(n, constructor=c, description=described.get(n))]
+        for n, c in commands.items()
+    ]
+    cfg = tyro.cli(
+        Union[tuple(choices)],  # noqa: UP007  (a Union built from a tuple)
         args=args,
         prog="vlar",
         description="VLA-Reasoner on TorchRL: collect, fit the prior, evaluate, run the pipeline.",
