@@ -3,19 +3,27 @@ and scores it by the members' scores combined."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 from tensordict import TensorDict
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
 
 from vlar_torchrl.components import ReasonerPolicyArgs
 from vlar_torchrl.components.world_model import CommitteeWorldModelSpec, world_model_spec_for
+from vlar_torchrl.evaluation import EpisodeLogWriter, format_inspect, inspect_mcap
+from vlar_torchrl.evaluation.mcap_topics import SEARCH_TOPIC
+from vlar_torchrl.evaluation.search_log import search_records
 from vlar_torchrl.policies import ScriptedExpert
 from vlar_torchrl.policies.registry import reasoner_env_requirements
 from vlar_torchrl.prior import KDEPrior
+from vlar_torchrl.reasoner import VLAReasoner
 from vlar_torchrl.reasoner_io import SpecReasoner
+from vlar_torchrl.search import check_search_stats
 from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
@@ -62,6 +70,14 @@ def test_each_child_is_scored_by_every_member_combined(parts):
     least = search(WorldModelCommittee([hist, plain], combine="min"))
     assert torch.allclose(mean["child_q"], (h["child_q"] + p["child_q"]) / 2)
     assert torch.allclose(least["child_q"], torch.minimum(h["child_q"], p["child_q"]))
+    # each member's own score of each child is kept beside the combined one
+    both = torch.stack([h["child_q"], p["child_q"]], -1)
+    assert torch.allclose(mean["child_member_q"], both)
+    assert torch.allclose(least["child_member_q"], both)
+    assert "child_member_q" not in h.keys()  # one world model: no members to record
+    check_search_stats(mean, num_children=CFG.num_children, action_shape=(4,))
+    empty = HorizonPlanner(WorldModelCommittee([hist, plain]), policy, value, CFG).empty_stats(2)
+    assert set(empty.keys()) == set(mean.keys())  # searched and unsearched steps stack
     assert torch.equal(mean["world_model_steps"], h["world_model_steps"] + p["world_model_steps"])
     budget = HorizonPlanner(hist, policy, value, CFG).world_model_steps_per_control_step
     committee = HorizonPlanner(WorldModelCommittee([hist, plain]), policy, value, CFG)
@@ -128,7 +144,7 @@ def test_a_reasoner_with_a_committee_saves_every_member(parts, tmp_path):
         config = MetaWorldConfig(render=False, max_steps=20, state_history=2)
         env = make_batched_env("reach", 1, config)
         td = env.reset(TensorDict({"episode_seed": torch.tensor([[4]])}, [1]))
-        return env.rollout(4, reasoner, tensordict=td, auto_reset=False)["action"]
+        return env.rollout(4, reasoner, tensordict=td, auto_reset=False)
 
     reasoner = SpecReasoner.from_spec(spec, "reach")
     assert isinstance(reasoner.planner.world_model, WorldModelCommittee)
@@ -140,4 +156,53 @@ def test_a_reasoner_with_a_committee_saves_every_member(parts, tmp_path):
     assert {"world_model_0", "world_model_1"} <= {p.name for p in folder.iterdir()}
     again = SpecReasoner.from_pretrained(folder)
     assert again.spec.world_model.type == "committee"
-    assert torch.equal(actions(again), expected)
+    assert torch.equal(actions(again)["action"], expected["action"])
+
+
+def test_the_members_scores_reach_the_mcap_log(parts, tmp_path):
+    hist = StateEnsembleWorldModel.from_pretrained(parts / "hist")
+    plain = StateEnsembleWorldModel.from_pretrained(parts / "plain")
+    value = ProgressValue.from_pretrained(parts / "v").eval()
+    planner = HorizonPlanner(
+        WorldModelCommittee([hist, plain]), ScriptedExpert("reach"), value, CFG
+    )
+    reasoner = VLAReasoner(ScriptedExpert("reach"), planner=planner)
+    config = MetaWorldConfig(render=False, max_steps=8, state_history=2)
+    env = make_batched_env("reach", 1, config)
+    td = env.reset(TensorDict({"episode_seed": torch.tensor([[5]])}, [1]))
+    traj = env.rollout(5, reasoner, tensordict=td, auto_reset=False)[0]
+    records = search_records(traj)
+    assert records and all(len(c["member_q"]) == 2 for r in records for c in r["children"])
+    searched = traj["reasoner", "search", "child_member_q"][
+        traj["reasoner", "searched"].reshape(-1)
+    ]
+    assert records[0]["children"][1]["member_q"] == pytest.approx(searched[0, 1].tolist())
+    path = tmp_path / "eval.mcap"
+    log = EpisodeLogWriter(path)
+    summary = {"episode": "reach-v3/0", "task": "reach-v3", "episode_index": 0}
+    log.write_episode(
+        {**summary, "success": False, "length": traj.shape[0], "policy": "reasoner"},
+        states=traj["observation", "state"].numpy(),
+        actions=traj["action"].numpy(),
+        rewards=traj["next", "reward"].reshape(-1).numpy(),
+        successes=traj["next", "success"].reshape(-1).numpy(),
+        search=records,
+    )
+    log.close()
+    with open(path, "rb") as f:
+        messages = [
+            json.loads(m.data)
+            for _, channel, m in make_reader(f).iter_messages()
+            if channel.topic == SEARCH_TOPIC
+        ]
+    assert len(messages) == len(records)
+    read = [c["member_q"] for c in messages[0]["children"]]
+    assert read == [c["member_q"] for c in records[0]["children"]]  # JSON keeps the floats
+    # vlar inspect: how far the members' scores of a child lie apart, and how often they
+    # pick the same best child
+    scores = np.array([[c["member_q"] for c in r["children"]] for r in records])  # [n, k, M]
+    summary = inspect_mcap(path)["search"]
+    assert summary["member_spread"] == pytest.approx((scores.max(2) - scores.min(2)).mean())
+    same = (scores.argmax(1)[:, 0] == scores.argmax(1)[:, 1]).mean()
+    assert summary["members_agree_rate"] == pytest.approx(same)
+    assert "committee: members' score spread" in format_inspect(inspect_mcap(path))

@@ -67,7 +67,7 @@ from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
 from .corrections import direction_corrections, kde_corrections
 from .horizon_checks import check_prior, correction_mask
-from .horizon_members import horizon_members, members_roots, recorded_states
+from .horizon_members import horizon_members, member_scores, members_roots, recorded_states
 from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
@@ -278,6 +278,7 @@ class HorizonPlanner(RootPlannerBase):
             state_leaves=list(tree.states.keys(True, True)),
             repeated=RepeatedValues(k),
             start=start,
+            member_scores=member_scores(self.members, batch, k, device),
         )
 
     def _simulate(self, state: HorizonSearchState) -> tuple[torch.Tensor, torch.Tensor]:
@@ -326,9 +327,10 @@ class HorizonPlanner(RootPlannerBase):
         scores = torch.stack([score for score, _ in outs])
         score = scores[0] if len(outs) == 1 else self.world_model.combine_scores(scores)
         score = score.reshape(r, k)
+        if state.member_scores is not None:  # max_depth 1: these are the root's children
+            state.member_scores[rows] = scores.reshape(-1, r, k).permute(1, 2, 0)
         state.wm_steps[rows] += sum(o.steps for _, o in outs).reshape(r, k).sum(-1)
-        # ended within the edge: the primary member says (a committee's children are
-        # never expanded, max_depth 1)
+        # ended within the edge: the primary member says (a committee's max_depth is 1)
         terminal = outs[0][1].recorded_done.reshape(r, k)
         recorded = recorded_states([o.recorded for _, o in outs], state.state_leaves)
         recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
@@ -447,6 +449,7 @@ class HorizonPlanner(RootPlannerBase):
             value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
             child_correction=child_correction,
             world_model_steps=state.wm_steps,
+            **({} if state.member_scores is None else {"child_member_q": state.member_scores}),
         )
         return correction, stats
 
@@ -457,6 +460,8 @@ class HorizonPlanner(RootPlannerBase):
         stats = empty_search_stats(batch, k, self.action_shape, device)
         stats.set("child_correction", torch.zeros(batch, k, self.action_dim, device=device))
         stats.set("world_model_steps", torch.zeros(batch, dtype=torch.long, device=device))
+        if (members := member_scores(self.members, batch, k, device)) is not None:
+            stats.set("child_member_q", members)
         return stats
 
     # ------------------------------------------------------------------ internals

@@ -30,7 +30,7 @@ from vlar_torchrl.world_models.committee import WorldModelCommittee
 from .base import roots_with_model_state, unravel, world_model_keys
 from .horizon_checks import check_disagreement, check_rollout_policy
 
-__all__ = ["Member", "horizon_members", "members_roots", "recorded_states"]
+__all__ = ["Member", "horizon_members", "member_scores", "members_roots", "recorded_states"]
 
 
 @dataclass
@@ -105,3 +105,11 @@ def members_roots(members: list[Member], roots: TensorDictBase) -> TensorDictBas
 def recorded_states(recorded: list[TensorDictBase], state_leaves: list) -> list:
     """Each tree leaf's recorded children: from the first member that recorded it."""
     return [next(td.get(k) for td in recorded if k in td.keys(True, True)) for k in state_leaves]
+
+
+def member_scores(members: list, batch: int, num_children: int, device) -> torch.Tensor | None:
+    """Zeros ``[B, k, M]`` for a committee's per-member scores of the root children
+    (``SearchStats.child_member_q``); ``None`` for a single world model."""
+    if len(members) < 2:
+        return None
+    return torch.zeros(batch, num_children, len(members), device=device)
