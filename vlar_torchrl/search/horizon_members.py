@@ -104,7 +104,8 @@ def members_roots(members: list[Member], roots: TensorDictBase) -> TensorDictBas
 
 def recorded_states(recorded: list[TensorDictBase], state_leaves: list) -> list:
     """Each tree leaf's recorded children: from the first member that recorded it."""
-    return [next(td.get(k) for td in recorded if k in td.keys(True, True)) for k in state_leaves]
+    have = [set(td.keys(True, True)) for td in recorded]  # each member's keys, listed once
+    return [next(td.get(k) for td, keys in zip(recorded, have) if k in keys) for k in state_leaves]
 
 
 def member_scores(members: list, batch: int, num_children: int, device) -> torch.Tensor | None:
