@@ -2,14 +2,14 @@
 
 The pipeline (:mod:`vlar_torchrl.trainers.pipeline`) evaluates the scripted expert (the
 reference row), the base policy and the reasoner around it in each of its settings, all
-on the layouts of seeds ``seed + EVAL_SEED_OFFSET`` on, so that every column pairs with
+on the layouts of seeds ``seed + SEEDS["eval"]`` on, so that every column pairs with
 the base's by layout: ``comparison.txt`` holds the table and the paired outcomes (fixed,
 broken, sign test), ``report/`` the report of :mod:`vlar_torchrl.evaluation.report`.
 
 Example:
-    >>> from vlar_torchrl.trainers.pipeline_evaluations import COLUMN_NAMES, EVAL_SEED_OFFSET
-    >>> EVAL_SEED_OFFSET, COLUMN_NAMES["eval-reasoner-learned"]
-    (20000, 'learned wm+value')
+    >>> from vlar_torchrl.trainers.pipeline_evaluations import COLUMN_NAMES
+    >>> COLUMN_NAMES["eval-reasoner-learned"]
+    'learned wm+value'
 """
 
 from __future__ import annotations
@@ -21,17 +21,11 @@ from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
 
-from .stage_inputs import check_stage_inputs
-
-__all__ = ["COLUMN_NAMES", "EVAL_SEED_OFFSET", "evaluate_columns", "evaluate_expert"]
-
-#: evaluation layouts are seeds ``seed + EVAL_SEED_OFFSET`` on: unseen in the
-#: demonstrations (seeds ``seed`` on) and the rollouts (``seed + 30000`` on), and the same
-#: for every evaluation, so that they pair by layout
-EVAL_SEED_OFFSET = 20_000
+__all__ = ["COLUMN_NAMES", "compare_columns", "evaluate_column"]
 
 #: each evaluation stage's name in the comparison table and the report
 COLUMN_NAMES = {
+    "eval-expert": "expert",
     "eval-base": "base",
     "eval-reasoner": "simulator+value",
     "eval-reasoner-learned": "learned wm+value",
@@ -39,61 +33,45 @@ COLUMN_NAMES = {
 }
 
 
-def evaluate_expert(cfg, out: Path, progress: bool) -> dict:
-    """The scripted expert's reference row (``out/eval-expert``); ``cfg`` is the run's
-    :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`."""
+def evaluate_column(
+    cfg, out: Path, stage: str, policy: str, args: dict, seed: int, progress: bool
+) -> dict:
+    """Run (or resume with more episodes) the evaluation ``stage`` of the pipeline ``cfg``
+    (its :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`): ``policy`` with
+    ``args`` on the layouts from ``seed`` on, into ``out/stage``; returns its overall
+    result. The expert's reference row logs images; the other columns render only what
+    their policy reads."""
+    expert = stage == "eval-expert"
     result = evaluate(
         EvalConfig(
-            policy="expert",
+            policy=policy,
+            policy_args=json.dumps(args, sort_keys=True),
             suite=cfg.suite,
             episodes=cfg.eval_episodes,
-            seed=cfg.seed + EVAL_SEED_OFFSET,  # the layouts of the other evaluations
-            num_envs=cfg.num_envs,
-            backend=cfg.backend,
-            workers=cfg.workers,
-            out=out / "eval-expert",
+            seed=seed,
+            num_envs=cfg.compute.num_envs,
+            backend=cfg.compute.backend,
+            workers=cfg.compute.workers,
+            log_images=expert,
+            out=out / stage,
             benchmark=cfg.benchmark,
-            env=cfg.env_config(),
+            env=cfg.env_config() if expert else cfg.env_config(render=False),
         ),
         progress=progress,
     )
-    print("[eval-expert]\n" + format_table(result))
+    print(f"[{stage}]\n" + format_table(result))
     return result["overall"]
 
 
-def evaluate_columns(cfg, out: Path, columns: dict, progress: bool) -> dict:
-    """Run (or resume) each column ``stage -> (policy, policy_args)`` not in ``cfg.skip``
-    (``eval-base`` first: every other column pairs with it), each only with the trained
-    parts it started with; print and write the comparison, write the report. Returns
-    what the pipeline reports: each column's overall result, each pairing, the report."""
-    report, runs = {}, {}
-    for stage, (policy, args) in columns.items():
-        if stage in cfg.skip:
-            print(f"[{stage}] skipped this run (skip)")
-            continue
-        check_stage_inputs(out, stage, out / stage, args)
-        runs[stage] = evaluate(
-            EvalConfig(
-                policy=policy,
-                policy_args=json.dumps(args, sort_keys=True),
-                suite=cfg.suite,
-                episodes=cfg.eval_episodes,
-                seed=cfg.seed + EVAL_SEED_OFFSET,
-                num_envs=cfg.num_envs,
-                backend=cfg.backend,
-                workers=cfg.workers,
-                log_images=False,
-                out=out / stage,
-                benchmark=cfg.benchmark,
-                env=cfg.env_config(render=False),
-            ),
-            progress=progress,
-        )
-        print(f"[{stage}]\n" + format_table(runs[stage]))
-        report[stage] = runs[stage]["overall"]
-    names = {stage: name for stage, name in COLUMN_NAMES.items() if stage in runs}
-    table = comparison_table({name: runs[stage] for stage, name in names.items()})
-    for stage in list(names)[1:]:
+def compare_columns(out: Path, stages: list[str]) -> dict:
+    """Print and write ``out/comparison.txt`` (the columns side by side, and each reasoner
+    column paired with ``eval-base`` by layout) and the report of the evaluations
+    ``stages`` (the expert's reference row aside); returns each pairing and the report."""
+    names = {s: COLUMN_NAMES[s] for s in stages if s != "eval-expert"}
+    runs = {name: json.loads((out / s / "results.json").read_text()) for s, name in names.items()}
+    table = comparison_table(runs)
+    report = {}
+    for stage in [s for s in names if s != "eval-base"]:
         paired = paired_outcomes(out / "eval-base", out / stage)
         table += (
             f"\n{stage} vs base, paired by layout: {paired['fixed']} fixed, "
