@@ -15,8 +15,7 @@ Stages, each skipped (or resumed) when run again, all under ``--out``:
    scripted expert's ``--success-region-episodes-per-task`` episodes across the success
    region's boundary; then
    again with ``--search-episodes-per-task`` episodes of the reasoner searching with the
-   first model, the pipeline's ``search_episodes_per_task``; 0: no second training;
-   ``--search-rounds`` times, each round searching with the last round's model), and
+   first model, the pipeline's ``search_episodes_per_task``; 0: no second training), and
    evaluates the base policy, the reasoner on the simulator world model with the learned
    value, and the reasoner on the learned world model and value, on the same
    ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
@@ -41,10 +40,6 @@ there).
 ``--bases`` runs some bases only (``bc``, ``act``; ACT is trained only when it runs) and
 ``--skip`` leaves evaluation columns out of this run (the pipeline's ``skip``); the same
 command without them adds what they left out, on the same layouts.
-``--world-model-committee FOLDER...`` has each base's learned column ask other world
-models beside the one built here (folders inside the base's run folder, e.g. an
-earlier build moved aside): the committee of BENCHMARKS.md section 1, which around ACT
-took that column from +6.8 to +8.2 points.
 """
 
 from __future__ import annotations
@@ -173,16 +168,6 @@ def run(args: argparse.Namespace) -> None:
         rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
         search_episodes_per_task=args.search_episodes_per_task,
         success_region_episodes_per_task=args.success_region_episodes_per_task,
-        search_rounds=args.search_rounds,
-        world_model_success_weight=args.world_model_success_weight,
-        world_model_lr_schedule=args.world_model_lr_schedule,
-        world_model_success_head=args.world_model_success_head,
-        world_model_history=args.world_model_history,
-        world_model_linear_skip=args.world_model_linear_skip,
-        world_model_committee=tuple(args.world_model_committee),
-        branch_roots_per_task=args.branch_roots_per_task,
-        branch_episodes_per_task=args.branch_episodes_per_task,
-        branch_rounds=args.branch_rounds,
         reasoner_args=args.reasoner_args,
         simulator_continuation=args.simulator_continuation,
         eval_oracle=args.oracle,
@@ -256,73 +241,6 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=25,
         help="the scripted expert's episodes per task across the success region's "
         "boundary, for the world model (the pipeline's success_region_episodes_per_task)",
-    )
-    p.add_argument(
-        "--world-model-success-weight",
-        type=float,
-        default=defaults.world_model_success_weight,
-        help="weight of a successful step in the world model's success loss (the "
-        "pipeline's world_model_success_weight)",
-    )
-    p.add_argument(
-        "--world-model-lr-schedule",
-        choices=["constant", "cosine"],
-        default=defaults.world_model_lr_schedule,
-        help="the world model's learning-rate schedule (the pipeline's world_model_lr_schedule)",
-    )
-    p.add_argument(
-        "--world-model-success-head",
-        choices=["shared", "separate"],
-        default=defaults.world_model_success_head,
-        help="the world model's success head (the pipeline's world_model_success_head)",
-    )
-    p.add_argument(
-        "--world-model-history",
-        type=int,
-        default=defaults.world_model_history,
-        help="previous (state, action) pairs the world model reads (world_model_history)",
-    )
-    p.add_argument(
-        "--world-model-linear-skip",
-        action="store_true",
-        help="a linear path beside the world model's MLP (world_model_linear_skip)",
-    )
-    p.add_argument(
-        "--world-model-committee",
-        nargs="*",
-        default=[],
-        help="world-model folders of earlier runs (relative to each base's run folder) the "
-        "learned column asks beside the model built here (world_model_committee)",
-    )
-    p.add_argument(
-        "--branch-roots-per-task",
-        type=int,
-        default=defaults.branch_roots_per_task,
-        help="states per task from which the world model's own branches are replayed in "
-        "the simulator to tune its success head (the pipeline's branch_roots_per_task; 0: "
-        "off)",
-    )
-    p.add_argument(
-        "--branch-episodes-per-task",
-        type=int,
-        default=defaults.branch_episodes_per_task,
-        help="ACT's or BC's episodes per task whose failures give those states (the "
-        "pipeline's branch_episodes_per_task)",
-    )
-    p.add_argument(
-        "--branch-rounds",
-        type=int,
-        default=defaults.branch_rounds,
-        help="rounds of that tuning: each later one replays branches from where the "
-        "reasoner with the last tuned model still fails (the pipeline's branch_rounds)",
-    )
-    p.add_argument(
-        "--search-rounds",
-        type=int,
-        default=1,
-        help="times the reasoner's episodes are collected and the world model trained "
-        "again, each round searching with the last round's model (the pipeline's "
-        "search_rounds)",
     )
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))

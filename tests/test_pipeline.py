@@ -7,10 +7,10 @@ import json
 import re
 import shutil
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
 
 from vlar_torchrl.data import dataset_episodes, read_columns
@@ -30,7 +30,6 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         max_steps=30,
         rollout_policy_steps=30,
         rollout_policy_episodes_per_task=2,
-        rollout_policy_correction_rate=0.5,
         success_region_episodes_per_task=1,
         search_episodes_per_task=0,  # the second run below collects them
         # the horizon search, tiny: the visuomotor base reads images no world model here
@@ -66,14 +65,12 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert imagined["episode_index"].unique().numel() == 2
     info = json.loads((out / "rollout-policy-episodes" / "meta" / "info.json").read_text())
     assert "observation.image" not in info["features"]
-    # with the search's own held corrections: its scale, H = 2 of every H + R = 4 steps
+    # the rollout policy alone, from the folder it was trained into
     collected = json.loads(
         (out / "rollout-policy-episodes" / "vlar" / "collect-000.json").read_text()
     )
-    assert collected["config"]["policy"] == "held-correction"
-    held = json.loads(collected["config"]["policy_args"])
-    assert held["policy_args"] == {"path": str(out / "rollout-policy")}
-    assert (held["hold"], held["period"], held["rate"], held["scale"]) == (2, 4, 0.5, 0.5)
+    assert collected["config"]["policy"] == "visuomotor"
+    assert json.loads(collected["config"]["policy_args"]) == {"path": str(out / "rollout-policy")}
     trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
     names = ("demos", "rollouts", "rollout-policy-episodes", "success-region")
     assert trained_on["data"] == [str(out / name) for name in names]
@@ -134,36 +131,6 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     with pytest.raises(FileExistsError, match="trained task-blind"):
         run_pipeline(cfg, progress=False)
     saved.write_text(json.dumps(trained_on))
-    # nor one whose success loss weighed successes otherwise
-    with pytest.raises(FileExistsError, match="trained with success_weight 1.0.*with 5.0"):
-        run_pipeline(replace(cfg, world_model_success_weight=5.0), progress=False)
-    # or another learning-rate schedule (a model saved before the option: "constant")
-    with pytest.raises(FileExistsError, match="trained with lr_schedule constant.*with cosine"):
-        run_pipeline(replace(cfg, world_model_lr_schedule="cosine"), progress=False)
-    # or another success head (a model saved before the option: "shared")
-    with pytest.raises(FileExistsError, match="model.success_head shared.*with separate"):
-        run_pipeline(replace(cfg, world_model_success_head="separate"), progress=False)
-    # or one that reads no history where this run's reads the previous pairs
-    with pytest.raises(FileExistsError, match="model.history 0.*with 2"):
-        run_pipeline(replace(cfg, world_model_history=2), progress=False)
-    with pytest.raises(ValueError, match="world_model_history must be >= 0"):
-        replace(cfg, world_model_history=-1)
-    # a committee: the learned column asks another run's model beside this run's
-    with pytest.raises(FileNotFoundError, match="world_model_committee names .*nowhere"):
-        run_pipeline(replace(cfg, world_model_committee=("nowhere",)), progress=False)
-    shutil.copytree(out / "world-model", out / "world-model-other")
-    asked = replace(
-        cfg, world_model_committee=(Path("world-model-other"),), skip=("eval-reasoner",)
-    )
-    with pytest.raises(FileExistsError, match="world_model.0 .* is new to this run's options"):
-        run_pipeline(asked, progress=False)  # the column of one model is not resumed
-    shutil.move(out / "eval-reasoner-learned", tmp_path / "eval-reasoner-learned-alone")
-    run_pipeline(asked, progress=False)
-    learned = json.loads((out / "eval-reasoner-learned" / "results.json").read_text())
-    members = json.loads(learned["config"]["policy_args"])["world_model"]
-    assert members == [str(out / "world-model"), str(out / "world-model-other")]
-    shutil.rmtree(out / "eval-reasoner-learned")
-    shutil.move(tmp_path / "eval-reasoner-learned-alone", out / "eval-reasoner-learned")
 
     # a second run on the first one's demonstrations (one dataset for several base
     # policies), without the expert's reference row, with the oracle column run first:
@@ -178,13 +145,10 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         eval_oracle=True,
         skip=("eval-reasoner", "eval-reasoner-learned"),
         search_episodes_per_task=1,  # the search's own episodes train the world model too
-        search_rounds=2,  # twice: the second round searches with the first round's model
     )
     assert shared.stages[-2:] == ("eval-base", "eval-reasoner-oracle")
     assert "collect-search-episodes" in shared.stages and "retrain-world-model" in shared.stages
     assert "retrain-world-model" not in cfg.stages
-    assert "collect-search-episodes-round-2" in shared.stages
-    assert "collect-search-episodes-round-2" not in replace(shared, search_rounds=1).stages
     assert cfg.stages[-1] != shared.stages[-1]
     first = run_pipeline(shared, progress=False)
     assert not (second / "eval-reasoner").exists() and "eval-reasoner-learned" not in first
@@ -200,23 +164,13 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         second / "world-model-first"
     )
     assert read_columns(second / "search-episodes", ["action"])["episode_index"].numel() == 30
-    # the second round: the reasoner searching with the model the first round trained, on
-    # layouts of its own, and the last model trained on both rounds' episodes
-    round_two = json.loads(
-        (second / "search-episodes-round-2" / "vlar" / "collect-000.json").read_text()
-    )
-    assert round_two["config"]["seed"] == 38001
-    assert json.loads(round_two["config"]["policy_args"])["world_model"] == str(
-        second / "world-model-round-1"
-    )
 
+    # the last model trained on the first one's data and the search's episodes
     def data_of(name):
         return json.loads((second / name / "train_world_model_config.json").read_text())["data"]
 
-    first_data = data_of("world-model-first")
-    rounds = [str(second / "search-episodes"), str(second / "search-episodes-round-2")]
-    assert data_of("world-model-round-1") == [*first_data, rounds[0]]
-    assert data_of("world-model") == [*first_data, *rounds]
+    searched_data = [*data_of("world-model-first"), str(second / "search-episodes")]
+    assert data_of("world-model") == searched_data
     learned = json.loads((second / "eval-reasoner-learned" / "results.json").read_text())
     learned_args = json.loads(learned["config"]["policy_args"])
     assert learned_args["world_model"] == str(second / "world-model")
@@ -237,20 +191,16 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
     assert dataset_episodes(second / "search-episodes") == 2
     assert grown["episode_index"].unique().numel() == 2
     assert grown["episode_seed"].unique().numel() == 2  # a new layout
-    # moved aside, the model is trained again; the second round's episodes were searched
-    # with the old one, and are not topped up (or reused) with the new one's
-    shutil.move(second / "world-model-round-1", tmp_path / "stale-round-1")
-    with pytest.raises(FileExistsError, match=r"collect-search-episodes-round-2\] .*world_model"):
+    # the first model trained again into its folder (other weights): the search's episodes
+    # were searched with the old one, and are not topped up (or reused) with the new one's
+    weights = second / "world-model-first" / "model.safetensors"
+    save_file({k: v + 1 for k, v in load_file(str(weights)).items()}, str(weights))
+    with pytest.raises(FileExistsError, match=r"collect-search-episodes\] .*world_model"):
         run_pipeline(more, progress=False)
-    assert (second / "world-model-round-1" / "model.safetensors").is_file()
     with pytest.raises(ValueError, match="search_episodes_per_task must be >= 0"):
         replace(cfg, search_episodes_per_task=-1)
-    with pytest.raises(ValueError, match="search_rounds must be >= 1"):
-        replace(cfg, search_rounds=0)
     with pytest.raises(ValueError, match="train_threads must be >= 1"):
         replace(cfg, train_threads=0)
-    with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
-        replace(cfg, rollout_policy_correction_rate=1.5)
     with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):
         replace(cfg, skip=("eval-base",))
     with pytest.raises(ValueError, match="eval-reasoner-oracle.*cannot be skipped"):
@@ -292,15 +242,6 @@ def test_search_episodes_need_a_learned_world_model(tmp_path):
     with pytest.raises(ValueError, match="name no world_model"):
         collect_search_episodes(some, {"prior": "p"}, tmp_path / "s", progress=False)
     assert not (tmp_path / "s").exists()
-
-
-def test_each_round_of_search_episodes_takes_new_layouts():
-    from vlar_torchrl.trainers.search_episodes import search_episodes_seed
-
-    seeds = [search_episodes_seed(7, 15, r) for r in (1, 2, 3)]
-    assert seeds == [38007, 38022, 38037]
-    with pytest.raises(ValueError, match="counts from 1"):
-        search_episodes_seed(7, 15, 0)
 
 
 def test_search_episodes_of_other_counts_are_refused(tmp_path):

@@ -32,10 +32,9 @@ def test_parts_are_the_folders_the_options_name(tmp_path):
         "horizon": {"value_weight": 0.5},
     }
     assert parts_of(options) == {"world_model": str(model), "base_args.path": str(policy)}
-    # a committee's folders are each a part; a list of other values is a setting
-    committee = {"world_model": [str(model), str(policy)], "suite": ["reach", "push"]}
-    assert parts_of(committee) == {"world_model.0": str(model), "world_model.1": str(policy)}
-    assert settings_of(committee) == {"suite": ["reach", "push"]}
+    # a list is a setting
+    listed = {"world_model": str(model), "suite": ["reach", "push"]}
+    assert settings_of(listed) == {"suite": ["reach", "push"]}
 
 
 def test_the_fingerprint_follows_the_weights_not_the_logs(tmp_path):
@@ -102,7 +101,7 @@ def test_a_folder_made_before_the_record_is_not_checked(tmp_path):
     assert not (tmp_path / "inputs").exists()
 
 
-def test_rollout_policy_episodes_of_another_correction_rate_are_refused(tmp_path, capsys):
+def test_rollout_policy_episodes_of_another_rollout_policy_are_refused(tmp_path, capsys):
     from types import SimpleNamespace
 
     from vlar_torchrl.trainers.imagination import collect_rollout_policy_episodes
@@ -110,18 +109,15 @@ def test_rollout_policy_episodes_of_another_correction_rate_are_refused(tmp_path
     out = tmp_path / "rollout-policy-episodes"
     policy = _part(tmp_path / "rollout-policy", 1.0)
     rollout = {"rollout_policy": "visuomotor", "rollout_policy_args": {"path": str(policy)}}
+    cfg = SimpleNamespace(rollout_policy_episodes_per_task=2)
 
-    def run(rate):
-        cfg = SimpleNamespace(
-            rollout_policy_episodes_per_task=2, rollout_policy_correction_rate=rate
-        )
-        return collect_rollout_policy_episodes(cfg, rollout, {}, out, progress=False)
-
-    # the record of a collection without corrections, as a first run leaves it
-    alone = {"policy": "visuomotor", "policy_args": rollout["rollout_policy_args"]}
-    check_stage_inputs(tmp_path, "collect-rollout-policy-episodes", out, alone)
+    # the record of the collection, as a first run leaves it
+    first = {"policy": "visuomotor", "policy_args": rollout["rollout_policy_args"]}
+    check_stage_inputs(tmp_path, "collect-rollout-policy-episodes", out, first)
     (out / "meta").mkdir(parents=True)
     (out / "meta" / "info.json").write_text("{}")
-    assert run(0.0) == out and "exists, skipping" in capsys.readouterr().out
-    with pytest.raises(FileExistsError, match=r"policy was 'visuomotor', is now 'held-correction'"):
-        run(0.5)
+    assert collect_rollout_policy_episodes(cfg, rollout, out, progress=False) == out
+    assert "exists, skipping" in capsys.readouterr().out
+    _part(policy, 2.0)  # the rollout policy trained again into its folder
+    with pytest.raises(FileExistsError, match=r"policy_args.path .* changed since"):
+        collect_rollout_policy_episodes(cfg, rollout, out, progress=False)

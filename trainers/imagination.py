@@ -8,9 +8,7 @@ model, and the model's success head says whether a correction reaches success. T
 states the rollout policy visits are not the demonstrations' nor quite the base's:
 ``collect-rollout-policy-episodes`` collects the rollout policy's own episodes in the
 simulator (it reads the state alone, so the env does not render and the episodes are
-cheap), with the search's own held corrections added on a share of its periods
-(:class:`~vlar_torchrl.policies.held_correction.HeldCorrection`: the branches the search
-imagines, played in the simulator), and the world model trains on them as well.
+cheap), and the world model trains on them as well.
 On the main table's development layouts (BENCHMARKS.md section 5, "Around BC") the world
 model that also saw 200 episodes of the rollout policy fixed 7 and broke 1 of 40 layouts
 with predicted success, against 4 / 1 without.
@@ -36,7 +34,6 @@ from .stage_inputs import check_stage_inputs
 __all__ = [
     "ROLLOUT_POLICY_SEED_OFFSET",
     "collect_rollout_policy_episodes",
-    "correction_options",
     "reads_frames",
     "rollout_policy_options",
     "SIMULATOR_CONTINUATIONS",
@@ -136,38 +133,19 @@ def train_rollout_policy(
     return rollout_policy_options(folder)
 
 
-def correction_options(reasoner_args: dict, rate: float) -> dict:
-    """The :class:`~vlar_torchrl.policies.held_correction.HeldCorrection` options that
-    mimic the horizon search of ``reasoner_args``: its first scale, held ``horizon``
-    steps of every ``horizon + continuation``, in its corrected dims, at ``rate``."""
-    _, horizon, _ = ReasonerPolicyArgs.from_dict(dict(reasoner_args)).options()
-    return {
-        "scale": float(horizon.scales[0]),
-        "hold": int(horizon.horizon),
-        "period": int(horizon.horizon + horizon.continuation),
-        "rate": float(rate),
-        "dims": list(horizon.correction_dims),
-    }
-
-
-def collect_rollout_policy_episodes(
-    cfg, rollout_args: dict, reasoner_args: dict, out: Path, progress
-) -> Path | None:
+def collect_rollout_policy_episodes(cfg, rollout_args: dict, out: Path, progress) -> Path | None:
     """Collect (or keep) ``cfg.rollout_policy_episodes_per_task`` episodes per task of the
-    rollout policy in ``rollout_args`` into ``out``, on an env that does not render, with
-    the search's held corrections on a ``cfg.rollout_policy_correction_rate`` share of
-    its periods; the dataset's folder, or ``None`` when there is no rollout policy or
-    none are asked for."""
+    rollout policy in ``rollout_args`` into ``out``, on an env that does not render; the
+    dataset's folder, or ``None`` when there is no rollout policy or none are asked for.
+    Adding the search's held corrections to these episodes fixed 2 and broke 4
+    development layouts (BENCHMARKS.md section 5), so they are the rollout policy's
+    alone."""
     if not rollout_args or cfg.rollout_policy_episodes_per_task == 0:
         why = "no rollout policy" if not rollout_args else "rollout_policy_episodes_per_task 0"
         print(f"[collect-rollout-policy-episodes] not needed ({why})")
         return None
     policy, policy_args = rollout_args["rollout_policy"], rollout_args["rollout_policy_args"]
-    if cfg.rollout_policy_correction_rate > 0:
-        options = correction_options(reasoner_args, cfg.rollout_policy_correction_rate)
-        policy_args = {"policy": policy, "policy_args": policy_args, **options}
-        policy = "held-correction"
-    # a folder collected with another rollout policy or correction rate is refused
+    # a folder collected with another rollout policy is refused
     stage = "collect-rollout-policy-episodes"
     asked = {"policy": policy, "policy_args": policy_args}
     check_stage_inputs(out.parent, stage, out, asked)

@@ -11,8 +11,8 @@ optionally the scripted expert's episodes across the success region's boundary);
 evaluate the base policy, the reasoner around it on the simulator world model with the
 learned value, and the reasoner on the learned world model and learned value, all on the
 same layouts; print them side by side with paired outcomes. Every stage writes into its
-own folder under ``out`` and is skipped, or resumed, when run again: an evaluation (or a
-round of the search's episodes) only with the trained parts it started with
+own folder under ``out`` and is skipped, or resumed, when run again: an evaluation (or
+the search's episodes) only with the trained parts it started with
 (``out/inputs/STAGE.json``, :mod:`vlar_torchrl.trainers.stage_inputs`).
 
 Examples:
@@ -50,7 +50,7 @@ from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior
 from .success_region import check_success_region_benchmark, collect_success_region
 from .value import TrainValueConfig, train_value
-from .world_model_stages import committee_folders, round_suffix, train_world_models
+from .world_model_stages import train_world_models
 
 __all__ = ["PipelineConfig", "run_pipeline"]
 
@@ -74,22 +74,6 @@ class PipelineConfig:
         world_model_steps: training steps of the state world model.
         world_model_per_task: the state world model is conditioned on the task (the
             instruction's one-hot; ``False``: task-blind, as before).
-        world_model_success_weight: weight of a successful step in the world model's
-            success loss (``vlar train world-model --success-weight``); 1: unweighted.
-        world_model_lr_schedule: the world model's learning-rate schedule (``vlar train
-            world-model --lr-schedule``): ``"constant"`` or ``"cosine"``.
-        world_model_success_head: ``"shared"`` (the success logit is an output of the
-            world model's dynamics MLP) or ``"separate"`` (a success MLP of its own that
-            also reads the benchmark's ``relative_positions``: ``vlar train world-model
-            --model.success-head separate``). Around ACT on the main table: +5.5 points
-            (22 fixed / 0 broken) and +3.5 (14 / 0) in two builds, against the shared
-            head's +4.0 (17 / 1); not measured around BC there, so not the default
-            (BENCHMARKS.md section 1, "A success head of its own").
-        world_model_history: the state world model reads this many previous ``(state,
-            action)`` pairs (``vlar train world-model --model.history``; every env of the
-            reasoner then gives them). 0: none.
-        world_model_linear_skip: a linear path beside the world model's MLP
-            (``--model.linear-skip``).
         rollouts_per_task: episodes of the base policy collected per task (with a TorchRL
             collector) for the world model, the value's AUROC and the rollout
             policy.
@@ -103,11 +87,6 @@ class PipelineConfig:
             task in the simulator (it reads the state alone: the env does not render),
             added to the world model's training data: the states the search's
             look-ahead visits (:mod:`vlar_torchrl.trainers.imagination`). 0: none.
-        rollout_policy_correction_rate: the share of those episodes' periods (``horizon
-            + continuation`` steps of the reasoner's horizon search) that get one of the
-            search's held corrections (its first scale, in its corrected dims, held
-            ``horizon`` steps): the branches it compares, played in the simulator. 0:
-            the rollout policy alone.
         success_region_episodes_per_task: episodes per task of the scripted expert with
             held corrections, going on past their first success, collected in the
             simulator for the world model's success head: the data crosses the success
@@ -119,27 +98,6 @@ class PipelineConfig:
             world model is then trained again with them (``world-model``; the first one
             stays in ``world-model-first``): the corrections the search chose, labelled by
             what really followed (:mod:`vlar_torchrl.trainers.search_episodes`). 0: none.
-        search_rounds: how many times the search's episodes are collected and the world
-            model trained again (DAgger's rounds): round ``r`` runs the reasoner on the
-            model round ``r - 1`` trained, on layouts after the earlier rounds', and
-            trains on everything so far. Round 1 writes ``search-episodes`` (and, when it
-            is not the last, ``world-model-round-1``), round ``r > 1``
-            ``search-episodes-round-r``; the last round's model is ``world-model``.
-        branch_roots_per_task: states per task (of the base's failed episodes, from
-            ``branch_episodes_per_task`` layouts) from which the final world model's own
-            search branches are replayed in the simulator and its separate success head
-            fine-tuned on their real outcomes (``collect-branches``,
-            ``train-success-head``: :mod:`vlar_torchrl.trainers.branch_replay`); the
-            learned column searches with ``world-model-tuned``. 0: off.
-        branch_episodes_per_task: the base's episodes per task the branch roots come from.
-        branch_rounds: rounds of that tuning; round ``r > 1`` replays branches from
-            where the reasoner with round ``r - 1``'s model still fails, and tunes on all.
-        world_model_committee: world-model folders of other runs (relative to ``out``) the
-            learned column asks beside this run's model: a committee (the scores' mean,
-            :class:`~vlar_torchrl.world_models.committee.WorldModelCommittee`).
-        value_target: the value's label (``vlar train value --target``): ``"progress"``
-            (sec. 3.4's, on the demonstrations) or ``"outcome"`` (the discounted success
-            of the demonstrations' and the base's rollouts' frames).
         reasoner_args: options of the ``reasoner`` policy factory, a JSON object string:
             the horizon search gated by the value's margin (the default, with the
             rollout policy trained here), ``{}`` (the horizon search at its defaults) or
@@ -190,25 +148,12 @@ class PipelineConfig:
     value_steps: int = 3000
     world_model_steps: int = 5000
     world_model_per_task: bool = True
-    world_model_success_weight: float = 1.0
-    world_model_lr_schedule: Literal["constant", "cosine"] = "constant"
-    world_model_success_head: Literal["shared", "separate"] = "shared"
-    world_model_history: int = 0
-    world_model_linear_skip: bool = False
     rollouts_per_task: int = 3
     rollout_policy_steps: int = 2000
     rollout_policy_episodes_per_task: int = 10
-    # 0.5 broke more than it fixed on the development layouts (BENCHMARKS.md section 5)
-    rollout_policy_correction_rate: float = 0.0
     # 25 and 5: the gated recipe of BENCHMARKS.md section 5, chosen on development layouts
     success_region_episodes_per_task: int = 25
     search_episodes_per_task: int = 5
-    search_rounds: int = 1
-    branch_roots_per_task: int = 0
-    branch_episodes_per_task: int = 16
-    branch_rounds: int = 1
-    world_model_committee: tuple[Path, ...] = ()
-    value_target: Literal["progress", "outcome"] = "progress"
     # the horizon search, gated: a correction replaces the base's action only where the
     # value mixed with the outcome (value_weight 0.5) gains more than 0.1. Ungated it
     # broke 19 of 40 layouts with this job's value; Algorithm 1 (``{"planner":
@@ -231,41 +176,17 @@ class PipelineConfig:
             "rollout_policy_episodes_per_task",
             "success_region_episodes_per_task",
             "search_episodes_per_task",
-            "world_model_history",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         # before any stage runs, not after the base is trained
         check_success_region_benchmark(self.success_region_episodes_per_task, self.benchmark)
-        if (
-            self.branch_roots_per_task < 0
-            or min(self.branch_episodes_per_task, self.branch_rounds) < 1
-        ):
-            raise ValueError(
-                "branch_roots_per_task must be >= 0, branch_episodes_per_task and "
-                "branch_rounds >= 1"
-            )
-        if self.branch_roots_per_task and self.world_model_success_head != "separate":
-            raise ValueError(
-                "branch_roots_per_task tunes a separate success head: set "
-                "world_model_success_head='separate'"
-            )
         if self.train_threads < 1:
             raise ValueError(f"train_threads must be >= 1, got {self.train_threads}")
         if self.simulator_continuation not in SIMULATOR_CONTINUATIONS:
             raise ValueError(
                 f"simulator_continuation={self.simulator_continuation!r}: choose one of "
                 f"{', '.join(SIMULATOR_CONTINUATIONS)}"
-            )
-        if self.search_rounds < 1:
-            raise ValueError(
-                f"search_rounds must be >= 1, got {self.search_rounds}; "
-                "search_episodes_per_task=0 turns the search's episodes off"
-            )
-        if not 0.0 <= self.rollout_policy_correction_rate <= 1.0:
-            raise ValueError(
-                "rollout_policy_correction_rate must be in [0, 1], got "
-                f"{self.rollout_policy_correction_rate}"
             )
         evaluations = [s for s in self.all_stages() if s.startswith("eval-")]
         unknown = [s for s in self.skip if s not in evaluations or s == "eval-base"]
@@ -295,12 +216,7 @@ class PipelineConfig:
             "train-world-model",
         )
         if self.search_episodes_per_task:
-            for r in range(1, self.search_rounds + 1):
-                suffix = round_suffix(r)
-                learn += (f"collect-search-episodes{suffix}", f"retrain-world-model{suffix}")
-        for r in range(1, self.branch_rounds + 1 if self.branch_roots_per_task else 1):
-            suffix = round_suffix(r)
-            learn += (f"collect-branches{suffix}", f"train-success-head{suffix}")
+            learn += ("collect-search-episodes", "retrain-world-model")
         evaluate = ("eval-base", "eval-reasoner", "eval-reasoner-learned")
         return learn + evaluate + (("eval-reasoner-oracle",) if self.eval_oracle else ())
 
@@ -360,7 +276,6 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
         json.dumps({**dataclasses.asdict(cfg), "out": str(cfg.out)}, indent=2, default=str)
     )
     report: dict = {}
-    committee = committee_folders(out, cfg.world_model_committee)  # checked before any stage
     demos = out / "demos" if cfg.demos is None else Path(cfg.demos)
     if cfg.demos is not None and not (demos / "meta" / "info.json").exists():
         raise FileNotFoundError(
@@ -439,7 +354,7 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
         cfg, base_args, rollouts, out / "rollout-policy", reasoner_args, progress
     )
     imagined = collect_rollout_policy_episodes(
-        cfg, rollout_args, reasoner_args, out / "rollout-policy-episodes", progress
+        cfg, rollout_args, out / "rollout-policy-episodes", progress
     )
     report["collect-rollout-policy-episodes"] = {"out": None if imagined is None else str(imagined)}
     region = collect_success_region(cfg, out / "success-region", progress)
@@ -465,7 +380,6 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
                 out=value,
                 rollouts=(rollouts,),
                 steps=cfg.value_steps,
-                target=cfg.value_target,
             ),
             progress=progress,
         )
@@ -484,12 +398,14 @@ def _run_stages(cfg: PipelineConfig, progress: bool) -> dict:
     # the simulator's branches: continued by the rollout policy or by the base itself
     simulator = {**parts, **simulator_options(cfg.simulator_continuation, rollout_args)}
 
-    learned = [str(world_model), *committee] if committee else str(world_model)
     # the base policy and the reasoners see the same layouts, unseen in the demonstrations
     columns = {
         "eval-base": (cfg.base_policy, base_args),
         "eval-reasoner": ("reasoner", {**simulator, "value": str(value), **reasoner_args}),
-        "eval-reasoner-learned": ("reasoner", {**common, "world_model": learned, **reasoner_args}),
+        "eval-reasoner-learned": (
+            "reasoner",
+            {**common, "world_model": str(world_model), **reasoner_args},
+        ),
     }
     if cfg.eval_oracle:
         columns["eval-reasoner-oracle"] = (

@@ -29,7 +29,7 @@ from vlar_torchrl.benchmarks import get_benchmark
 from .collect import collect
 from .stage_inputs import check_stage_inputs
 
-__all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_episodes_seed"]
+__all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes"]
 
 #: the search's own episodes are on layouts ``seed + 38000`` on: unseen in the
 #: demonstrations (``seed`` on), the base's rollouts (``seed + 30000`` on), the rollout
@@ -37,28 +37,11 @@ __all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_epi
 SEARCH_EPISODES_SEED_OFFSET = 38_000
 
 
-def search_episodes_seed(seed: int, episodes_per_task: int, search_round: int) -> int:
-    """The layout seed of round ``search_round`` (from 1) of the search's episodes: each
-    round seeds its tasks' layouts ``episodes_per_task`` after the round before, a seed
-    no earlier round used.
-
-    Example:
-        >>> search_episodes_seed(0, 15, 1), search_episodes_seed(0, 15, 2)
-        (38000, 38015)
-    """
-    if search_round < 1:
-        raise ValueError(f"search_round counts from 1, got {search_round}")
-    return seed + SEARCH_EPISODES_SEED_OFFSET + (search_round - 1) * episodes_per_task
-
-
-def collect_search_episodes(
-    cfg, reasoner_args: dict, out: Path, progress: bool, search_round: int = 1
-) -> Path | None:
+def collect_search_episodes(cfg, reasoner_args: dict, out: Path, progress: bool) -> Path | None:
     """Collect (or keep) ``cfg.search_episodes_per_task`` episodes per task of the
     ``reasoner`` policy with ``reasoner_args`` (its learned world model among them) into
     ``out``, successes and failures alike; the dataset's folder, or ``None`` when none
-    are asked for. Round ``search_round`` (from 1) takes the layouts after the earlier
-    rounds' (:func:`search_episodes_seed`)."""
+    are asked for. Its layouts are seeds ``cfg.seed + SEARCH_EPISODES_SEED_OFFSET`` on."""
     if cfg.search_episodes_per_task == 0:
         print("[collect-search-episodes] not needed (search_episodes_per_task 0)")
         return None
@@ -93,7 +76,7 @@ def collect_search_episodes(
             reasoner_args,
             missing,
             out,
-            search_episodes_seed(cfg.seed, asked, search_round),
+            cfg.seed + SEARCH_EPISODES_SEED_OFFSET,
             cfg.env_config(),
             append=missing < asked,
         ),

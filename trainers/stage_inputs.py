@@ -32,10 +32,6 @@ def _leaves(options: dict, prefix: str = ""):
         name = f"{prefix}{key}"
         if isinstance(value, dict):
             yield from _leaves(value, prefix=f"{name}.")
-        elif isinstance(value, (list, tuple)) and value and all(_is_folder(v) for v in value):
-            # folders in a list (a committee of world models): each a part
-            for i, folder in enumerate(value):
-                yield f"{name}.{i}", folder, True
         else:
             yield name, value, _is_folder(value)
 
