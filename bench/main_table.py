@@ -1,67 +1,87 @@
 """The main table (the paper's Table I on our benchmark): two base policies, alone and
 with the reasoner on the learned and on the simulator world model.
 
-Stages, each skipped (or resumed) when run again, all under ``--out``:
+Built on the main job's pipeline (:mod:`vlar_torchrl.trainers.pipeline`), at the table's
+size, all under ``--out``:
 
-1. ``demos``: ``--demos-per-task`` scripted demonstrations of every task of ``--suite``
-   (a LeRobot dataset, ``vlar collect``), shared by everything below;
-2. ``act``: LeRobot's ACT trained on them by LeRobot's own trainer (``vlar train
-   lerobot --policy act``, ``--act-steps``);
-3. ``bc`` and ``act-eval``: the main job's pipeline (:mod:`vlar_torchrl.trainers.pipeline`)
-   once per base policy, on the shared demonstrations: the behaviour-cloned visuomotor
-   policy (trained there), then ACT; each fits the prior, trains the progress value and
-   the state world model (on the demonstrations, its base policy's rollouts and the
-   distilled rollout policy's ``--rollout-policy-episodes-per-task`` episodes and the
-   scripted expert's ``--success-region-episodes-per-task`` episodes across the success
-   region's boundary; then
-   again with ``--search-episodes-per-task`` episodes of the reasoner searching with the
-   first model, the pipeline's ``search_episodes_per_task``; 0: no second training;
-   ``--search-rounds`` times, each round searching with the last round's model), and
-   evaluates the base policy, the reasoner on the simulator world model with the learned
-   value, and the reasoner on the learned world model and value, on the same
-   ``--episodes`` layouts per task (seeds ``--seed + 20000`` on), unseen in the
-   demonstrations; the scripted expert is evaluated once, as the reference row;
-4. ``report``: one ``vlar report`` of the seven runs (per task success with 95% Wilson
-   intervals, paired outcomes against each base), and ``main_table.md`` /
-   ``main_table.json``: success per task and overall for every setting.
+1. ``demos``: the pipeline's own ``collect`` stage, shared by both bases;
+2. ``act``: LeRobot's ACT trained on them by LeRobot's own trainer (``--act-steps``);
+3. ``bc`` and ``act-eval``: the pipeline once per base policy (the behaviour-cloned
+   visuomotor policy, trained there, then ACT), on the shared demonstrations, with the
+   same recipe and the same evaluation layouts (seeds ``seed + 20000`` on);
+4. ``report``, ``main_table.md`` / ``main_table.json``: success per task and overall
+   for every setting, paired against each base.
 
-Run the same command with more ``--episodes`` to extend every evaluation with the next
-layouts (the trained parts are kept).
+Every pipeline option is a flag of its own, as ``vlar run`` has it (``--eval-episodes``,
+``--steps.world-model``, ``--evaluations``...); the defaults below are the table's.
+Every stage is reused or refused as the pipeline's are; a rerun with more
+``--eval-episodes`` extends every evaluation with the next layouts.
 
-    python bench/main_table.py --episodes 50 [--out bench_runs/main-table]
-        [--max-steps 300] [--backend process --workers 2]
-        [--reasoner-args '{}'] [--oracle] [--bases bc,act] [--skip eval-reasoner,...]
-
-``--reasoner-args`` sets the reasoner of every column (the pipeline's default: the
-gated horizon search; ``'{}'``: the horizon search at its defaults);
-``--simulator-continuation base`` lets the base itself, on rendered frames, continue
-the simulator columns' branches in place of the distilled rollout policy; ``--oracle``
-adds each base's reasoner on the simulator with the oracle value (the search's ceiling
-there).
-``--bases`` runs some bases only (``bc``, ``act``; ACT is trained only when it runs) and
-``--skip`` leaves evaluation columns out of this run (the pipeline's ``skip``); the same
-command without them adds what they left out, on the same layouts.
-``--world-model-committee FOLDER...`` has each base's learned column ask other world
-models beside the one built here (folders inside the base's run folder, e.g. an
-earlier build moved aside): the committee of BENCHMARKS.md section 1, which around ACT
-took that column from +6.8 to +8.2 points.
+    python bench/main_table.py --eval-episodes 50 [--out bench_runs/main-table]
+        [--bases bc act] [--evaluations eval-base eval-reasoner-oracle ...]
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated, Literal
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from vlar_torchrl.trainers.collect import CollectConfig, collect  # noqa: E402
+import tyro  # noqa: E402
 from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot  # noqa: E402
-from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline  # noqa: E402
+from vlar_torchrl.trainers.pipeline import (  # noqa: E402
+    PipelineConfig,
+    TrainingSteps,
+    run_pipeline,
+)
+from vlar_torchrl.trainers.pipeline_stages import pipeline_stages  # noqa: E402
+from vlar_torchrl.trainers.stage_graph import Stage, plan, record_start  # noqa: E402
 
 from vlar_torchrl.evaluation.report import ReportConfig, write_report  # noqa: E402
 from vlar_torchrl.evaluation.stats import wilson_interval  # noqa: E402
+
+
+def _table_pipeline() -> PipelineConfig:
+    """The pipeline at the table's size (50 demonstrations and 50 layouts per task)."""
+    return PipelineConfig(
+        out=Path("bench_runs/main-table"),
+        demos_per_task=50,
+        eval_episodes=50,
+        steps=TrainingSteps(policy=5000, world_model=10_000),
+        rollouts_per_task=5,
+        rollout_policy_episodes_per_task=25,
+        # 35 measured +5.5 points (26 fixed / 4 broken) where 15 gave +5.2 (27 / 6)
+        # around BC (BENCHMARKS.md)
+        search_episodes_per_task=35,
+    )
+
+
+@dataclass
+class MainTableConfig:
+    """The main table.
+
+    Attributes:
+        pipeline: the pipeline every base runs (its ``out`` is the table's folder; each
+            base runs in a folder of its own inside it).
+        bases: the bases to run, of ``bc`` and ``act`` (ACT is trained only when it runs).
+        act_steps: LeRobot's ACT training steps.
+    """
+
+    pipeline: Annotated[PipelineConfig, tyro.conf.OmitArgPrefixes] = field(
+        default_factory=_table_pipeline
+    )
+    bases: tuple[Literal["bc", "act"], ...] = ("bc", "act")
+    act_steps: int = 3000
+
+    def __post_init__(self):
+        if not self.bases:
+            raise ValueError("bases: choose at least one of bc, act")
+
 
 #: (folder under --out, row label) of the table's columns, in order
 SETTINGS = (
@@ -133,77 +153,57 @@ def main_table(out: Path) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", data
 
 
-def run(args: argparse.Namespace) -> None:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    demos, act = out / "demos", out / "act"
-    (out / "main_table_config.json").write_text(json.dumps(vars(args), indent=2, default=str))
-    if (demos / "meta" / "info.json").exists():
-        print(f"[demos] {demos} exists, skipping")
-    else:
-        info = collect(
-            CollectConfig(
-                suite=args.suite,
-                episodes_per_task=args.demos_per_task,
-                out=demos,
-                seed=0,
-                workers=args.workers,
+def _shared_stages(cfg: MainTableConfig) -> list[Stage]:
+    """The demonstrations (the pipeline's own ``collect`` stage, in the table's folder)
+    and ACT trained on them."""
+    out = Path(cfg.pipeline.out).resolve()
+    demos = pipeline_stages(replace(cfg.pipeline, out=out))[0]
+    stages = [demos]
+    if "act" in cfg.bases:
+        act = TrainLeRobotConfig(
+            policy="act", data=demos.folder, out=out / "act", steps=cfg.act_steps
+        )
+        stages.append(
+            Stage(
+                "train-act",
+                act.out,
+                inputs=(("demos", demos.folder),),
+                options={"act_steps": cfg.act_steps},
+                run=lambda: train_lerobot(act),
             )
         )
-        print(f"[demos] {info['episodes']} episodes, {info['frames']} frames -> {demos}")
-    if "act" not in args.bases:
-        print("[act] not in --bases, not trained")
-    elif (act / "pretrained_model").exists():
-        print(f"[act] {act} exists, skipping")
-    else:
-        info = train_lerobot(
-            TrainLeRobotConfig(policy="act", data=demos, out=act, steps=args.act_steps)
+    return stages
+
+
+def run(cfg: MainTableConfig) -> None:
+    out = Path(cfg.pipeline.out).resolve()
+    shared = _shared_stages(cfg)
+    columns = [  # every base's pipeline, checked before anything runs
+        replace(
+            cfg.pipeline,
+            demos=shared[0].folder,
+            base_policy=policy,
+            base_args=json.dumps(base_args),
+            evaluations=tuple(e for e in cfg.pipeline.evaluations if expert or e != "eval-expert"),
+            out=out / name,
         )
-        print(f"[act] {info.get('seconds', float('nan')):.0f} s -> {act}")
-    common = dict(
-        suite=args.suite,
-        eval_episodes=args.episodes,
-        max_steps=args.max_steps,
-        backend=args.backend,
-        workers=args.workers,
-        demos=demos,
-        policy_steps=args.policy_steps,
-        world_model_steps=args.world_model_steps,
-        rollouts_per_task=args.rollouts_per_task,
-        rollout_policy_episodes_per_task=args.rollout_policy_episodes_per_task,
-        search_episodes_per_task=args.search_episodes_per_task,
-        success_region_episodes_per_task=args.success_region_episodes_per_task,
-        search_rounds=args.search_rounds,
-        world_model_success_weight=args.world_model_success_weight,
-        world_model_lr_schedule=args.world_model_lr_schedule,
-        world_model_success_head=args.world_model_success_head,
-        world_model_history=args.world_model_history,
-        world_model_linear_skip=args.world_model_linear_skip,
-        world_model_committee=tuple(args.world_model_committee),
-        branch_roots_per_task=args.branch_roots_per_task,
-        branch_episodes_per_task=args.branch_episodes_per_task,
-        branch_rounds=args.branch_rounds,
-        reasoner_args=args.reasoner_args,
-        simulator_continuation=args.simulator_continuation,
-        eval_oracle=args.oracle,
-        skip=tuple(args.skip),
+        for name, policy, base_args, expert in (
+            ("bc", "visuomotor", {}, True),
+            ("act-eval", "lerobot", {"path": str(out / "act")}, False),
+        )
+        if name.removesuffix("-eval") in cfg.bases
+    ]
+    for stage, action in plan(shared, out):
+        if action == "run":
+            record_start(out, stage)
+            stage.run()
+        print(f"[{stage.name}] {'made' if action == 'run' else 'reused'} {stage.folder}")
+    (out / "main_table_config.json").write_text(
+        json.dumps(dataclasses.asdict(cfg), indent=2, default=str)
     )
-    for name, policy, base_args, expert in (
-        ("bc", "visuomotor", {}, True),
-        ("act-eval", "lerobot", {"path": str(act)}, False),
-    ):
-        if name.removesuffix("-eval") not in args.bases:
-            continue
-        print(f"[{name}] the pipeline around {policy}")
-        run_pipeline(
-            PipelineConfig(
-                **common,
-                base_policy=policy,
-                base_args=json.dumps(base_args),
-                eval_expert=expert,
-                out=out / name,
-            )
-        )
+    for pipeline in columns:
+        print(f"[{pipeline.out.name}] the pipeline around {pipeline.base_policy}")
+        run_pipeline(pipeline)
     settings = [(f, label) for f, label in SETTINGS if (out / f / "results.json").exists()]
     write_report(
         ReportConfig(
@@ -222,148 +222,5 @@ def run(args: argparse.Namespace) -> None:
     print(f"[report] {out / 'report' / 'report.md'}")
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    defaults = PipelineConfig()
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="bench_runs/main-table")
-    p.add_argument("--suite", default="mw-dev")
-    p.add_argument("--episodes", type=int, default=50, help="evaluation layouts per task")
-    p.add_argument("--demos-per-task", type=int, default=50)
-    p.add_argument("--act-steps", type=int, default=3000)
-    p.add_argument("--policy-steps", type=int, default=5000, help="BC steps")
-    p.add_argument("--world-model-steps", type=int, default=10_000)
-    p.add_argument("--rollouts-per-task", type=int, default=5)
-    p.add_argument(
-        "--rollout-policy-episodes-per-task",
-        type=int,
-        default=25,
-        help="the rollout policy's episodes per task, for the world model",
-    )
-    p.add_argument(
-        "--search-episodes-per-task",
-        type=int,
-        # 35 (15, then 20 more) measured +5.5 points (26 fixed / 4 broken) where 15 gave
-        # +5.2 (27 / 6) around BC (BENCHMARKS.md section 1)
-        default=35,
-        help="the reasoner's own episodes per task (learned world model), for the world "
-        "model's second training (the pipeline's search_episodes_per_task)",
-    )
-    p.add_argument(
-        "--success-region-episodes-per-task",
-        type=int,
-        # 25 took the development layouts around BC from 42 to 52 of 80 (14 fixed / 1
-        # broken) with the same search episodes (BENCHMARKS.md section 5)
-        default=25,
-        help="the scripted expert's episodes per task across the success region's "
-        "boundary, for the world model (the pipeline's success_region_episodes_per_task)",
-    )
-    p.add_argument(
-        "--world-model-success-weight",
-        type=float,
-        default=defaults.world_model_success_weight,
-        help="weight of a successful step in the world model's success loss (the "
-        "pipeline's world_model_success_weight)",
-    )
-    p.add_argument(
-        "--world-model-lr-schedule",
-        choices=["constant", "cosine"],
-        default=defaults.world_model_lr_schedule,
-        help="the world model's learning-rate schedule (the pipeline's world_model_lr_schedule)",
-    )
-    p.add_argument(
-        "--world-model-success-head",
-        choices=["shared", "separate"],
-        default=defaults.world_model_success_head,
-        help="the world model's success head (the pipeline's world_model_success_head)",
-    )
-    p.add_argument(
-        "--world-model-history",
-        type=int,
-        default=defaults.world_model_history,
-        help="previous (state, action) pairs the world model reads (world_model_history)",
-    )
-    p.add_argument(
-        "--world-model-linear-skip",
-        action="store_true",
-        help="a linear path beside the world model's MLP (world_model_linear_skip)",
-    )
-    p.add_argument(
-        "--world-model-committee",
-        nargs="*",
-        default=[],
-        help="world-model folders of earlier runs (relative to each base's run folder) the "
-        "learned column asks beside the model built here (world_model_committee)",
-    )
-    p.add_argument(
-        "--branch-roots-per-task",
-        type=int,
-        default=defaults.branch_roots_per_task,
-        help="states per task from which the world model's own branches are replayed in "
-        "the simulator to tune its success head (the pipeline's branch_roots_per_task; 0: "
-        "off)",
-    )
-    p.add_argument(
-        "--branch-episodes-per-task",
-        type=int,
-        default=defaults.branch_episodes_per_task,
-        help="ACT's or BC's episodes per task whose failures give those states (the "
-        "pipeline's branch_episodes_per_task)",
-    )
-    p.add_argument(
-        "--branch-rounds",
-        type=int,
-        default=defaults.branch_rounds,
-        help="rounds of that tuning: each later one replays branches from where the "
-        "reasoner with the last tuned model still fails (the pipeline's branch_rounds)",
-    )
-    p.add_argument(
-        "--search-rounds",
-        type=int,
-        default=1,
-        help="times the reasoner's episodes are collected and the world model trained "
-        "again, each round searching with the last round's model (the pipeline's "
-        "search_rounds)",
-    )
-    p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--backend", default=defaults.backend, choices=("serial", "process", "ray"))
-    p.add_argument("--workers", type=int, default=defaults.workers)
-    p.add_argument(
-        "--reasoner-args",
-        default=defaults.reasoner_args,
-        help="the reasoner's options, a JSON object (the pipeline's reasoner_args)",
-    )
-    p.add_argument(
-        "--simulator-continuation",
-        default=defaults.simulator_continuation,
-        choices=("rollout-policy", "base"),
-        help="who continues the simulator columns' branches after a correction: the "
-        "distilled rollout policy, or the base itself on rendered frames (the pipeline's "
-        "simulator_continuation)",
-    )
-    p.add_argument(
-        "--oracle",
-        action="store_true",
-        help="also run each base's reasoner on the simulator with the oracle value",
-    )
-    p.add_argument("--bases", default="bc,act", help="the bases to run, of bc,act")
-    p.add_argument(
-        "--skip",
-        default="",
-        help="evaluation columns left out of this run, e.g. eval-expert,eval-reasoner",
-    )
-    args = p.parse_args(argv)
-    args.bases = [b for b in args.bases.split(",") if b]
-    args.skip = [s for s in args.skip.split(",") if s]
-    if not args.bases or set(args.bases) - {"bc", "act"}:
-        p.error(f"--bases {','.join(args.bases)}: choose among bc,act")
-    try:
-        PipelineConfig(skip=tuple(args.skip), eval_oracle=args.oracle)
-    except ValueError as err:
-        p.error(f"--skip: {err}")
-    if args.episodes < 1 or args.demos_per_task < 1:
-        p.error("--episodes and --demos-per-task must be >= 1")
-    return args
-
-
 if __name__ == "__main__":
-    run(parse_args())
+    run(tyro.cli(MainTableConfig, description=__doc__.split("\n\n")[0]))

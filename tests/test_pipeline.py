@@ -1,4 +1,5 @@
-"""The main job's pipeline end to end, on a tiny configuration."""
+"""The main job's pipeline end to end, on a tiny configuration: one run, whose stages the
+tests below read, reuse, and change."""
 
 from __future__ import annotations
 
@@ -11,37 +12,51 @@ from pathlib import Path
 
 import pytest
 import torch
-from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
+from vlar_torchrl.trainers.pipeline import Compute, PipelineConfig, TrainingSteps, run_pipeline
+from vlar_torchrl.trainers.pipeline_stages import SEEDS, pipeline_stages
+from vlar_torchrl.trainers.stage_graph import StaleStageError
 
-from vlar_torchrl.data import dataset_episodes, read_columns
+from vlar_torchrl.data import read_columns
 from vlar_torchrl.policies.visuomotor import VisuomotorPolicy
 
+TINY = dict(
+    suite="reach",
+    demos_per_task=2,
+    eval_episodes=1,
+    max_steps=30,
+    rollouts_per_task=2,  # one held out by the rollout policy's training
+    rollout_policy_episodes_per_task=2,
+    success_region_episodes_per_task=1,
+    search_episodes_per_task=1,
+    steps=TrainingSteps(policy=30, value=50, world_model=50, rollout_policy=30),
+    compute=Compute(num_envs=1, workers=1, backend="serial", train_threads=1),
+    # the horizon search, tiny: the visuomotor base reads images no world model here
+    # renders, so a state policy distilled from its rollouts acts in its place
+    reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
+)
 
-def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsys):
-    cfg = PipelineConfig(
-        suite="reach",
-        demos_per_task=2,
-        eval_episodes=1,
-        num_envs=1,
-        policy_steps=30,
-        rollouts_per_task=2,  # one held out by the rollout policy's training
-        value_steps=50,
-        world_model_steps=50,
-        max_steps=30,
-        rollout_policy_steps=30,
-        rollout_policy_episodes_per_task=2,
-        rollout_policy_correction_rate=0.5,
-        success_region_episodes_per_task=1,
-        search_episodes_per_task=0,  # the second run below collects them
-        # the horizon search, tiny: the visuomotor base reads images no world model here
-        # renders, so a state policy distilled from its rollouts acts in its place
-        reasoner_args=json.dumps({"horizon": {"horizon": 2, "continuation": 2, "num_children": 2}}),
-        out=tmp_path / "main",
-    )
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One finished run of every default stage: its config, folder and report."""
+    cfg = PipelineConfig(**TINY, out=tmp_path_factory.mktemp("pipeline") / "main")
     threads = torch.get_num_threads()
     report = run_pipeline(cfg, progress=False)
     assert torch.get_num_threads() == threads  # train_threads only while it runs
-    out = tmp_path / "main"
+    return cfg, Path(cfg.out), report
+
+
+def _files(folder: Path) -> dict:
+    return {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+def _policy_args(out: Path, stage: str) -> dict:
+    config = json.loads((out / stage / "results.json").read_text())["config"]
+    return json.loads(config["policy_args"])
+
+
+def test_every_stage_makes_its_part(run):
+    cfg, out, report = run
     policy = VisuomotorPolicy.from_pretrained(out / "policy")
     assert policy.config.instructions == ["Reach a goal position"]
     rollouts = read_columns(out / "rollouts", ["action"])
@@ -52,224 +67,218 @@ def test_pipeline_runs_every_stage_and_skips_them_when_run_again(tmp_path, capsy
         assert result["overall"]["episodes"] == 1
         assert result["env_used"]["render"] is True  # the visuomotor base needs images
         assert report[stage] == result["overall"]
-    args = json.loads(
-        json.loads((out / "eval-reasoner-learned" / "results.json").read_text())["config"][
-            "policy_args"
-        ]
-    )
-    assert args["world_model"] == str(out / "world-model") and args["base"] == "visuomotor"
-    assert args["rollout_policy_args"] == {"path": str(out / "rollout-policy")}
+    learned = _policy_args(out, "eval-reasoner-learned")
+    # the model trained again with the search's own episodes, named for what it is
+    assert learned["world_model"] == str(out / "world-model-retrained")
+    assert learned["base"] == "visuomotor" and learned["value"] == str(out / "value")
+    assert learned["rollout_policy_args"] == {"path": str(out / "rollout-policy")}
+    simulator = _policy_args(out, "eval-reasoner")
+    assert "world_model" not in simulator and simulator["rollout_policy"] == "visuomotor"
     distilled = VisuomotorPolicy.from_pretrained(out / "rollout-policy")
     assert not distilled.config.use_image and ("observation", "image") not in distilled.in_keys
     # the rollout policy's own episodes, collected without rendering, train the world model
-    imagined = read_columns(out / "rollout-policy-episodes", ["action"])
-    assert imagined["episode_index"].unique().numel() == 2
     info = json.loads((out / "rollout-policy-episodes" / "meta" / "info.json").read_text())
     assert "observation.image" not in info["features"]
-    # with the search's own held corrections: its scale, H = 2 of every H + R = 4 steps
-    collected = json.loads(
-        (out / "rollout-policy-episodes" / "vlar" / "collect-000.json").read_text()
-    )
-    assert collected["config"]["policy"] == "held-correction"
-    held = json.loads(collected["config"]["policy_args"])
-    assert held["policy_args"] == {"path": str(out / "rollout-policy")}
-    assert (held["hold"], held["period"], held["rate"], held["scale"]) == (2, 4, 0.5, 0.5)
-    trained_on = json.loads((out / "world-model" / "train_world_model_config.json").read_text())
-    names = ("demos", "rollouts", "rollout-policy-episodes", "success-region")
-    assert trained_on["data"] == [str(out / name) for name in names]
-    # the expert's episodes across the success region, without rendering
+
+    def trained_on(name):
+        return json.loads((out / name / "train_world_model_config.json").read_text())["data"]
+
+    names = ["demos", "rollouts", "rollout-policy-episodes", "success-region"]
+    assert trained_on("world-model") == [str(out / n) for n in names]
+    assert trained_on("world-model-retrained") == [
+        str(out / n) for n in names + ["search-episodes"]
+    ]
+    # the expert across the success region, without rendering, past its first success
     region = json.loads((out / "success-region" / "vlar" / "collect-000.json").read_text())
     assert region["config"]["policy"] == "held-correction"
     assert region["config"]["env"]["render"] is False
-    assert json.loads(region["config"]["policy_args"])["policy"] == "expert"
-    assert trained_on["per_task"] is True  # conditioned on the task
-    # every evaluation, the expert's reference row included, ran the same layouts
-    stages = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
-    seeds = {json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in stages}
-    assert len(seeds) == 1
+    assert region["config"]["env"]["steps_after_success"] == 40
+    # the reasoner's own episodes, searched with the first model, on layouts of their own
+    searched = json.loads((out / "search-episodes" / "vlar" / "collect-000.json").read_text())
+    assert searched["config"]["policy"] == "reasoner"
+    assert json.loads(searched["config"]["policy_args"])["world_model"] == str(out / "world-model")
+    # every stage's layouts from the one table of seeds; every evaluation on the same ones
+    for stage, folder in (
+        ("collect-search-episodes", "search-episodes"),
+        ("collect-success-region", "success-region"),
+        ("collect-rollouts", "rollouts"),
+    ):
+        saved = json.loads((out / folder / "vlar" / "collect-000.json").read_text())
+        assert saved["config"]["seed"] == cfg.seed + SEEDS[stage]
+    evaluations = ("eval-expert", "eval-base", "eval-reasoner", "eval-reasoner-learned")
+    seeds = {
+        json.loads((out / s / "results.json").read_text())["config"]["seed"] for s in evaluations
+    }
+    assert seeds == {cfg.seed + SEEDS["eval"]}
     table = (out / "comparison.txt").read_text()
     assert "simulator+value" in table and "learned wm+value" in table
-    markdown = (out / "report" / "report.md").read_text()
+    assert "eval-reasoner-learned vs base, paired by layout" in table
     assert report["report"] == str(out / "report" / "report.md")
-    assert "simulator+value" in markdown and (out / "report" / "success_by_task.png").is_file()
-    meta = json.loads((out / "value" / "config.json").read_text())
-    assert meta["metrics"]["rollouts"]["episodes"] == 2
-    capsys.readouterr()
-    again = run_pipeline(cfg, progress=False)
-    printed = capsys.readouterr().out
-    lines = printed.splitlines()
-    for stage in (
-        "collect",
-        "train-policy",
-        "collect-rollouts",
-        "train-rollout-policy",
-        "collect-rollout-policy-episodes",
-        "collect-success-region",
-        "fit-prior",
-        "train-value",
-        "train-world-model",
-    ):
-        assert any(x.startswith(f"[{stage}]") and x.endswith("exists, skipping") for x in lines)
-    assert again["eval-base"] == report["eval-base"]
-    # the base itself continuing the simulator's branches, on the frames it renders: the
-    # simulator column's folder of the rollout policy's continuation is not resumed
-    by_base = replace(cfg, simulator_continuation="base", skip=("eval-reasoner-learned",))
-    with pytest.raises(FileExistsError, match="rollout_policy_args.path .* is no longer among"):
-        run_pipeline(by_base, progress=False)
-    shutil.move(out / "eval-reasoner", tmp_path / "eval-reasoner-rollout-policy")
-    run_pipeline(by_base, progress=False)
-    simulator = json.loads((out / "eval-reasoner" / "results.json").read_text())["config"]
-    simulator = json.loads(simulator["policy_args"])
-    assert simulator["imagine_frames"] is True and "rollout_policy" not in simulator
-    assert "world_model" not in simulator  # the simulator, the reasoner's default
-    assert (simulator["base"], simulator["value"]) == ("visuomotor", str(out / "value"))
-    with pytest.raises(ValueError, match="simulator_continuation='nope': choose one of"):
-        replace(cfg, simulator_continuation="nope")
-    # a world model trained on other data is not silently reused: the run names it
-    with pytest.raises(FileExistsError, match="world-model was trained on .*move"):
-        run_pipeline(replace(cfg, rollout_policy_episodes_per_task=0), progress=False)
-    # nor one trained task-blind (as before the option) where this run's is per task
-    saved = out / "world-model" / "train_world_model_config.json"
-    saved.write_text(json.dumps({k: v for k, v in trained_on.items() if k != "per_task"}))
-    with pytest.raises(FileExistsError, match="trained task-blind"):
-        run_pipeline(cfg, progress=False)
-    saved.write_text(json.dumps(trained_on))
-    # nor one whose success loss weighed successes otherwise
-    with pytest.raises(FileExistsError, match="trained with success_weight 1.0.*with 5.0"):
-        run_pipeline(replace(cfg, world_model_success_weight=5.0), progress=False)
-    # or another learning-rate schedule (a model saved before the option: "constant")
-    with pytest.raises(FileExistsError, match="trained with lr_schedule constant.*with cosine"):
-        run_pipeline(replace(cfg, world_model_lr_schedule="cosine"), progress=False)
-    # or another success head (a model saved before the option: "shared")
-    with pytest.raises(FileExistsError, match="model.success_head shared.*with separate"):
-        run_pipeline(replace(cfg, world_model_success_head="separate"), progress=False)
-    # or one that reads no history where this run's reads the previous pairs
-    with pytest.raises(FileExistsError, match="model.history 0.*with 2"):
-        run_pipeline(replace(cfg, world_model_history=2), progress=False)
-    with pytest.raises(ValueError, match="world_model_history must be >= 0"):
-        replace(cfg, world_model_history=-1)
-    # a committee: the learned column asks another run's model beside this run's
-    with pytest.raises(FileNotFoundError, match="world_model_committee names .*nowhere"):
-        run_pipeline(replace(cfg, world_model_committee=("nowhere",)), progress=False)
-    shutil.copytree(out / "world-model", out / "world-model-other")
-    asked = replace(
-        cfg, world_model_committee=(Path("world-model-other"),), skip=("eval-reasoner",)
+    assert (out / "report" / "success_by_task.png").is_file()
+    assert (
+        json.loads((out / "value" / "config.json").read_text())["metrics"]["rollouts"]["episodes"]
+        == 2
     )
-    with pytest.raises(FileExistsError, match="world_model.0 .* is new to this run's options"):
-        run_pipeline(asked, progress=False)  # the column of one model is not resumed
-    shutil.move(out / "eval-reasoner-learned", tmp_path / "eval-reasoner-learned-alone")
-    run_pipeline(asked, progress=False)
-    learned = json.loads((out / "eval-reasoner-learned" / "results.json").read_text())
-    members = json.loads(learned["config"]["policy_args"])["world_model"]
-    assert members == [str(out / "world-model"), str(out / "world-model-other")]
-    shutil.rmtree(out / "eval-reasoner-learned")
-    shutil.move(tmp_path / "eval-reasoner-learned-alone", out / "eval-reasoner-learned")
+    # every stage recorded what made it
+    records = {p.stem for p in (out / "stages").glob("*.json")}
+    assert records == {s.name for s in pipeline_stages(cfg)}
 
-    # a second run on the first one's demonstrations (one dataset for several base
-    # policies), without the expert's reference row, with the oracle column run first:
-    # the other two reasoner columns are skipped, then added by a run without skip
-    second = tmp_path / "second"
-    shared = replace(
+
+def test_a_finished_run_is_reused_whole_however_its_folder_is_named(run, capsys, monkeypatch):
+    cfg, out, report = run
+    before = (out / "pipeline.json").read_text()
+    monkeypatch.chdir(out.parent)
+    capsys.readouterr()
+    again = run_pipeline(replace(cfg, out=Path(out.name)), progress=False)  # relative now
+    lines = capsys.readouterr().out.splitlines()
+    for stage in pipeline_stages(cfg):
+        if not stage.name.startswith("eval-"):
+            assert f"[{stage.name}] reused {stage.folder} (same options and inputs)" in lines
+    assert again["eval-base"] == report["eval-base"]  # resumed: nothing to add
+    assert json.loads((out / "pipeline.json").read_text())["seed"] == json.loads(before)["seed"]
+
+
+@pytest.mark.parametrize(
+    "change, stage, said",
+    [
+        (
+            {"steps": TrainingSteps(policy=30, value=60, world_model=50, rollout_policy=30)},
+            "train-value",
+            "steps.value was 50, is now 60",
+        ),
+        ({"rollouts_per_task": 3}, "collect-rollouts", "rollouts_per_task was 2, is now 3"),
+        ({"demos_per_task": 3}, "collect", "demos_per_task was 2, is now 3"),
+        (
+            {"simulator_continuation": "base"},
+            "eval-reasoner",
+            "simulator_continuation was 'rollout-policy', is now 'base'",
+        ),
+        ({"seed": 1}, "collect", "seed was 0, is now 1"),
+    ],
+)
+def test_a_changed_option_is_refused_before_anything_is_written(run, change, stage, said):
+    cfg, out, _ = run
+    before = _files(out)
+    with pytest.raises(StaleStageError) as err:
+        run_pipeline(replace(cfg, **change), progress=False)
+    message = str(err.value)
+    assert message.startswith(f"[{stage}]") and said in message
+    assert "move these folders aside" in message
+    assert _files(out) == before  # nothing written, nothing deleted: pipeline.json either
+
+
+def test_a_changed_early_stage_names_every_folder_made_from_it(run):
+    cfg, out, _ = run
+    with pytest.raises(StaleStageError) as err:
+        run_pipeline(replace(cfg, rollouts_per_task=3), progress=False)
+    folders = str(err.value).split("make them again: ")[1].split(", ")
+    made_from_rollouts = [
+        "rollouts",
+        "rollout-policy",
+        "rollout-policy-episodes",
+        "value",
+        "world-model",
+        "search-episodes",
+        "world-model-retrained",
+        "eval-reasoner",
+        "eval-reasoner-learned",
+    ]
+    assert folders == [str(out / name) for name in made_from_rollouts]
+
+
+def test_a_part_made_again_refuses_what_was_made_from_the_old_one(run, tmp_path):
+    cfg, out, _ = run
+    copy = tmp_path / "main"
+    shutil.copytree(out, copy)
+    moved = replace(cfg, out=copy)
+    with pytest.raises(StaleStageError, match="stages/train-value.json"):
+        (copy / "stages" / "train-value.json").rename(tmp_path / "record.json")
+        run_pipeline(moved, progress=False)  # a folder whose record is gone
+    (tmp_path / "record.json").rename(copy / "stages" / "train-value.json")
+    shutil.move(copy / "value", tmp_path / "old-value")
+    with pytest.raises(StaleStageError, match=r"\[collect-search-episodes\] .*value .* made again"):
+        run_pipeline(moved, progress=False)
+    assert not (copy / "value").exists()  # refused before the value was trained again
+
+
+def test_a_second_run_shares_the_demonstrations_and_adds_columns_later(run, tmp_path):
+    cfg, out, _ = run
+    second = replace(
         cfg,
         demos=out / "demos",
-        eval_expert=False,
-        base_policy="drifting-expert",
-        out=second,
-        eval_oracle=True,
-        skip=("eval-reasoner", "eval-reasoner-learned"),
-        search_episodes_per_task=1,  # the search's own episodes train the world model too
-        search_rounds=2,  # twice: the second round searches with the first round's model
+        base_policy="drifting-expert",  # reads the state: no policy or rollout policy
+        out=tmp_path / "second",
+        success_region_episodes_per_task=0,
+        search_episodes_per_task=0,
+        evaluations=("eval-reasoner-oracle", "eval-base"),  # in the pipeline's order
     )
-    assert shared.stages[-2:] == ("eval-base", "eval-reasoner-oracle")
-    assert "collect-search-episodes" in shared.stages and "retrain-world-model" in shared.stages
-    assert "retrain-world-model" not in cfg.stages
-    assert "collect-search-episodes-round-2" in shared.stages
-    assert "collect-search-episodes-round-2" not in replace(shared, search_rounds=1).stages
-    assert cfg.stages[-1] != shared.stages[-1]
-    first = run_pipeline(shared, progress=False)
-    assert not (second / "eval-reasoner").exists() and "eval-reasoner-learned" not in first
-    oracle_first = json.loads((second / "eval-reasoner-oracle" / "results.json").read_text())
-    result = run_pipeline(replace(shared, skip=()), progress=False)
-    assert (second / "eval-reasoner" / "results.json").is_file()
-    assert (second / "eval-reasoner-learned" / "results.json").is_file()
-    assert not (second / "demos").exists() and not (second / "eval-expert").exists()
-    # the reasoner's own episode, searched with the first world model, on layouts of its own
-    searched = json.loads((second / "search-episodes" / "vlar" / "collect-000.json").read_text())
-    assert searched["config"]["policy"] == "reasoner" and searched["config"]["seed"] == 38000
-    assert json.loads(searched["config"]["policy_args"])["world_model"] == str(
-        second / "world-model-first"
-    )
-    assert read_columns(second / "search-episodes", ["action"])["episode_index"].numel() == 30
-    # the second round: the reasoner searching with the model the first round trained, on
-    # layouts of its own, and the last model trained on both rounds' episodes
-    round_two = json.loads(
-        (second / "search-episodes-round-2" / "vlar" / "collect-000.json").read_text()
-    )
-    assert round_two["config"]["seed"] == 38001
-    assert json.loads(round_two["config"]["policy_args"])["world_model"] == str(
-        second / "world-model-round-1"
-    )
+    assert second.evaluations == ("eval-base", "eval-reasoner-oracle")
+    first = run_pipeline(second, progress=False)
+    assert not (tmp_path / "second" / "demos").exists()
+    assert not (tmp_path / "second" / "eval-expert").exists() and "eval-reasoner" not in first
+    oracle = _policy_args(tmp_path / "second", "eval-reasoner-oracle")
+    assert oracle["value"] == "oracle" and "world_model" not in oracle
+    assert "paired eval-reasoner-oracle" in first
+    # a later run with another column adds it on the same layouts, the rest reused
+    more = run_pipeline(replace(second, evaluations=("eval-base", "eval-reasoner")), progress=False)
+    assert more["train-value"] == {"out": str(tmp_path / "second" / "value"), "reused": True}
+    assert more["eval-base"] == first["eval-base"]
+    assert (tmp_path / "second" / "eval-reasoner" / "results.json").is_file()
+    # the shared demonstrations are an input: rewritten, they are not silently reused
+    record = json.loads((tmp_path / "second" / "stages" / "fit-prior.json").read_text())
+    assert record["inputs"]["demos"]["path"] == str(out / "demos")
+    with pytest.raises(FileNotFoundError, match=r"\[collect\] .*nothing does not exist"):
+        run_pipeline(replace(second, demos=tmp_path / "nothing"), progress=False)
 
-    def data_of(name):
-        return json.loads((second / name / "train_world_model_config.json").read_text())["data"]
 
-    first_data = data_of("world-model-first")
-    rounds = [str(second / "search-episodes"), str(second / "search-episodes-round-2")]
-    assert data_of("world-model-round-1") == [*first_data, rounds[0]]
-    assert data_of("world-model") == [*first_data, *rounds]
-    learned = json.loads((second / "eval-reasoner-learned" / "results.json").read_text())
-    learned_args = json.loads(learned["config"]["policy_args"])
-    assert learned_args["world_model"] == str(second / "world-model")
-    assert "eval-expert" not in result and result["eval-base"]["episodes"] == 1
-    oracle = json.loads((second / "eval-reasoner-oracle" / "results.json").read_text())
-    oracle_args = json.loads(oracle["config"]["policy_args"])
-    assert oracle_args["value"] == "oracle" and "world_model" not in oracle_args
-    assert result["eval-reasoner-oracle"] == oracle["overall"] == oracle_first["overall"]
-    assert "paired eval-reasoner-oracle" in result
-    assert "simulator+oracle" in (second / "report" / "report.md").read_text()
-    assert str(out / "demos") in (second / "prior" / "fit_prior_config.json").read_text()
-    # asked for more of the search's episodes, the run adds the next layouts to the
-    # dataset, and the model trained on fewer is not silently reused
-    more = replace(shared, skip=(), search_episodes_per_task=2)
-    with pytest.raises(FileExistsError, match="trained on 1 episodes of .*which holds 2 now"):
-        run_pipeline(more, progress=False)
-    grown = read_columns(second / "search-episodes", ["episode_seed"])
-    assert dataset_episodes(second / "search-episodes") == 2
-    assert grown["episode_index"].unique().numel() == 2
-    assert grown["episode_seed"].unique().numel() == 2  # a new layout
-    # moved aside, the model is trained again; the second round's episodes were searched
-    # with the old one, and are not topped up (or reused) with the new one's
-    shutil.move(second / "world-model-round-1", tmp_path / "stale-round-1")
-    with pytest.raises(FileExistsError, match=r"collect-search-episodes-round-2\] .*world_model"):
-        run_pipeline(more, progress=False)
-    assert (second / "world-model-round-1" / "model.safetensors").is_file()
-    with pytest.raises(ValueError, match="search_episodes_per_task must be >= 0"):
-        replace(cfg, search_episodes_per_task=-1)
-    with pytest.raises(ValueError, match="search_rounds must be >= 1"):
-        replace(cfg, search_rounds=0)
-    with pytest.raises(ValueError, match="train_threads must be >= 1"):
-        replace(cfg, train_threads=0)
-    with pytest.raises(ValueError, match="rollout_policy_correction_rate must be in"):
-        replace(cfg, rollout_policy_correction_rate=1.5)
-    with pytest.raises(ValueError, match="eval-base.*cannot be skipped"):
-        replace(cfg, skip=("eval-base",))
-    with pytest.raises(ValueError, match="eval-reasoner-oracle.*cannot be skipped"):
-        replace(cfg, skip=("eval-reasoner-oracle",))  # not a column of this config
-    with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
-        run_pipeline(replace(cfg, demos=tmp_path / "nothing", out=tmp_path / "x"), progress=False)
+def test_the_options_are_checked_before_anything_is_written(tmp_path, capsys):
+    from vlar_torchrl.cli import main
+
+    out = tmp_path / "run"
+    for argv, said in (
+        (["--eval-episodes", "0"], "eval_episodes must be >= 1"),
+        (["--suite", "not-a-task"], "not-a-task"),
+        (["--reasoner-args", '{"horizon": {"horizn": 2}}'], "horizn"),
+        (["--evaluations", "eval-reasoner"], "eval-base among them"),
+    ):
+        try:  # tyro's exit for a config it cannot build, or the run's own exit status
+            code = main(["run", "--out", str(out), *argv])
+        except SystemExit as exit_info:
+            code = exit_info.code
+        assert code == 2, argv
+        err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+        assert said in err, (argv, err)
+        assert not out.exists()
+
+
+def test_every_pipeline_option_has_its_own_help_entry():
+    # tyro reads `vlar run --help` from the Attributes sections; a field without an entry
+    # of its own there shows a stray comment or nothing at all
+    for config in (PipelineConfig, TrainingSteps, Compute):
+        missing = [
+            f.name
+            for f in dataclasses.fields(config)
+            if not re.search(rf"^ {{8}}{f.name}:", config.__doc__, re.M)
+        ]
+        assert not missing, f"{config.__name__}'s Attributes lack entries for {missing}"
+    assert len(dataclasses.fields(PipelineConfig)) <= 20
 
 
 def test_the_bases_that_see_the_camera_get_a_rollout_policy():
     # neither world model renders, so under the horizon search a base that reads the
     # camera (the visuomotor BC, LeRobot's ACT) needs a distilled state policy inside it
-    from vlar_torchrl.trainers.imagination import reads_frames
+    from vlar_torchrl.trainers.look_ahead import reads_frames
 
     assert reads_frames("visuomotor", {"path": "x"}) and reads_frames("lerobot", {"path": "x"})
     assert not reads_frames("drifting-expert", {}) and not reads_frames("expert", {})
+    names = [s.name for s in pipeline_stages(PipelineConfig(base_policy="drifting-expert"))]
+    assert "train-rollout-policy" not in names and "train-policy" not in names
+    paper = PipelineConfig(reasoner_args='{"planner": "paper"}')
+    assert "train-rollout-policy" not in [s.name for s in pipeline_stages(paper)]
 
 
 def test_the_simulator_branches_are_continued_by_the_rollout_policy_or_the_base():
-    from vlar_torchrl.trainers.imagination import rollout_policy_options, simulator_options
+    from vlar_torchrl.trainers.look_ahead import rollout_policy_options, simulator_options
 
     distilled = rollout_policy_options("runs/x/rollout-policy")
     assert simulator_options("rollout-policy", distilled) == distilled
@@ -279,58 +288,12 @@ def test_the_simulator_branches_are_continued_by_the_rollout_policy_or_the_base(
     assert simulator_options("base", {}) == {} == simulator_options("rollout-policy", {})
     with pytest.raises(ValueError, match="unknown simulator continuation 'expert'"):
         simulator_options("expert", distilled)
-
-
-def test_search_episodes_need_a_learned_world_model(tmp_path):
-    from types import SimpleNamespace
-
-    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
-
-    none = SimpleNamespace(search_episodes_per_task=0)
-    assert collect_search_episodes(none, {}, tmp_path / "s", progress=False) is None
-    some = SimpleNamespace(search_episodes_per_task=2)
-    with pytest.raises(ValueError, match="name no world_model"):
-        collect_search_episodes(some, {"prior": "p"}, tmp_path / "s", progress=False)
-    assert not (tmp_path / "s").exists()
-
-
-def test_each_round_of_search_episodes_takes_new_layouts():
-    from vlar_torchrl.trainers.search_episodes import search_episodes_seed
-
-    seeds = [search_episodes_seed(7, 15, r) for r in (1, 2, 3)]
-    assert seeds == [38007, 38022, 38037]
-    with pytest.raises(ValueError, match="counts from 1"):
-        search_episodes_seed(7, 15, 0)
-
-
-def test_search_episodes_of_other_counts_are_refused(tmp_path):
-    from types import SimpleNamespace
-
-    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
-
-    out = tmp_path / "search-episodes"
-    (out / "meta").mkdir(parents=True)
-    (out / "meta" / "info.json").write_text(json.dumps({"total_episodes": 3}))
-    (out / "vlar").mkdir()
-    tasks = [{"task": "reach-v3", "episodes": 2}, {"task": "push-v3", "episodes": 1}]
-    (out / "vlar" / "collect-000.json").write_text(json.dumps({"tasks": tasks}))
-    cfg = SimpleNamespace(search_episodes_per_task=2, benchmark="metaworld", suite="reach,push")
-    args = {"world_model": "w"}
-    with pytest.raises(FileExistsError, match="holds .*'push-v3': 1.*asks for 2"):
-        collect_search_episodes(cfg, args, out, progress=False)
-    one_task = SimpleNamespace(search_episodes_per_task=2, benchmark="metaworld", suite="reach")
-    with pytest.raises(FileExistsError, match="move .* aside"):  # push's are not asked for
-        collect_search_episodes(one_task, args, out, progress=False)
-    tasks[1]["episodes"] = 2
-    (out / "vlar" / "collect-000.json").write_text(json.dumps({"tasks": tasks}))
-    assert collect_search_episodes(cfg, args, out, progress=False) == out  # kept as it is
-    fewer = SimpleNamespace(search_episodes_per_task=1, benchmark="metaworld", suite="reach,push")
-    with pytest.raises(FileExistsError, match="asks for 1"):
-        collect_search_episodes(fewer, args, out, progress=False)
+    with pytest.raises(ValueError, match="simulator_continuation='nope': choose one of"):
+        PipelineConfig(simulator_continuation="nope")
 
 
 def test_a_world_model_worse_than_copying_is_named_in_a_warning():
-    from vlar_torchrl.trainers.world_model_stages import worse_than_copying
+    from vlar_torchrl.trainers.pipeline_stages import worse_than_copying
 
     def info(**errors):
         return {
@@ -346,18 +309,6 @@ def test_a_world_model_worse_than_copying_is_named_in_a_warning():
         info(demos=(1e-5, 1e-3), rollouts=(0.0218, 0.00103), search=(5e-3, 3e-3)),
         "retrain-world-model",
     )
-    assert line.startswith("vlar: warning: [retrain-world-model]")
+    assert line.startswith("[retrain-world-model]")
     assert "rollouts (0.0218 against 0.00103)" in line and "search (0.005 against 0.003)" in line
     assert "demos" not in line  # better than copying there
-
-
-def test_every_pipeline_option_has_its_own_help_entry():
-    # tyro reads `vlar run --help` from the Attributes section; a field without an entry
-    # of its own there shows a stray comment or nothing at all
-    doc = PipelineConfig.__doc__
-    missing = [
-        f.name
-        for f in dataclasses.fields(PipelineConfig)
-        if not re.search(rf"^ {{8}}{f.name}:", doc, re.M)
-    ]
-    assert not missing, f"PipelineConfig's Attributes lack entries for {missing}"

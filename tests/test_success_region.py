@@ -7,12 +7,9 @@ from dataclasses import replace
 
 import pytest
 import torch
-from vlar_torchrl.trainers.pipeline import PipelineConfig
-from vlar_torchrl.trainers.success_region import (
-    SUCCESS_REGION_SEED_OFFSET,
-    SuccessRegionConfig,
-    collect_success_region,
-)
+from vlar_torchrl.trainers.pipeline import Compute, PipelineConfig
+from vlar_torchrl.trainers.pipeline_stages import SEEDS, pipeline_stages
+from vlar_torchrl.trainers.success_region import SuccessRegionConfig
 
 from vlar_torchrl.data import read_columns
 
@@ -26,45 +23,47 @@ def test_config_checks_its_options():
         PipelineConfig(success_region_episodes_per_task=-1)
 
 
-def test_nothing_is_collected_when_none_are_asked_for(tmp_path, capsys):
+def _stage(cfg):
+    stages = {s.name: s for s in pipeline_stages(cfg, progress=False)}
+    return stages.get("collect-success-region")
+
+
+def test_nothing_is_collected_when_none_are_asked_for(tmp_path):
     cfg = PipelineConfig(suite="reach", out=tmp_path, success_region_episodes_per_task=0)
-    assert collect_success_region(cfg, tmp_path / "success-region", progress=False) is None
-    assert "not needed" in capsys.readouterr().out
-    assert not (tmp_path / "success-region").exists()
-    # refused before any stage runs, and by the stage itself for a config built otherwise
+    assert _stage(cfg) is None
+    # refused before any stage runs
     with pytest.raises(ValueError, match="needs Meta-World's scripted expert.*set it to 0"):
         replace(cfg, success_region_episodes_per_task=1, benchmark="point-mass")
-    other = replace(cfg, benchmark="point-mass")
-    other.success_region_episodes_per_task = 1
-    with pytest.raises(ValueError, match="needs Meta-World's scripted expert.*set it to 0"):
-        collect_success_region(other, tmp_path / "success-region", progress=False)
-    assert not (tmp_path / "success-region").exists()
 
 
-def test_episodes_go_on_past_success_with_held_corrections(tmp_path, capsys):
+def test_episodes_go_on_past_success_with_held_corrections(tmp_path):
     cfg = PipelineConfig(
-        suite="reach", success_region_episodes_per_task=1, num_envs=1, max_steps=200, seed=3
+        suite="reach",
+        success_region_episodes_per_task=1,
+        compute=Compute(num_envs=1, workers=1),
+        max_steps=200,
+        seed=3,
+        out=tmp_path,
     )
-    region = SuccessRegionConfig(steps_after_success=12)
-    out = collect_success_region(cfg, tmp_path / "success-region", False, region)
-    assert out == tmp_path / "success-region"
+    stage = _stage(cfg)
+    assert stage.folder == tmp_path / "success-region"
+    stage.run()
+    out = stage.folder
+    region = SuccessRegionConfig()
     saved = json.loads((out / "vlar" / "collect-000.json").read_text())["config"]
     assert saved["policy"] == "held-correction"
     assert json.loads(saved["policy_args"]) == region.policy_args()
-    assert saved["seed"] == 3 + SUCCESS_REGION_SEED_OFFSET and saved["keep"] == "all"
-    assert saved["env"]["render"] is False and saved["env"]["steps_after_success"] == 12
+    assert saved["seed"] == 3 + SEEDS["collect-success-region"] and saved["keep"] == "all"
+    assert saved["env"]["render"] is False
+    assert saved["env"]["steps_after_success"] == region.steps_after_success
     info = json.loads((out / "meta" / "info.json").read_text())
     assert "observation.image" not in info["features"]
     frames = read_columns(out, ["next.success"])
     success = frames["next.success"].reshape(-1).bool()
     first = int(torch.nonzero(success)[0])
-    # the episode ends 12 steps after its first success, every step labelled
-    assert success.numel() == first + 1 + 12
+    # the episode ends steps_after_success steps after its first success, every step labelled
+    assert success.numel() == first + 1 + region.steps_after_success
     assert int(success.sum()) >= 1
-    # run again: the folder is kept
-    capsys.readouterr()
-    assert collect_success_region(cfg, out, False, region) == out
-    assert "exists, skipping" in capsys.readouterr().out
 
 
 def test_vlar_run_on_a_benchmark_without_the_expert_is_refused_before_any_stage(tmp_path, capsys):

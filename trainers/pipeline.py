@@ -49,7 +49,7 @@ from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK, get_benchmark
 from vlar_torchrl.policies.registry import parse_json_object
 
 from .collect import CollectConfig
-from .imagination import SIMULATOR_CONTINUATIONS
+from .look_ahead import SIMULATOR_CONTINUATIONS
 from .pipeline_evaluations import COLUMN_NAMES, compare_columns
 from .pipeline_stages import pipeline_stages
 from .stage_graph import plan, record_start

@@ -28,7 +28,7 @@ from vlar_torchrl.policies.visuomotor import VisuomotorConfig
 from vlar_torchrl.prior import KDEPriorConfig
 
 from .collect import CollectConfig, collect
-from .imagination import reads_frames, simulator_options
+from .look_ahead import reads_frames, simulator_options
 from .pipeline_evaluations import evaluate_column
 from .policy import TrainPolicyConfig, train_policy
 from .prior import FitPriorConfig, fit_prior

@@ -23,20 +23,13 @@ from typing import Literal
 import torch
 from tqdm.auto import tqdm
 
-from .stage_inputs import fingerprint
+from .stage_graph import fingerprint
 
 __all__ = ["RunDir", "TrainingOptions", "held_out_episodes"]
 
 CHECKPOINT = "checkpoint.pt"
 #: the fingerprints of the run's datasets, beside its options in the partial folder
 DATA_FINGERPRINTS = "data_fingerprints.json"
-
-
-def data_fingerprint(folder: str | Path) -> str:
-    """SHA-256 of a LeRobot dataset's ``meta/`` files (info, stats, tasks, episode
-    index), or of all its files where it has no ``meta/``."""
-    meta = Path(folder) / "meta"
-    return fingerprint(meta if meta.is_dir() else folder)
 
 
 @dataclass
@@ -157,7 +150,7 @@ class RunDir:
         self.out = Path(out)
         defaults = defaults or {}
         data = [data] if isinstance(data, (str, Path)) else list(data)
-        prints = {str(folder): data_fingerprint(folder) for folder in data}
+        prints = {str(folder): fingerprint(folder) for folder in data}
         self.partial = Path(str(out) + ".partial")
         if self.out.exists():
             raise FileExistsError(f"{self.out} already exists; choose another --out or delete it")

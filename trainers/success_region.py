@@ -27,24 +27,10 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 from vlar_torchrl.benchmarks import DEFAULT_BENCHMARK
 
-from .collect import collect
-
-__all__ = [
-    "SUCCESS_REGION_SEED_OFFSET",
-    "SuccessRegionConfig",
-    "check_success_region_benchmark",
-    "collect_success_region",
-]
-
-#: the success region's episodes are on layouts ``seed + 45000`` on: unseen in the
-#: demonstrations (``seed`` on), the evaluations (``seed + 20000`` on), the base's
-#: rollouts (``seed + 30000`` on), the rollout policy's (``seed + 32000`` on) and the
-#: search's own episodes (``seed + 38000`` on)
-SUCCESS_REGION_SEED_OFFSET = 45_000
+__all__ = ["SuccessRegionConfig", "check_success_region_benchmark"]
 
 
 @dataclass(frozen=True)
@@ -92,36 +78,3 @@ def check_success_region_benchmark(episodes_per_task: int, benchmark: str) -> No
             f"benchmark {benchmark!r} has none there: set it to 0 "
             "(--success-region-episodes-per-task 0)"
         )
-
-
-def collect_success_region(
-    cfg, out: Path, progress: bool, region: SuccessRegionConfig | None = None
-) -> Path | None:
-    """Collect (or keep) ``cfg.success_region_episodes_per_task`` episodes per task into
-    ``out`` (``cfg``: the run's :class:`~vlar_torchrl.trainers.pipeline.PipelineConfig`);
-    the dataset's folder, or ``None`` when none are asked for."""
-    if cfg.success_region_episodes_per_task == 0:
-        print("[collect-success-region] not needed (success_region_episodes_per_task 0)")
-        return None
-    if (out / "meta" / "info.json").exists():
-        print(f"[collect-success-region] {out} exists, skipping")
-        return out
-    check_success_region_benchmark(cfg.success_region_episodes_per_task, cfg.benchmark)
-    region = region or SuccessRegionConfig()
-    info = collect(
-        cfg.episodes_config(
-            "held-correction",
-            region.policy_args(),
-            cfg.success_region_episodes_per_task,
-            out,
-            cfg.seed + SUCCESS_REGION_SEED_OFFSET,
-            cfg.env_config(render=False, steps_after_success=region.steps_after_success),
-        ),
-        progress=progress,
-    )
-    print(
-        f"[collect-success-region] {info['episodes']} episodes of the expert with held "
-        f"corrections, {region.steps_after_success} steps past success "
-        f"({info['success_rate']:.0%} successful), {info['frames']} frames -> {out}"
-    )
-    return out
