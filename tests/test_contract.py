@@ -243,24 +243,48 @@ def test_the_reasoner_runs_each_planner_through_the_contract():
         assert rollout["reasoner", "searched"].any()
 
 
-#: modules over the limit whose split is another change's (remove them once split)
-PENDING_SPLITS: set[str] = set()
+#: functions over the limit that are still to be split along their steps (remove each
+#: once split; the test below fails when one no longer needs its place here)
+PENDING_SPLITS: set[str] = {
+    "vlar_torchrl/search/imagine.py:imagine",
+    "vlar_torchrl/cli.py:_main",
+    "trainers/world_model.py:train_world_model",
+    "vlar_torchrl/world_models/kstep.py:kstep_errors",
+    "trainers/value.py:train_value",
+    "trainers/collect.py:collect",
+    "vlar_torchrl/policies/lerobot_policy.py:__init__",
+}
+#: a function holds one step of one concept: longer ones hide several
+MAX_FUNCTION_LINES = 80
 
 
-def module_lines() -> dict[str, int]:
+def function_lines() -> dict[str, int]:
+    """``module:function`` -> its lines, for every function of the library, the envs and
+    the trainers."""
+    import ast
+
     lines = {}
     for folder in ("vlar_torchrl", "envs", "trainers"):
         for path in sorted((ROOT / folder).rglob("*.py")):
-            lines[str(path.relative_to(ROOT).as_posix())] = len(path.read_text().splitlines())
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    name = f"{path.relative_to(ROOT).as_posix()}:{node.name}"
+                    lines[name] = max(lines.get(name, 0), node.end_lineno - node.lineno + 1)
     return lines
 
 
-def test_no_module_is_over_500_lines():
-    long = {m: n for m, n in module_lines().items() if n > 500 and m not in PENDING_SPLITS}
-    assert not long, f"modules over 500 lines (split them along their jobs): {long}"
+def test_no_function_is_over_80_lines():
+    long = {
+        f: n
+        for f, n in function_lines().items()
+        if n > MAX_FUNCTION_LINES and f not in PENDING_SPLITS
+    }
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them): {long}"
 
 
 def test_the_pending_splits_are_still_pending():
-    lines = module_lines()
-    done = [m for m in PENDING_SPLITS if lines.get(m, 0) <= 500]
-    assert not done, f"{done} now hold 500 lines or fewer: remove them from PENDING_SPLITS"
+    lines = function_lines()
+    done = [f for f in PENDING_SPLITS if lines.get(f, 0) <= MAX_FUNCTION_LINES]
+    assert not done, (
+        f"{done} hold {MAX_FUNCTION_LINES} lines or fewer: remove them from PENDING_SPLITS"
+    )
