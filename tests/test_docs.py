@@ -212,8 +212,24 @@ def _vlar_flags() -> dict[str, set[str]]:
 
 @functools.cache
 def _bench_flags() -> set[str]:
-    source = "".join(p.read_text() for p in (ROOT / "bench").glob("*.py"))
-    return set(re.findall(r"add_argument\(\s*\"(--[\w-]+)\"", source))
+    """The flags of every bench script: its argparse ``add_argument`` calls, or the tyro
+    parser of the config it hands to ``tyro.cli``."""
+    import warnings
+
+    import tyro
+    from bench_scripts import load_bench_script
+
+    flags = set()
+    for path in sorted((ROOT / "bench").glob("*.py")):
+        source = path.read_text()
+        flags |= set(re.findall(r"add_argument\(\s*\"(--[\w-]+)\"", source))
+        for name in re.findall(r"tyro\.cli\(\s*(\w+)", source):
+            config = getattr(load_bench_script(path.stem), name)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                parser = tyro.extras.get_parser(config)
+            flags |= {s for action in parser._actions for s in action.option_strings}
+    return flags
 
 
 def _flag(token: str) -> str | None:

@@ -129,7 +129,9 @@ def test_a_finished_run_is_reused_whole_however_its_folder_is_named(run, capsys,
     before = (out / "pipeline.json").read_text()
     monkeypatch.chdir(out.parent)
     capsys.readouterr()
-    again = run_pipeline(replace(cfg, out=Path(out.name)), progress=False)  # relative now
+    # named relative now, and with more workers: what a stage makes is the same
+    more_workers = Compute(num_envs=1, workers=2, backend="serial", train_threads=1)
+    again = run_pipeline(replace(cfg, out=Path(out.name), compute=more_workers), progress=False)
     lines = capsys.readouterr().out.splitlines()
     for stage in pipeline_stages(cfg):
         if not stage.name.startswith("eval-"):
@@ -154,6 +156,12 @@ def test_a_finished_run_is_reused_whole_however_its_folder_is_named(run, capsys,
             "simulator_continuation was 'rollout-policy', is now 'base'",
         ),
         ({"seed": 1}, "collect", "seed was 0, is now 1"),
+        # the batch of environments can change a learned policy's episodes
+        (
+            {"compute": Compute(num_envs=2, workers=1, backend="serial", train_threads=1)},
+            "collect",
+            "num_envs was 1, is now 2",
+        ),
     ],
 )
 def test_a_changed_option_is_refused_before_anything_is_written(run, change, stage, said):

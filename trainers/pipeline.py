@@ -79,16 +79,21 @@ class TrainingSteps:
 
 @dataclass
 class Compute:
-    """How the stages run; none of it changes what they make (the same episodes and
-    weights for any number of workers), so a run resumes on other settings.
+    """How the stages run.
+
+    Workers and backend never change what a stage makes (the same episodes for any
+    number), so a run resumes on other ones. The batch of environments can change a
+    learned policy's episodes, and the math threads a trained part's last bits: the
+    stages that depend on them record them, and refuse another value.
 
     Attributes:
         num_envs: environments stepped together.
         workers: worker processes (or Ray tasks) of the evaluations and collections.
         backend: where evaluation episodes run (``serial``, ``process``, ``ray``).
         train_threads: math threads of the training stages: fixed, not the core count,
-            so a run trains the same weights on any machine of its kind (2 trained 1.47
-            times as fast as 1 on 2 cores, ``bench/pipeline_cores.py``).
+            so a run trains the same weights on any machine of its kind (BC's weights
+            differ by 3.2e-7 between 1 and 2 threads; 2 trained 1.47 times as fast as 1 on
+            2 cores, ``bench/pipeline_cores.py``).
     """
 
     num_envs: int = 4

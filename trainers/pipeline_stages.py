@@ -13,7 +13,7 @@ Example:
     >>> [s.name for s in stages][:4], SEEDS["eval"]
     (['collect', 'eval-expert', 'train-policy', 'collect-rollouts'], 20000)
     >>> dict(stages[2].inputs)["demos"].name, stages[2].options
-    ('demos', {'steps.policy': 3000, 'seed': 0})
+    ('demos', {'steps.policy': 3000, 'seed': 0, 'train_threads': 2})
 """
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ class _Graph:
         self.seeds = {name: self.cfg.seed + offset for name, offset in SEEDS.items()}
         cfg = self.cfg
         self.where = {"suite": cfg.suite, "benchmark": cfg.benchmark, "max_steps": cfg.max_steps}
+        self.threads = {"train_threads": cfg.compute.train_threads}
         self.reasoner_args = cfg.json_args("reasoner_args")
 
     def add(self, name, folder, inputs=(), options=None, run=None, **kw) -> Path:
@@ -78,7 +79,7 @@ class _Graph:
         run = self.cfg.episodes_config(
             policy, args, episodes, folder, seed, self.cfg.env_config(**env)
         )
-        options = {**self.where, **options, "seed": seed}
+        options = {**self.where, **options, "seed": seed, "num_envs": run.num_envs}
         step = _collect(name, run, what, self.progress)
         return self.add(name, folder, inputs=inputs, options=options, run=step)
 
@@ -142,6 +143,7 @@ def _demonstrations(graph: _Graph) -> Path:
             workers=cfg.compute.workers,
         )
         options = {"suite": cfg.suite, "benchmark": cfg.benchmark, "seed": run.seed}
+        options["num_envs"] = run.num_envs
         demos = graph.add(
             "collect",
             run.out,
@@ -185,7 +187,7 @@ def _base(graph: _Graph, demos: Path) -> _Base:
             "train-policy",
             run.out,
             inputs=[("demos", demos)],
-            options={"steps.policy": cfg.steps.policy, "seed": cfg.seed},
+            options={"steps.policy": cfg.steps.policy, "seed": cfg.seed, **graph.threads},
             run=_train(
                 "train-policy",
                 lambda: train_policy(run, progress=graph.progress),
@@ -242,7 +244,11 @@ def _rollout_policy(graph: _Graph, base: _Base) -> None:
         "train-rollout-policy",
         run.out,
         inputs=[("rollouts", base.rollouts)],
-        options={"steps.rollout_policy": cfg.steps.rollout_policy, "seed": cfg.seed},
+        options={
+            "steps.rollout_policy": cfg.steps.rollout_policy,
+            "seed": cfg.seed,
+            **graph.threads,
+        },
         run=_train(
             "train-rollout-policy",
             distil,
@@ -334,7 +340,7 @@ def _learned_parts(graph: _Graph, demos: Path, base: _Base, data: list) -> _Lear
         "train-value",
         value.out,
         inputs=[("demos", demos), ("rollouts", base.rollouts)],
-        options={"steps.value": cfg.steps.value, "seed": cfg.seed},
+        options={"steps.value": cfg.steps.value, "seed": cfg.seed, **graph.threads},
         run=_train(
             "train-value",
             lambda: train_value(value, progress=progress),
@@ -398,7 +404,7 @@ def _world_model(graph: _Graph, stage: str, data: list) -> Path:
             print(f"vlar: warning: {warning}", file=sys.stderr)
         return info
 
-    options = {"steps.world_model": cfg.steps.world_model, "seed": cfg.seed}
+    options = {"steps.world_model": cfg.steps.world_model, "seed": cfg.seed, **graph.threads}
     return graph.add(stage, folder, inputs=data, options=options, run=train)
 
 
@@ -488,6 +494,7 @@ def _evaluation(graph: _Graph, name: str, policy: str, args: dict, inputs, setti
     """An evaluation stage: it grows with more episodes on the run's evaluation layouts."""
     cfg, out = graph.cfg, graph.out
     options = {**graph.where, **settings, "policy": policy, "seed": graph.seeds["eval"]}
+    options["num_envs"] = cfg.compute.num_envs
     graph.add(
         name,
         out / name,
