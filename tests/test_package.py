@@ -4,6 +4,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -120,3 +122,19 @@ def test_regular_install_imports_envs_and_trainers(tmp_path):
     envs_file, trainers_file, n = out.stdout.split()
     assert envs_file.startswith(str(target)) and trainers_file.startswith(str(target))
     assert n == "50"
+
+
+def test_the_main_classes_are_exported_at_the_top_level_and_imported_lazily():
+    import vlar_torchrl
+
+    for name in vlar_torchrl.__all__:
+        assert getattr(vlar_torchrl, name) is not None, name
+    from vlar_torchrl.search.horizon import HorizonPlanner
+
+    assert vlar_torchrl.HorizonPlanner is HorizonPlanner
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        vlar_torchrl.Nope  # noqa: B018
+    # importing the package alone imports neither torch nor torchrl
+    code = "import sys, vlar_torchrl; print('torch' in sys.modules, 'torchrl' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
