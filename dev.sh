@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up the project's virtual environment (only when needed) and run a job in it.
 #   ./dev.sh main [vlar run options]   the main job on its small default
-#   ./dev.sh test [pytest options]     the whole test suite
+#   ./dev.sh test [pytest options]     the whole test suite, on 2 workers (pytest-xdist,
+#                                      one module per worker)
 #   ./dev.sh setup                     only create/refresh .venv
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -34,6 +35,6 @@ cmd="${1:-}"; shift || true
 case "$cmd" in
   setup) setup ;;
   main) setup; exec .venv/bin/vlar run "$@" ;;
-  test) setup; exec .venv/bin/python -m pytest "$@" ;;
+  test) setup; exec .venv/bin/python -m pytest -n 2 --dist loadfile --durations=15 "$@" ;;
   *) echo "usage: ./dev.sh {main|test|setup} [options]" >&2; exit 2 ;;
 esac
