@@ -50,7 +50,7 @@ def _actions(env, policy, steps=4, seed=3):
 
 def test_the_registry_lists_each_kinds_names():
     assert components.choices() == {
-        "world_model": ("committee", "image", "simulator", "state-ensemble"),
+        "world_model": ("image", "simulator", "state-ensemble"),
         "value": ("latent", "oracle", "progress", "success"),
         "planner": ("best-of-n", "cem", "horizon", "mppi", "paper"),
         "proposal": ("gaussian", "kde"),

@@ -221,10 +221,6 @@ def test_the_readers_take_their_keys_from_search_stats():
     # the optional child fields only where the planner wrote them
     written = [f.record for f in CHILD_FIELDS if not f.optional]
     assert list(records[0]["children"][0]) == ["index"] + written
-    members = torch.rand(T, k, 3)  # a committee of 3: each child's score by each member
-    trajectory["reasoner", "search", "child_member_q"] = members
-    children = search_records(trajectory)[1]["children"]
-    assert children[1]["member_q"] == pytest.approx(members[2, 1].tolist())
     assert isinstance(records[0]["fallback"], bool) and isinstance(records[0]["chosen"], int)
     # the MCAP schema of /search names the same fields
     properties = _SEARCH_SCHEMA["properties"]

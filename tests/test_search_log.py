@@ -361,7 +361,6 @@ def test_inspect_summary_equals_the_records(episodes, run_dir):
     assert search["mean_q_spread"] > 0
     assert search["mean_action_change"] == pytest.approx(expected["change"])
     assert search["with_images"] == expected["searches"]
-    assert search["member_spread"] is None and search["members_agree_rate"] is None  # no committee
     one = inspect_mcap(run_dir / "eval.mcap", episode="reach-v3/1")
     assert one["search"]["searches"] == len(search_records(episodes[1]))
     text = format_inspect(summary)

@@ -89,11 +89,6 @@ def _component_folders(spec: dict) -> dict[str, tuple[list, str]]:
         part = spec.get(name) or {}
         if isinstance(part.get("path"), str):
             found[name] = ([name, "path"], part["path"])
-        paths = part.get("paths")  # a committee's members, each copied
-        if name == "world_model" and isinstance(paths, list):
-            for i, path in enumerate(paths):
-                if isinstance(path, str):
-                    found[f"world_model_{i}"] = ([name, "paths", i], path)
     prior = spec.get("prior")
     if isinstance(prior, dict) and isinstance(prior.get("path"), str):
         found["prior"] = (["prior", "path"], prior["path"])

@@ -94,11 +94,7 @@ class ReasonerPolicyArgs:
             trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
             (``vlar train world-model``) or
             :class:`~vlar_torchrl.world_models.ImageWorldModel` (``vlar train
-            image-world-model``); the oracle value needs the simulator. A list of
-            folders is a committee (horizon search only): every child is imagined in each
-            and scored by their scores combined by ``world_model_combine``.
-        world_model_combine: a committee's rule, ``"mean"`` or ``"min"``
-            (:class:`~vlar_torchrl.world_models.committee.WorldModelCommittee`).
+            image-world-model``); the oracle value needs the simulator.
         imagine_frames: the simulator world model renders each branch's camera frame
             (at the evaluation env's image size), so the planner records the imagined
             frames of the search and the logs show them (an image world model always
@@ -136,8 +132,7 @@ class ReasonerPolicyArgs:
     search: dict[str, Any] | None = None
     per_task_prior: bool = True
     value: str = "oracle"
-    world_model: str | list[str] = "simulator"
-    world_model_combine: str = "mean"
+    world_model: str = "simulator"
     imagine_frames: bool = False
     planner: str | None = None
     horizon: dict[str, Any] | None = None
@@ -226,11 +221,7 @@ class ReasonerPolicyArgs:
         """The typed spec these options describe."""
         return ReasonerSpec(
             base=BasePolicySpec(policy=self.base, args=dict(self.base_args or {})),
-            world_model=world_model_spec_for(
-                self.world_model,
-                imagine_frames=self.imagine_frames,
-                combine=self.world_model_combine,
-            ),
+            world_model=world_model_spec_for(self.world_model, imagine_frames=self.imagine_frames),
             value=self.value_spec(),
             planner=self.planner_spec(),
             prior=None if self.prior is None else PriorSpec(self.prior, self.per_task_prior),

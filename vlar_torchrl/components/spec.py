@@ -92,11 +92,6 @@ class ReasonerSpec:
             if part is not None:
                 part.validate()
         self.value.check_world_model(self.world_model)
-        if self.world_model.type == "committee" and self.planner.type != "horizon":
-            raise ValueError(
-                f"a committee of world models is read by the horizon search only, not the "
-                f"{self.planner.type} planner: use planner 'horizon' or one world model"
-            )
         if self.chunk_size is not None and not self.planner.accepts_chunks:
             chunked = [n for n, c in PlannerSpec.get_known_choices().items() if c.accepts_chunks]
             why = (

@@ -3,7 +3,7 @@
 Examples:
     >>> from vlar_torchrl.components import WorldModelSpec
     >>> WorldModelSpec.choices()
-    ('committee', 'image', 'simulator', 'state-ensemble')
+    ('image', 'simulator', 'state-ensemble')
     >>> WorldModelSpec.from_dict({"type": "simulator", "imagine_frames": True})
     SimulatorWorldModelSpec(type='simulator', imagine_frames=True, pool_size=None)
 """
@@ -22,12 +22,10 @@ from vlar_torchrl.world_models import (
     StateEnsembleWorldModel,
     load_world_model,
 )
-from vlar_torchrl.world_models.committee import COMBINE_RULES, WorldModelCommittee
 
 from .base import ComponentSpec
 
 __all__ = [
-    "CommitteeWorldModelSpec",
     "ImageWorldModelSpec",
     "SimulatorWorldModelSpec",
     "StateEnsembleWorldModelSpec",
@@ -161,64 +159,10 @@ class ImageWorldModelSpec(WorldModelSpec):
         return _load(self.path, ImageWorldModel, "image")
 
 
-@WorldModelSpec.register_subclass("committee")
-@dataclass
-class CommitteeWorldModelSpec(WorldModelSpec):
-    """Trained world models asked together
-    (:class:`~vlar_torchrl.world_models.committee.WorldModelCommittee`): the folders
-    ``paths`` (two or more), their scores of a child combined by ``combine``. Only the
-    horizon search reads a committee."""
-
-    paths: tuple[str, ...]
-    combine: str = "mean"
-
-    def validate(self) -> None:
-        if len(self.paths) < 2:
-            raise ValueError(
-                f"a committee needs at least two world model folders, got {list(self.paths)}: "
-                "pass one folder on its own"
-            )
-        if "simulator" in self.paths:
-            raise ValueError(
-                "a committee is of trained world models; the simulator is exact and is "
-                'used on its own ("world_model": "simulator")'
-            )
-        if self.combine not in COMBINE_RULES:
-            raise ValueError(f"combine must be one of {COMBINE_RULES}, got {self.combine!r}")
-
-    def members(self) -> list[WorldModelSpec]:
-        return [world_model_spec_for(path) for path in self.paths]
-
-    def env_requirements(self) -> dict:
-        """Every member's; two that need different values of one env option are refused."""
-        merged: dict = {}
-        for path, member in zip(self.paths, self.members()):
-            for key, value in member.env_requirements().items():
-                if key in merged and merged[key] != value:
-                    raise ValueError(
-                        f"the committee's world models need different envs: {path} needs "
-                        f"{key}={value!r}, an earlier member {key}={merged[key]!r}; use "
-                        "members trained with the same env option"
-                    )
-                merged[key] = value
-        return merged
-
-    def build(self, task: str, env=None, *, chunk_size: int | None = None):
-        if chunk_size is not None:
-            raise ValueError("a committee of world models steps single actions: drop chunk_size")
-        models = [member.build(task, env) for member in self.members()]
-        return WorldModelCommittee(models, combine=self.combine)
-
-
-def world_model_spec_for(
-    name: str | list | tuple, *, imagine_frames: bool = False, combine: str = "mean"
-) -> WorldModelSpec:
+def world_model_spec_for(name: str, *, imagine_frames: bool = False) -> WorldModelSpec:
     """The spec of the ``reasoner`` policy's ``"world_model"`` option: ``"simulator"``, a
     folder, whose ``config.json`` tells an image world model from a state ensemble (an
-    unreadable folder is taken for a state ensemble, whose loading then reports it), or
-    a list of folders: a committee whose scores combine by ``combine``."""
-    if isinstance(name, (list, tuple)):
-        return CommitteeWorldModelSpec(paths=tuple(name), combine=combine)
+    unreadable folder is taken for a state ensemble, whose loading then reports it)."""
     if name == "simulator":
         return SimulatorWorldModelSpec(imagine_frames=imagine_frames)
     try:

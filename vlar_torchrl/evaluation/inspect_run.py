@@ -194,10 +194,7 @@ def search_statistics(records: list[dict]) -> dict | None:
     chose root child 0 (the proposal itself when ``include_proposal``);
     ``mean_q_spread`` the mean over searches of max Q - min Q among the root children the
     search evaluated (count > 0); ``mean_action_change`` the mean L2 distance between the
-    executed action and the VLA's (its first action in chunk mode); for a committee of
-    world models (children with ``member_q``), ``member_spread`` the mean over evaluated
-    children of their members' max - min score, and ``members_agree_rate`` the share of
-    searches whose members rank the same child best (``None`` without a committee).
+    executed action and the VLA's (its first action in chunk mode).
     """
     if not records:
         return None
@@ -212,13 +209,6 @@ def search_statistics(records: list[dict]) -> dict | None:
         q = [x for x in q if np.isfinite(x)]
         if q:
             spreads.append(max(q) - min(q))
-    member_spreads, agree = [], []
-    for r in records:
-        scores = [c["member_q"] for c in r["children"] if c.get("member_q")]
-        scores = np.asarray(scores, dtype=float)  # [k, M]
-        if scores.size and np.isfinite(scores).all():
-            member_spreads.extend(scores.max(1) - scores.min(1))
-            agree.append(len(set(scores.argmax(0).tolist())) == 1)
     changes = []
     for r in records:
         executed = np.asarray(r["executed_action"], dtype=float)
@@ -242,8 +232,6 @@ def search_statistics(records: list[dict]) -> dict | None:
         "mean_q_spread": float(np.mean(spreads)) if spreads else float("nan"),
         "mean_action_change": float(np.mean(changes)),
         "with_images": sum(r.get("image_shape") is not None for r in records),
-        "member_spread": float(np.mean(member_spreads)) if member_spreads else None,
-        "members_agree_rate": float(np.mean(agree)) if agree else None,
     }
 
 
@@ -333,11 +321,6 @@ def format_inspect(summary: dict) -> str:
         f"  mean Q spread (max - min) among evaluated root children: {search['mean_q_spread']:.4g}",
         f"  mean |executed - VLA action| (L2): {search['mean_action_change']:.4g}",
     ]
-    if search.get("member_spread") is not None:  # a committee of world models
-        lines.append(
-            f"  committee: members' score spread per child {search['member_spread']:.4g}; "
-            f"same best child {_percent(search['members_agree_rate'])} of searches"
-        )
     return "\n".join(lines)
 
 

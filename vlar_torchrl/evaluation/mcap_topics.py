@@ -78,12 +78,8 @@ _MAYBE_NUMBER = {"type": ["number", "null"]}
 _JSON_TYPES = {torch.bool: "boolean", torch.int64: "integer", torch.float64: "number"}
 # the root and child numbers of a search record, named by SearchStats' fields
 _ROOT = {f.record: {"type": _JSON_TYPES[f.dtype]} for f in ROOT_FIELDS}
-# (one number per child; a list of them for a committee's ``member_q``, ``[k, M]``)
-_CHILD = {
-    f.record: _MAYBE_NUMBER if f.dims == ("k",) else {"type": "array", "items": _MAYBE_NUMBER}
-    for f in CHILD_FIELDS
-    if f.name != "child_action"
-}
+# (one number per child)
+_CHILD = {f.record: _MAYBE_NUMBER for f in CHILD_FIELDS if f.name != "child_action"}
 _SEARCH_SCHEMA = {
     "type": "object",
     "title": "vlar.Search",

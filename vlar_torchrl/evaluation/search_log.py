@@ -92,9 +92,8 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
     base policy's proposal, flattened: a whole chunk in chunk mode), ``search_action``
     (the action of the chosen root child, or the proposal on fallback),
     ``executed_action`` (``"action"``, eq. 1), ``children`` (one dict per root child:
-    ``index``, ``action``, ``q``, ``count``, ``visits``, ``value``, ``log_prior``, and a
-    committee's ``member_q``, each member's score; empty when the root was never
-    expanded), ``chosen`` (-1 on fallback), ``fallback``,
+    ``index``, ``action``, ``q``, ``count``, ``visits``, ``value``, ``log_prior``; empty
+    when the root was never expanded), ``chosen`` (-1 on fallback), ``fallback``,
     ``expansions``, ``time_s``, ``model_time_s``, ``value_time_s`` as Python numbers and
     lists (the record names of :class:`~vlar_torchrl.search.SearchStats`' fields,
     :data:`~vlar_torchrl.search.contract.CHILD_FIELDS` and ``ROOT_FIELDS``), and, when
@@ -137,7 +136,7 @@ def search_records(trajectory: TensorDictBase) -> list[dict]:
                     "index": j,
                     "action": _floats(child_action[i, j]),
                     **{
-                        f.record: _number_or_list(col[f.name][i, j])
+                        f.record: float(col[f.name][i, j])
                         for f in _CHILD_NUMBERS
                         if f.name in col  # an optional field the planner did not write
                     },
@@ -173,11 +172,6 @@ def _python(field: StatField, value):
 def _action_dim(stats: TensorDictBase) -> int:
     shape = stats.get("child_action").shape  # [n, k, *action_shape]
     return math.prod(shape[2:])
-
-
-def _number_or_list(value):
-    """A child's statistic: a float, or a list of floats (a committee's ``member_q``)."""
-    return float(value) if np.ndim(value) == 0 else _floats(value)
 
 
 def _floats(values) -> list[float]:

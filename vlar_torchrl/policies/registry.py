@@ -195,13 +195,9 @@ def reasoner_env_requirements(kwargs: dict) -> dict:
     what its base policy needs."""
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
     required = factory_env_requirements(base, kwargs.get("base_args"))
-    models = kwargs.get("world_model")
-    # a list of folders is a committee (its spec refuses members that need other envs)
-    models = list(models) if isinstance(models, (list, tuple)) else [models]
-    frames = any(reads_frames(folder) for folder in [*models, kwargs.get("value")])
-    history = {}
-    for folder in models:
-        history.update(history_requirements(folder))
+    model = kwargs.get("world_model")
+    frames = any(reads_frames(folder) for folder in (model, kwargs.get("value")))
+    history = history_requirements(model)
     return {
         **required,
         **REASONER_ENV_REQUIREMENTS,

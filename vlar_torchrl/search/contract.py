@@ -30,7 +30,7 @@ Examples:
     ...
     ValueError: the search statistics lack 'fallback' (every planner writes it)
     >>> [f.record for f in CHILD_FIELDS]
-    ['action', 'q', 'count', 'visits', 'value', 'log_prior', 'member_q']
+    ['action', 'q', 'count', 'visits', 'value', 'log_prior']
 """
 
 from __future__ import annotations
@@ -59,8 +59,7 @@ __all__ = [
 
 def _stat(dims: tuple, dtype: torch.dtype, record: str | None = None, optional: bool = False):
     """A field of :class:`SearchStats`: its dims after the batch ``[*B]`` (``"k"``: the
-    root children, ``"action"``: the action's shape, ``"frame"``: an image ``[C, H, W]``,
-    ``"members"``: a committee's world models),
+    root children, ``"action"``: the action's shape, ``"frame"``: an image ``[C, H, W]``),
     its dtype, and its name in the search records (``None``: not recorded)."""
     meta = {"dims": dims, "dtype": dtype, "record": record, "optional": optional}
     if optional:
@@ -98,10 +97,6 @@ class SearchStats:
         chosen_image: optional, ``[C, H, W]`` uint8, the imagined frame of the returned
             root child (zeros on fallback).
         child_image: optional, ``[k, C, H, W]`` uint8, every root child's frame.
-        child_member_q: optional, ``[k, M]`` float32, a committee's scores of each root
-            child, one per member before they are combined into ``child_q``
-            (:class:`~vlar_torchrl.world_models.committee.WorldModelCommittee`); recorded
-            as the children's ``member_q``.
     """
 
     child_action: torch.Tensor = _stat(("k", "action"), torch.float32, "action")
@@ -120,9 +115,6 @@ class SearchStats:
     world_model_steps: torch.Tensor | None = _stat((), torch.int64, optional=True)
     chosen_image: torch.Tensor | None = _stat(("frame",), torch.uint8, optional=True)
     child_image: torch.Tensor | None = _stat(("k", "frame"), torch.uint8, optional=True)
-    child_member_q: torch.Tensor | None = _stat(
-        ("k", "members"), torch.float32, "member_q", optional=True
-    )
 
 
 class StatField(NamedTuple):

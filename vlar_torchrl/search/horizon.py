@@ -59,15 +59,16 @@ from .base import (
     RootPlannerBase,
     policy_state_keys,
     repeat_rows,
+    roots_with_model_state,
     strings,
     unravel,
+    world_model_keys,
 )
 from .bounds import action_bounds
 from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
 from .corrections import direction_corrections, kde_corrections
-from .horizon_checks import check_prior, correction_mask
-from .horizon_members import horizon_members, member_scores, members_roots, recorded_states
+from .horizon_checks import check_disagreement, check_prior, check_rollout_policy, correction_mask
 from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
@@ -92,9 +93,7 @@ class HorizonPlanner(RootPlannerBase):
 
     Args:
         world_model: a ``ModelBasedEnvBase`` with batch size ``()`` whose action is one
-            control step, or a :class:`~vlar_torchrl.world_models.committee.
-            WorldModelCommittee` of them: each child is imagined in every member and
-            scored by the members' scores combined (``max_depth`` 1).
+            control step.
         rollout_policy: the policy that acts inside the world model: the frozen base
             policy when the world model produces its inputs, or a policy distilled from
             it. A stateful one (LeRobot's action queue) keeps its state in the tree and
@@ -142,15 +141,20 @@ class HorizonPlanner(RootPlannerBase):
         super().__init__()
         config = config or HorizonConfig()
         config.validate()
-        self.members, self.state_keys, self.non_tensor_keys = horizon_members(
-            world_model,
-            rollout_policy,
-            instruction_key=instruction_key,
-            context_keys=context_keys,
-            max_depth=config.max_depth,
-            disagreement_penalty=config.disagreement_penalty,
-            disagreement_key=disagreement_key,
+        if world_model.batch_size != torch.Size([]):
+            raise ValueError(
+                "the world model must have batch size () so it accepts [B, k] inputs, got "
+                f"{tuple(world_model.batch_size)}"
+            )
+        self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
+        # the instruction does not change along a branch: a world model that does not
+        # predict it (a state model) gets the root's, as the rollout policy reads it
+        if unravel(instruction_key) not in {unravel(k) for k in self.non_tensor_keys}:
+            self.non_tensor_keys.append(instruction_key)
+        check_rollout_policy(
+            rollout_policy, world_model, [*self.state_keys, *self.non_tensor_keys, *context_keys]
         )
+        check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.world_model = world_model
         self.rollout_policy = rollout_policy
         self.value = value
@@ -194,10 +198,8 @@ class HorizonPlanner(RootPlannerBase):
 
     @property
     def world_model_steps_per_control_step(self) -> float:
-        """The budget: most world-model steps of a decision (in every member of a
-        committee) over the H steps it serves."""
-        steps = len(self.members) * self.config.world_model_steps_per_decision
-        return steps / self.config.horizon
+        """The budget: most world-model steps of a decision over the H steps it serves."""
+        return self.config.world_model_steps_per_decision / self.config.horizon
 
     # ------------------------------------------------------------------- search
     @torch.no_grad()
@@ -226,7 +228,7 @@ class HorizonPlanner(RootPlannerBase):
         device = self._dims.device
         if self.proposal_key not in roots.keys(True, True):
             raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        roots = members_roots(self.members, roots)
+        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
         keys = roots.keys(True, True)
         proposal = roots.get(self.proposal_key).reshape(batch, -1).float().to(device)
         if proposal.shape[-1] != self.action_dim:
@@ -278,7 +280,6 @@ class HorizonPlanner(RootPlannerBase):
             state_leaves=list(tree.states.keys(True, True)),
             repeated=RepeatedValues(k),
             start=start,
-            member_scores=member_scores(self.members, batch, k, device),
         )
 
     def _simulate(self, state: HorizonSearchState) -> tuple[torch.Tensor, torch.Tensor]:
@@ -318,21 +319,11 @@ class HorizonPlanner(RootPlannerBase):
         starts = tree.states.apply(repeat_rows(rows, leaf_rows, k), batch_size=[r * k])
         for key, values in state.non_tensor.items():
             starts.set(key, state.repeated(key, values, rows))
-        # every member imagines the same children (one batched rollout each); a
-        # committee combines their scores
-        outs = [
-            self._imagine(member, starts, corrections.reshape(r * k, -1), state, first=i == 0)
-            for i, member in enumerate(self.members)
-        ]
-        scores = torch.stack([score for score, _ in outs])
-        score = scores[0] if len(outs) == 1 else self.world_model.combine_scores(scores)
+        score, out = self._imagine(starts, corrections.reshape(r * k, -1), state)
         score = score.reshape(r, k)
-        if state.member_scores is not None:  # max_depth 1: these are the root's children
-            state.member_scores[rows] = scores.reshape(-1, r, k).permute(1, 2, 0)
-        state.wm_steps[rows] += sum(o.steps for _, o in outs).reshape(r, k).sum(-1)
-        # ended within the edge: the primary member says (a committee's max_depth is 1)
-        terminal = outs[0][1].recorded_done.reshape(r, k)
-        recorded = recorded_states([o.recorded for _, o in outs], state.state_leaves)
+        state.wm_steps[rows] += out.steps.reshape(r, k).sum(-1)
+        terminal = out.recorded_done.reshape(r, k)  # ended within the edge
+        recorded = [out.recorded.get(key) for key in state.state_leaves]
         recorded = [x.reshape(r, k, *x.shape[1:]) for x in recorded]
         ok = torch.isfinite(score).all(-1)
         if not bool(ok.all()):
@@ -347,22 +338,22 @@ class HorizonPlanner(RootPlannerBase):
             recorded = [x[keep] for x in recorded]
         return rows, leaf_rows, corrections, log_prior, score, terminal, recorded
 
-    def _imagine(self, member, starts, corrections, state, *, first: bool):
+    def _imagine(self, starts, corrections, state):
         """One member's closed-loop rollout of the children, scored: a predicted success
         ``1 - m (1 - p)`` (``out.score`` is p, or 1), another ``w * value``, less the
         disagreement penalty; ``(score [N], out)``."""
         cfg = self.config
         out = imagine(
-            member.model,
+            self.world_model,
             self.rollout_policy,
             self.value,
-            starts.exclude(*member.foreign) if member.foreign else starts,
+            starts,
             cfg.horizon + cfg.continuation,
             correction=corrections,
             correction_steps=cfg.horizon
             + (cfg.continuation if cfg.continue_with == "correction" else 0),
             record_at=cfg.horizon,
-            state_keys=member.leaves(state.state_leaves),
+            state_keys=state.state_leaves,
             context_keys=self.context_keys,
             value_key=self.value_key,
             success_probability_key=(
@@ -373,7 +364,7 @@ class HorizonPlanner(RootPlannerBase):
             leaf_score=cfg.leaf_score,
             low=self._low,
             high=self._high,
-            trace=self.trace if first else None,
+            trace=self.trace,
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
@@ -449,7 +440,6 @@ class HorizonPlanner(RootPlannerBase):
             value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
             child_correction=child_correction,
             world_model_steps=state.wm_steps,
-            **({} if state.member_scores is None else {"child_member_q": state.member_scores}),
         )
         return correction, stats
 
@@ -460,8 +450,6 @@ class HorizonPlanner(RootPlannerBase):
         stats = empty_search_stats(batch, k, self.action_shape, device)
         stats.set("child_correction", torch.zeros(batch, k, self.action_dim, device=device))
         stats.set("world_model_steps", torch.zeros(batch, dtype=torch.long, device=device))
-        if (members := member_scores(self.members, batch, k, device)) is not None:
-            stats.set("child_member_q", members)
         return stats
 
     # ------------------------------------------------------------------ internals

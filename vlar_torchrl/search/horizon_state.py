@@ -34,6 +34,5 @@ class HorizonSearchState:
     state_leaves: list  # the tree's state entries, as imagine() records them
     repeated: RepeatedValues
     start: float
-    member_scores: torch.Tensor | None = None  # [B, k, M] a committee's, of the root's children
     model_time: float = 0.0
     value_time: float = 0.0
