@@ -24,7 +24,7 @@ from typing import Callable
 from .base import BenchmarkBase
 from .batched import make_batched_env
 from .metaworld_env import STATE_DIM, MetaWorldConfig, make_env
-from .metaworld_scene import RELATIVE_POSITIONS, scene_poses
+from .metaworld_scene import scene_poses
 from .tasks import all_tasks, instruction_for, resolve_tasks, suite_names
 
 __all__ = ["DIFFICULTY_GROUPS", "MetaWorldBenchmark"]
@@ -49,7 +49,6 @@ class MetaWorldBenchmark(BenchmarkBase):
     fps = 80  # Meta-World's control rate
     state_dim = STATE_DIM
     action_names = ("dx", "dy", "dz", "gripper")
-    relative_positions = RELATIVE_POSITIONS
 
     def __init__(self, expert: Callable | None = None):
         self._expert = expert

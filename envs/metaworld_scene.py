@@ -31,16 +31,10 @@ import inspect
 
 import numpy as np
 
-__all__ = ["RELATIVE_POSITIONS", "SCENE_FRAMES", "quaternion_order", "scene_poses"]
+__all__ = ["SCENE_FRAMES", "quaternion_order", "scene_poses"]
 
 #: the frames :func:`scene_poses` gives, each a child of ``"world"``
 SCENE_FRAMES = ("hand", "object", "goal")
-
-#: pairs of 3-D positions in the state whose offsets decide Meta-World's successes (the
-#: hand and the goal, the object and the goal, the hand and the object, the second object
-#: and the goal), as the start dims a world model's separate success head reads
-#: (:attr:`vlar_torchrl.world_models.StateEnsembleConfig.relative_positions`)
-RELATIVE_POSITIONS = ((0, 36), (4, 36), (0, 4), (11, 36))
 
 
 @functools.lru_cache(maxsize=None)

@@ -3,20 +3,15 @@ state world model that reads and carries them, its training and its branches."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
-from vlar_torchrl.trainers.branch_replay import collect_branches, load_branches
-from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_success_head
 from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
 from vlar_torchrl.components import StateEnsembleWorldModelSpec
 from vlar_torchrl.policies.registry import reasoner_env_requirements
-from vlar_torchrl.values import ProgressValue
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
 from vlar_torchrl.world_models.state_history import HISTORY, episode_history, shift_history
 
@@ -197,39 +192,3 @@ def test_a_model_with_history_predicts_what_the_state_hides(lagged_episodes, tmp
     assert model.config.history == 1
     with pytest.raises(ValueError, match="--unroll 1 with --model.history"):
         TrainWorldModelConfig(unroll=4, model=StateEnsembleConfig(history=2)).validate()
-
-
-def test_branches_record_the_history_and_the_head_tunes_on_it(tmp_path):
-    torch.manual_seed(0)
-    ProgressValue().save_pretrained(tmp_path / "value")
-    StateEnsembleWorldModel(
-        StateEnsembleConfig(hidden=16, success_head="separate", history=1)
-    ).save_pretrained(tmp_path / "wm")
-    from test_branch_replay import _small
-
-    out = tmp_path / "branches"
-    collect_branches(_small(tmp_path, tmp_path / "wm", out=out), progress=False)
-    data, _ = load_branches(out)
-    assert data["histories"].shape == (12, 4, S + A)
-    # the first step's history is the root's own; then the step taken from it
-    assert torch.equal(data["histories"][:, 1, :S], data["states"][:, 0])
-    assert torch.equal(data["histories"][:, 1, S:], data["actions"][:, 0].clamp(-1, 1))
-    ens = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm").ensemble
-    with torch.no_grad():
-        nxt, _, _ = ens(data["states"][:, 0], data["actions"][:, 0], None, data["histories"][:, 0])
-    assert torch.allclose(nxt, data["states"][:, 1], atol=1e-5)
-    cfg = TrainSuccessHeadConfig(
-        world_model=tmp_path / "wm", branches=(out,), data_weight=0.0, out=tmp_path / "t", steps=20
-    )
-    assert train_success_head(cfg, progress=False)["val_after"]["bce"] >= 0
-    # branches of a model without history cannot tune one with it, and back
-    StateEnsembleWorldModel(
-        StateEnsembleConfig(hidden=16, success_head="separate")
-    ).save_pretrained(tmp_path / "plain")
-    wrong = TrainSuccessHeadConfig(
-        world_model=tmp_path / "plain", branches=(out,), data_weight=0.0, out=tmp_path / "w"
-    )
-    with pytest.raises(ValueError, match="history of 43 values"):
-        train_success_head(wrong, progress=False)
-    assert not (tmp_path / "w").exists()
-    assert json.loads((tmp_path / "wm" / "config.json").read_text())["config"]["history"] == 1

@@ -324,60 +324,26 @@ def test_a_model_is_reused_whether_its_data_is_named_relative_or_absolute(tmp_pa
         check_trained_on(model, (tmp_path / "other",))
     with pytest.raises(FileExistsError, match="lr_schedule constant, and this run's with cosine"):
         check_trained_on(model, ("data",), options={"lr_schedule": "cosine"})
-    # the model's own options, as JSON stores them (tuples as lists)
-    saved["model"] = {"success_head": "separate", "relative_positions": [[0, 36]]}
+    # the model's own options
+    saved["model"] = {"hidden": 64}
     (model / "train_world_model_config.json").write_text(json.dumps(saved))
-    pairs = {"model.success_head": "separate", "model.relative_positions": ((0, 36),)}
-    check_trained_on(model, ("data",), options=pairs)
-    with pytest.raises(FileExistsError, match=r"relative_positions \[\[0, 36\]\], and this"):
-        check_trained_on(model, ("data",), options={**pairs, "model.relative_positions": ()})
+    check_trained_on(model, ("data",), options={"model.hidden": 64})
+    with pytest.raises(FileExistsError, match=r"model.hidden 64, and this run's with 256"):
+        check_trained_on(model, ("data",), options={"model.hidden": 256})
 
 
-def test_separate_success_head_reads_relative_positions_and_round_trips(demos, tmp_path):
-    from vlar_torchrl.envs.metaworld_scene import RELATIVE_POSITIONS
+def test_a_model_saved_with_a_removed_option_loads_at_its_kept_value_only(tmp_path):
+    import json
 
-    from vlar_torchrl.data import read_columns
-
-    config = StateEnsembleConfig(
-        state_dim=6, action_dim=1, success_head="separate", relative_positions=((0, 3),)
-    )
-    ens = StateEnsembleWorldModel(config).ensemble
-    inputs = torch.tensor([[1.0, 2.0, 3.0, 1.0, 0.0, 7.0, 9.0]])
-    # the input, then the offset state[0:3] - state[3:6] and its length
-    expected = [1.0, 2.0, 3.0, 1.0, 0.0, 7.0, 9.0, 0.0, 2.0, -4.0, 20**0.5]
-    assert ens.success_inputs(inputs)[0].tolist() == pytest.approx(expected)
-    assert config.success_input_dim == 11
-
-    out = tmp_path / "separate"
-    model = StateEnsembleConfig(success_head="separate", relative_positions=RELATIVE_POSITIONS)
-    cfg = TrainWorldModelConfig(data=(demos,), out=out, steps=300, per_task=False, model=model)
-    info = train_world_model(cfg, progress=False)
-    assert info["val_mse_1"] < info["val_mse_1_copy_last"]
-    loaded = StateEnsembleWorldModel.from_pretrained(out)
-    assert loaded.config.relative_positions == RELATIVE_POSITIONS  # tuples again from JSON
-    cols = read_columns(demos, ["observation.state", "action", "next.success"])
-    hit = cols["next.success"].reshape(-1) > 0.5
-    with torch.no_grad():
-        _, _, p = loaded.ensemble(cols["observation.state"], cols["action"][:, None])
-    # the separate head learned where the successes are
-    assert float(p[hit].mean()) > float(p[~hit].mean()) + 0.3
-    again = StateEnsembleWorldModel.from_pretrained(out)
-    with torch.no_grad():
-        _, _, q = again.ensemble(cols["observation.state"], cols["action"][:, None])
-    assert torch.equal(p, q)
-
-
-@pytest.mark.parametrize(
-    "options, match",
-    [
-        ({"success_head": "joint"}, "success_head must be one of"),
-        ({"relative_positions": ((0, 36),)}, "relative_positions feed the separate"),
-        (
-            {"success_head": "separate", "relative_positions": ((0, 37),)},
-            r"pairs \(i, j\) of state dims in \[0, 36\]",
-        ),
-    ],
-)
-def test_bad_success_head_options_name_the_option(options, match):
-    with pytest.raises(ValueError, match=match):
-        StateEnsembleConfig(**options).validate()
+    model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=6, action_dim=1, hidden=8))
+    model.save_pretrained(tmp_path / "wm")
+    meta = json.loads((tmp_path / "wm" / "config.json").read_text())
+    # as a model saved before the separate success head was removed holds it
+    meta["config"].update(success_head="shared", relative_positions=[])
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    loaded = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
+    assert loaded.config == model.config
+    meta["config"]["success_head"] = "separate"
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="success_head='separate', an option that was removed"):
+        StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")

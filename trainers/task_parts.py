@@ -1,12 +1,11 @@
 """A collection that runs task by task into ``<out>.partial`` and resumes where it stopped.
 
-The search-side collections (:mod:`~vlar_torchrl.trainers.siblings`,
-:mod:`~vlar_torchrl.trainers.branch_replay`) record tensors per task that are not LeRobot
-episodes (groups of imagined branches of one root). Each finished task is one
-safetensors file in the ``.partial`` folder, written whole or not at all; an interrupted
-collection reruns with the same options and continues at its next task; options that
-differ are refused. When every task is done the parts are merged into one file, the
-collection's ``info.json`` is written and the folder is renamed to ``out``.
+The search-side collection (:mod:`~vlar_torchrl.trainers.siblings`) records tensors per
+task that are not LeRobot episodes (groups of imagined branches of one root). Each
+finished task is one safetensors file in the ``.partial`` folder, written whole or not at
+all; an interrupted collection reruns with the same options and continues at its next
+task; options that differ are refused. When every task is done the parts are merged into
+one file, the collection's ``info.json`` is written and the folder is renamed to ``out``.
 
 Example:
     >>> import tempfile, torch

@@ -282,10 +282,6 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     )
     ens.input_mean.copy_(inputs.mean(0))
     ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
-    if ens.separate:  # the separate success head's own input and its normalisation
-        features = ens.success_inputs(inputs)
-        ens.success_input_mean.copy_(features.mean(0))
-        ens.success_input_std.copy_(features.std(0).clamp_min(1e-6))
     ens.delta_mean.copy_(delta[has_next].mean(0))
     ens.delta_std.copy_(delta[has_next].std(0).clamp_min(1e-6))
     target = (delta - ens.delta_mean) / ens.delta_std

@@ -77,10 +77,6 @@ class Benchmark(Protocol):
     * ``fps``: control steps per second (the LeRobot datasets' ``fps``).
     * ``state_dim``, ``action_names``: the widths of ``("observation", "state")`` and of
       ``"action"`` (one name per action dimension), the dataset features.
-    * ``relative_positions`` (optional): pairs ``(i, j)`` of state dims where two 3-D
-      positions start whose offset decides success (Meta-World: the hand, the objects
-      and the goal); the pipeline's world model with a separate success head reads them
-      (:class:`~vlar_torchrl.world_models.StateEnsembleConfig`). Absent: none.
 
     **Tasks.** ``tasks()`` gives every task name; ``suites()`` the named groups (name ->
     task names); ``resolve_tasks(spec)`` turns a suite, a task or a comma-separated list of

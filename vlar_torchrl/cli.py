@@ -67,7 +67,6 @@ def _commands(benchmark: str | None = None):
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.evaluation.inspect_run import InspectConfig
     from vlar_torchrl.evaluation.report import ReportConfig
-    from vlar_torchrl.trainers.branch_replay import CollectBranchesConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
     from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig
@@ -75,14 +74,12 @@ def _commands(benchmark: str | None = None):
     from vlar_torchrl.trainers.policy import TrainPolicyConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
     from vlar_torchrl.trainers.siblings import CollectSiblingsConfig
-    from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig
     from vlar_torchrl.trainers.value import TrainValueConfig
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
 
     train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
         Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
-        Annotated[TrainSuccessHeadConfig, tyro.conf.subcommand("success-head")],
         Annotated[TrainImageWorldModelConfig, tyro.conf.subcommand("image-world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
         Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
@@ -99,7 +96,6 @@ def _commands(benchmark: str | None = None):
     return {
         "collect": CollectConfig,
         "collect-siblings": CollectSiblingsConfig,
-        "collect-branches": CollectBranchesConfig,
         "fit-prior": FitPriorConfig,
         "train": train,
         "eval": EvalConfig,
@@ -152,7 +148,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.evaluation.inspect_run import InspectConfig, format_inspect, run_inspect
     from vlar_torchrl.evaluation.report import ReportConfig, write_report
-    from vlar_torchrl.trainers.branch_replay import CollectBranchesConfig, collect_branches
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.image_world_model import (
         TrainImageWorldModelConfig,
@@ -163,7 +158,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
     from vlar_torchrl.trainers.siblings import CollectSiblingsConfig, collect_siblings
-    from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_success_head
     from vlar_torchrl.trainers.value import TrainValueConfig, train_value
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
@@ -182,24 +176,6 @@ def _main(argv: list[str] | None) -> int:
                 f"recorded {info['roots']} roots x {info['children']} children x "
                 f"{info['steps']} imagined steps ({info['states']} states) -> {info['out']}"
             )
-        elif isinstance(cfg, CollectBranchesConfig):
-            info = collect_branches(cfg)
-            print(
-                f"replayed {info['branches']} branches of {info['steps']} steps in the "
-                f"simulator: {info['real_successes']} succeed, the model says "
-                f"{info['predicted_successes']} ({info['both']} of them both) -> {info['out']}"
-            )
-        elif isinstance(cfg, TrainSuccessHeadConfig):
-            info = train_success_head(cfg)
-            for when in ("before", "after"):
-                m = info[f"val_{when}"]
-                print(
-                    f"held-out branches ({info['val_roots']} roots) {when}: step BCE "
-                    f"{m['bce']:.4f}, AUROC {m['auroc']:.3f}; branches said to succeed "
-                    f"{m['branches_said']} of {m['branches']} (precision "
-                    f"{m['branch_precision']:.3f}, recall {m['branch_recall']:.3f})"
-                )
-            print(f"tuned the success head in {info['seconds']:.1f} s -> {info['out']}")
         elif isinstance(cfg, FitPriorConfig):
             info = fit_prior(cfg)
             print(

@@ -148,8 +148,7 @@ def imagine(
             the rows that stepped, their next states (the value's output set) and the
             step's input (the states stepped from and the executed action): what a caller
             records of the imagined rollouts (the value's training siblings,
-            :mod:`vlar_torchrl.trainers.siblings`; the world model's own branches,
-            :mod:`vlar_torchrl.trainers.branch_replay`). Not called in the search.
+            :mod:`vlar_torchrl.trainers.siblings`). Not called in the search.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")

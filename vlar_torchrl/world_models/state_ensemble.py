@@ -6,13 +6,6 @@ their disagreement is kept as ``("observation", "state_std")`` (a measure of how
 query is from the training data). Members are evaluated together as batched matrix
 products over an ensemble dim, never one by one.
 
-With ``success_head="separate"``, each member's success logit comes from its own MLP
-rather than from one more output of its dynamics MLP, and that MLP also reads
-``relative_positions``: the offsets between named 3-D positions of the state (for
-Meta-World, the hand, the objects and the goal) and their lengths. Meta-World's successes
-are thresholds on such distances (the hand within 5 cm of the goal, the drawer within
-6.5 cm of its target), which a network on the raw state has to learn to compute.
-
 With ``tasks`` (the instructions it was trained on), the model is conditioned on the
 task: a one-hot of the step's ``"language_instruction"`` joins its input. Meta-World's
 reach, push and pick-place share one arena and one state layout, and whether a state is a
@@ -85,8 +78,7 @@ class StateEnsemble(nn.Module):
         e, width = config.members, config.hidden
         dims = [config.input_dim] + [width] * config.layers
         self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.separate = config.success_head == "separate"
-        self.out = _EnsembleLinear(e, dims[-1], config.state_dim + (0 if self.separate else 1))
+        self.out = _EnsembleLinear(e, dims[-1], config.state_dim + 1)  # the delta, the logit
         #: the linear path from the (normalised) input to the delta, beside the MLP
         self.linear = (
             _EnsembleLinear(e, config.input_dim, config.state_dim) if config.linear_skip else None
@@ -95,25 +87,6 @@ class StateEnsemble(nn.Module):
         self.register_buffer("input_std", torch.ones(config.input_dim))
         self.register_buffer("delta_mean", torch.zeros(config.state_dim))
         self.register_buffer("delta_std", torch.ones(config.state_dim))
-        if self.separate:
-            dims = [config.success_input_dim] + [width] * config.layers
-            self.success_hidden = nn.ModuleList(
-                _EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:])
-            )
-            self.success_out = _EnsembleLinear(e, dims[-1], 1)
-            self.register_buffer("success_input_mean", torch.zeros(config.success_input_dim))
-            self.register_buffer("success_input_std", torch.ones(config.success_input_dim))
-
-    def success_inputs(self, inputs: torch.Tensor) -> torch.Tensor:
-        """The separate success head's raw input for raw model ``inputs`` ``[..., in]``:
-        them, then per relative position ``(i, j)`` the offset ``state[i:i+3] -
-        state[j:j+3]`` (the state being the first ``state_dim`` inputs) and its length."""
-        offsets = [
-            inputs[..., i : i + 3] - inputs[..., j : j + 3]
-            for i, j in self.config.relative_positions
-        ]
-        lengths = [d.norm(dim=-1, keepdim=True) for d in offsets]
-        return torch.cat([inputs, *offsets, *lengths], -1)
 
     def member_outputs(self, inputs: torch.Tensor) -> tuple:
         """Normalised delta ``[E, N, S]`` and success logit ``[E, N]`` of every member, for
@@ -128,13 +101,7 @@ class StateEnsemble(nn.Module):
         if self.linear is not None:
             skip = self.linear(x0)
             out = torch.cat([out[..., : skip.shape[-1]] + skip, out[..., skip.shape[-1] :]], -1)
-        if not self.separate:
-            return out[..., :-1], out[..., -1]
-        y = (self.success_inputs(inputs) - self.success_input_mean) / self.success_input_std
-        y = y.expand(e, *y.shape[-2:])
-        for layer in self.success_hidden:
-            y = nn.functional.silu(layer(y))
-        return out, self.success_out(y)[..., 0]
+        return out[..., :-1], out[..., -1]
 
     def task_index(self, instructions) -> torch.LongTensor:
         """The index in ``config.tasks`` of each of ``instructions`` (a list of strings,
@@ -320,6 +287,15 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     pretrained_name = "state world model"
     pretrained_hint = "train one with `vlar train world-model`"
     config_class = StateEnsembleConfig
+
+    @classmethod
+    def _config_from_metadata(cls, meta: dict):
+        config = meta["config"]
+        if not isinstance(config, dict):
+            raise TypeError(f"'config' is a {type(config).__name__}, not an object")
+        config = StateEnsembleConfig.from_saved(config)
+        config.validate()
+        return config
 
     def __init__(
         self, config: StateEnsembleConfig | None = None, *, device="cpu", initial_states=None

@@ -11,12 +11,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["SUCCESS_HEADS", "SUCCESS_RULES", "StateEnsembleConfig"]
+__all__ = ["REMOVED_OPTIONS", "SUCCESS_RULES", "StateEnsembleConfig"]
 
 #: how the members' success probabilities combine (:attr:`StateEnsembleConfig.success_rule`)
 SUCCESS_RULES = ("mean", "min")
-#: where the success logit comes from (:attr:`StateEnsembleConfig.success_head`)
-SUCCESS_HEADS = ("shared", "separate")
+#: options that models saved before their removal hold, each with the one value the model
+#: still implements (a model saved with another is refused when it is loaded): a
+#: separate success head measured no better than the shared one (BENCHMARKS.md section 1,
+#: "A success head of its own")
+REMOVED_OPTIONS = {"success_head": "shared", "relative_positions": []}
 
 
 @dataclass
@@ -38,14 +41,6 @@ class StateEnsembleConfig:
             ``"min"`` trades recall for fewer false successes.
         tasks: the instructions the model is conditioned on, in the order of its one-hot
             input (``None``: task-blind, no instruction read).
-        success_head: ``"shared"``: the success logit is one more output of each
-            member's dynamics MLP; ``"separate"``: each member has a success MLP of its
-            own (``hidden`` wide, ``layers`` deep) on the same input plus the
-            ``relative_positions`` features.
-        relative_positions: pairs ``(i, j)`` of state dims where two 3-D positions
-            start; the separate success head also reads ``state[i:i+3] - state[j:j+3]``
-            and its length, for each pair (Meta-World's:
-            :data:`vlar_torchrl.envs.metaworld_scene.RELATIVE_POSITIONS`).
         history: K, the previous ``(state, action)`` pairs the model reads beside the
             state (``("observation", "history")``, :mod:`.state_history`), and carries
             along a branch; the env must give them (``state_history=K``). The network
@@ -65,19 +60,12 @@ class StateEnsembleConfig:
     success_threshold: float = 0.5
     tasks: tuple[str, ...] | None = None
     success_rule: str = "mean"
-    success_head: str = "shared"
-    relative_positions: tuple[tuple[int, int], ...] = ()
     history: int = 0
     linear_skip: bool = False
 
     def __post_init__(self):
         if self.tasks is not None and not isinstance(self.tasks, str):
             self.tasks = tuple(self.tasks)  # a JSON list when loaded
-        if not isinstance(self.relative_positions, str):  # JSON lists when loaded
-            self.relative_positions = tuple(
-                tuple(pair) if isinstance(pair, (list, tuple)) else pair
-                for pair in self.relative_positions
-            )
 
     def validate(self) -> None:
         for name in ("state_dim", "action_dim", "members", "hidden", "layers"):
@@ -97,28 +85,6 @@ class StateEnsembleConfig:
             raise ValueError(
                 f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
             )
-        if self.success_head not in SUCCESS_HEADS:
-            raise ValueError(
-                f"success_head must be one of {SUCCESS_HEADS}, got {self.success_head!r}"
-            )
-        pairs = self.relative_positions
-        if pairs and self.success_head != "separate":
-            raise ValueError(
-                "relative_positions feed the separate success head: set success_head "
-                '"separate", or leave relative_positions empty'
-            )
-        last = self.state_dim - 3
-        for pair in (pairs,) if isinstance(pairs, str) else pairs:
-            if (
-                not isinstance(pair, tuple)
-                or len(pair) != 2
-                or not all(isinstance(d, int) and not isinstance(d, bool) for d in pair)
-                or not all(0 <= d <= last for d in pair)
-            ):
-                raise ValueError(
-                    f"relative_positions must be pairs (i, j) of state dims in [0, {last}] "
-                    f"where a 3-D position starts (state_dim {self.state_dim}), got {pair!r}"
-                )
         if self.tasks is not None:
             tasks = self.tasks
             if (
@@ -146,8 +112,18 @@ class StateEnsembleConfig:
         actions = self.action_dim * (self.chunk_size or 1)
         return self.state_dim + actions + self.history_dim + self.num_tasks
 
-    @property
-    def success_input_dim(self) -> int:
-        """Width of the separate success head's input: the model's input, then an offset
-        (3) and its length (1) per relative position."""
-        return self.input_dim + 4 * len(self.relative_positions)
+    @classmethod
+    def from_saved(cls, saved: dict) -> StateEnsembleConfig:
+        """The config of a saved model's ``config.json`` entry: the
+        :data:`REMOVED_OPTIONS` a model saved before their removal holds are dropped
+        where they hold the value the model still implements, and refused otherwise."""
+        saved = dict(saved)
+        for name, kept in REMOVED_OPTIONS.items():
+            value = saved.pop(name, kept)
+            if value != kept:
+                raise ValueError(
+                    f"this world model was trained with {name}={value!r}, an option that "
+                    f"was removed (only {name}={kept!r} remains): train it again with "
+                    "`vlar train world-model`"
+                )
+        return cls(**saved)
