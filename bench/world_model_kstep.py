@@ -37,15 +37,12 @@ from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 from vlar_torchrl.world_models import StateEnsembleWorldModel  # noqa: E402
 from vlar_torchrl.world_models.kstep import STATE, kstep_errors  # noqa: E402
 from vlar_torchrl.world_models.state_ensemble import INSTRUCTION  # noqa: E402
-from vlar_torchrl.world_models.state_history import HISTORY, episode_history  # noqa: E402
 
 
-def padded_episodes(cols: dict, success: torch.Tensor | None = None, history: int = 0):
+def padded_episodes(cols: dict, success: torch.Tensor | None = None):
     """``[N, T]`` trajectories of states, actions and each episode's instruction (under
     ``"language_instruction"``, which a task-conditioned model reads) from the rows of
-    ``read_columns``, their lengths, and each episode's outcome (any ``next.success``);
-    with ``history`` K, each step's K previous pairs as well (``("observation",
-    "history")``, rebuilt from the episode as the model was trained on it)."""
+    ``read_columns``, their lengths, and each episode's outcome (any ``next.success``)."""
     episodes = torch.unique(cols["episode_index"])
     rows = [torch.nonzero(cols["episode_index"] == e).flatten() for e in episodes]
     lengths = torch.tensor([len(r) for r in rows])
@@ -55,15 +52,9 @@ def padded_episodes(cols: dict, success: torch.Tensor | None = None, history: in
     outcome = torch.zeros(len(rows), dtype=torch.bool)
     reached = torch.zeros(len(rows), t, dtype=torch.bool)
     data = {STATE: states, "action": actions}
-    if history:
-        episode, frame = cols["episode_index"], cols["frame_index"]
-        past = episode_history(cols["observation.state"], cols["action"], episode, frame, history)
-        data[HISTORY] = torch.zeros(len(rows), t, past[0].shape[-1])
     for i, r in enumerate(rows):
         states[i, : len(r)] = cols["observation.state"][r]
         actions[i, : len(r)] = cols["action"][r]
-        if history:
-            data[HISTORY][i, : len(r)] = past[0][r]
         if success is not None:
             outcome[i] = bool(success[r].any())
             reached[i, : len(r)] = success[r]
@@ -124,13 +115,9 @@ def main() -> None:
     dims = parse_dims(args.dims)
     model = StateEnsembleWorldModel.from_pretrained(args.world_model)
     cols = read_columns(args.rollouts, ["observation.state", "action", "next.success"])
-    trajectories, lengths, outcome = padded_episodes(
-        cols, cols["next.success"].flatten() > 0, model.config.history
-    )
-    # a task-conditioned model reads each episode's instruction at reset, and one with a
-    # history the previous pairs
+    trajectories, lengths, outcome = padded_episodes(cols, cols["next.success"].flatten() > 0)
+    # a task-conditioned model reads each episode's instruction at reset
     reset_keys = [STATE] + ([INSTRUCTION] if model.config.tasks is not None else [])
-    reset_keys += [HISTORY] if model.config.history else []
     groups = [("failed", ~outcome), ("succeeded", outcome)]
     if args.by_task:
         names = trajectories[:, 0].get(INSTRUCTION).tolist()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import pickle
 import warnings
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -56,15 +57,12 @@ class MetaWorldConfig:
         steps_after_success: with ``terminate_on_success``, steps still taken after the
             first success before terminating (demonstrations cut "shortly after" success).
         return_sim_state: add the exact simulator state ``"sim_state"`` to observations.
-        state_history: K, add ``("observation", "history")`` float32 ``[K * (39 + 4)]``:
-            the K previous ``(state, executed action)`` pairs, the latest first. The
-            39 values are not Markov for the hand: Meta-World drives it through a mocap
-            target that leads it by an amount the state does not show, and the previous
-            actions and frames do (see :mod:`vlar_torchrl.world_models.state_history`).
-            After a reset by seed the pairs are the first state with zero actions (the
-            arm at rest); a reset restoring ``"sim_state"`` keeps the reset tensordict's
-            history if it holds one. 0 (the default): no history.
     """
+
+    #: options removed since, with the value every run saved before their removal holds
+    #: (and ran with): the previous states and actions a world model read (BENCHMARKS.md
+    #: section 1, "A world model that sees the previous steps": no gain)
+    REMOVED_OPTIONS: ClassVar[dict] = {"state_history": 0}
 
     image_size: int = 64
     camera: str = "corner4"
@@ -75,7 +73,6 @@ class MetaWorldConfig:
     terminate_on_success: bool = True
     steps_after_success: int = 0
     return_sim_state: bool = False
-    state_history: int = 0
 
     @classmethod
     def lerobot(cls, **overrides) -> MetaWorldConfig:
@@ -96,8 +93,6 @@ class MetaWorldConfig:
             )
         if self.steps_after_success < 0:
             raise ValueError(f"steps_after_success must be >= 0, got {self.steps_after_success}")
-        if self.state_history < 0:
-            raise ValueError(f"state_history must be >= 0, got {self.state_history}")
 
 
 class MetaWorldEnv(EnvBase):
@@ -172,7 +167,6 @@ class MetaWorldEnv(EnvBase):
         )
         self._set_task()
         self._obs = np.zeros(STATE_DIM)
-        self._history = np.zeros((config.state_history, STATE_DIM + ACTION_DIM), np.float32)
         self._episode_seed = 0
         self._first_success_step: int | None = None
         self._rng = np.random.default_rng(seed)
@@ -188,12 +182,6 @@ class MetaWorldEnv(EnvBase):
         if cfg.agent_pos:
             observation["agent_pos"] = Unbounded(
                 shape=(AGENT_POS_DIM,), dtype=torch.float32, device=self.device
-            )
-        if cfg.state_history:
-            observation["history"] = Unbounded(
-                shape=(cfg.state_history * (STATE_DIM + ACTION_DIM),),
-                dtype=torch.float32,
-                device=self.device,
             )
         if cfg.render:
             size = cfg.image_size
@@ -221,10 +209,6 @@ class MetaWorldEnv(EnvBase):
                 shape=(_sim_state.SIM_STATE_DIM,), dtype=torch.float64, device=self.device
             )
             state["sim_state"] = spec["sim_state"].clone()
-        if cfg.state_history:  # a restore may carry the history on
-            state["observation"] = Composite(
-                history=observation["history"].clone(), device=self.device
-            )
         self.observation_spec = spec
         self.state_spec = state
         self.action_spec = Bounded(
@@ -281,8 +265,6 @@ class MetaWorldEnv(EnvBase):
 
     def _observation(self, success: bool) -> TensorDict:
         obs = {"state": torch.as_tensor(self._obs, dtype=torch.float32)}
-        if self.config.state_history:
-            obs["history"] = torch.from_numpy(self._history.reshape(-1).copy())
         if self.config.agent_pos:
             obs["agent_pos"] = obs["state"][:AGENT_POS_DIM].clone()
         if self._renderer is not None:
@@ -306,12 +288,6 @@ class MetaWorldEnv(EnvBase):
         if saved is not None:
             self.restore_state(saved)
             success = self._success_now()
-            given = tensordict.get(("observation", "history"), None)
-            self._rest_history()
-            if given is not None and self.config.state_history:
-                self._history = (
-                    given.detach().cpu().float().numpy().reshape(self._history.shape).copy()
-                )
         else:
             if seed is None:
                 seed = int(self._rng.integers(0, 2**31 - 1))
@@ -320,7 +296,6 @@ class MetaWorldEnv(EnvBase):
             self._episode_seed = seed
             self._obs = self._reset_to_seed(seed)
             self._first_success_step = None
-            self._rest_history()
             success = False
             if self._renderer is not None:
                 # Meta-World moves the goal marker (a site) at reset without recomputing
@@ -333,11 +308,6 @@ class MetaWorldEnv(EnvBase):
         out = self._observation(success)
         out.update(self.full_done_spec.zero())
         return out
-
-    def _rest_history(self) -> None:
-        """The history of an episode's first state: itself, with zero actions."""
-        self._history[:, :STATE_DIM] = self._obs
-        self._history[:, STATE_DIM:] = 0.0
 
     def restore_state(self, sim_state: torch.Tensor) -> None:
         """Restore an exact ``"sim_state"`` without computing an observation.
@@ -389,10 +359,6 @@ class MetaWorldEnv(EnvBase):
                 f"{self.config.max_steps}); reset the env before stepping again"
             )
         action_np = np.clip(action_np, -1.0, 1.0)
-        if self.config.state_history:  # the latest pair first: this state, this action
-            self._history[1:] = self._history[:-1].copy()
-            self._history[0, :STATE_DIM] = self._obs
-            self._history[0, STATE_DIM:] = action_np
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             obs, reward, _, _, info = self.sim.step(action_np)

@@ -214,3 +214,16 @@ def test_a_run_saved_before_an_env_option_existed_resumes_at_its_default(tmp_out
     assert _difference(saved, cfg) == ([], False)
     cfg.env.render_quality = "full"
     assert _difference(saved, cfg)[0] == ["env"]
+
+
+def test_a_run_saved_before_an_env_option_was_removed_resumes_at_its_value_only(tmp_out):
+    """A config.json written while ``state_history`` existed holds its default (0), the
+    env as it still is: the same run; one that ran with another value is not."""
+    from vlar_torchrl.evaluation.runner import _difference
+
+    cfg = _small(tmp_out, log_images=False)
+    saved = cfg.to_json()
+    saved["env"] = {**saved["env"], "state_history": 0}
+    assert _difference(saved, cfg) == ([], False)
+    saved["env"]["state_history"] = 2
+    assert _difference(saved, cfg)[0] == ["env"]

@@ -338,12 +338,17 @@ def test_a_model_saved_with_a_removed_option_loads_at_its_kept_value_only(tmp_pa
     model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=6, action_dim=1, hidden=8))
     model.save_pretrained(tmp_path / "wm")
     meta = json.loads((tmp_path / "wm" / "config.json").read_text())
-    # as a model saved before the separate success head was removed holds it
-    meta["config"].update(success_head="shared", relative_positions=[])
+    # as a model saved before the separate head and the history were removed holds them
+    meta["config"].update(success_head="shared", relative_positions=[], history=0)
+    meta["config"].update(linear_skip=False)
     (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
     loaded = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
     assert loaded.config == model.config
     meta["config"]["success_head"] = "separate"
     (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="success_head='separate', an option that was removed"):
+        StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
+    meta["config"].update(success_head="shared", history=2)  # the removed history model
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="history=2, an option that was removed"):
         StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")

@@ -27,7 +27,6 @@ import torch
 
 from vlar_torchrl.data import dataset_episodes, read_columns
 from vlar_torchrl.world_models import StateEnsembleConfig, StateEnsembleWorldModel
-from vlar_torchrl.world_models.state_history import episode_history, shift_history
 
 from .run_dir import RunDir, TrainingOptions, held_out_episodes
 
@@ -101,11 +100,6 @@ class TrainWorldModelConfig(TrainingOptions):
                 )
             if self.unroll > 1:
                 raise ValueError("dataset_weights draws one-step targets: use it with unroll 1")
-        if self.unroll > 1 and self.model.history:
-            raise ValueError(
-                "unroll > 1 feeds the recorded actions without the model's history: use "
-                "--unroll 1 with --model.history"
-            )
         if self.unroll > 1 and self.model.chunk_size is not None:
             raise ValueError(
                 "unroll > 1 rolls a one-action model out over recorded actions; a chunked "
@@ -134,22 +128,18 @@ def _labelled_steps(episode, horizon: int):
 
 
 def rollout_errors(
-    model: StateEnsembleWorldModel, state, action, episode, steps: int, task=None, history=None
+    model: StateEnsembleWorldModel, state, action, episode, steps: int, task=None
 ) -> tuple[float, float]:
     """Mean squared error of the model's ``steps``-step open-loop prediction, and of
     copying the last state, over every start with ``steps`` actions left in its episode
-    (``task``: each row's task index, for a task-conditioned model; ``history``: each
-    row's previous pairs, for a model that reads them, carried along the rollout)."""
+    (``task``: each row's task index, for a task-conditioned model)."""
     h = model.config.chunk_size or 1
     t, _ = _transitions(state, action, episode, steps * h)
     s = state[t]
-    past = None if history is None else history[t]
     with torch.no_grad():
         for i in range(steps):
             a = torch.stack([action[t + i * h + j] for j in range(h)], 1)
-            nxt, _, _ = model.ensemble(s, a, None if task is None else task[t], past)
-            if past is not None:
-                past = shift_history(past, s, a[:, 0])
+            nxt, _, _ = model.ensemble(s, a, None if task is None else task[t])
             s = nxt
     target = state[t + steps * h]
     return float(((s - target) ** 2).mean()), float(((state[t] - target) ** 2).mean())
@@ -251,11 +241,6 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     h = mc.chunk_size or 1
     held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     train_rows = ~torch.isin(episode, held)
-    history = None
-    if mc.history:
-        # every episode is taken to start at rest, as the env's do after a reset (an
-        # episode recorded from a restored state has its first frames' history wrong)
-        history, _ = episode_history(state, action, episode, cols["frame_index"], mc.history)
     t, has_next = _labelled_steps(episode, h)
     keep = train_rows[t]
     t_train, has_next = t[keep], has_next[keep]
@@ -278,7 +263,6 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
         state[t_train],
         a_train,
         None if task is None else task[t_train],
-        None if history is None else history[t_train],
     )
     ens.input_mean.copy_(inputs.mean(0))
     ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
@@ -323,9 +307,8 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     def errors(rows: torch.Tensor) -> dict:
         sv, av, ev = state[rows], action[rows], episode[rows]
         tv = None if task is None else task[rows]
-        hv = None if history is None else history[rows]
-        m1, c1 = rollout_errors(model, sv, av, ev, 1, tv, hv)
-        m5, c5 = rollout_errors(model, sv, av, ev, 5, tv, hv)
+        m1, c1 = rollout_errors(model, sv, av, ev, 1, tv)
+        m5, c5 = rollout_errors(model, sv, av, ev, 5, tv)
         return {
             "val_mse_1": m1,
             "val_mse_1_copy_last": c1,

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vlar_torchrl.envs import make_env
-from vlar_torchrl.policies.registry import history_requirements
 from vlar_torchrl.world_models import (
     ImageWorldModel,
     SimulatorWorldModel,
@@ -133,12 +132,6 @@ class StateEnsembleWorldModelSpec(WorldModelSpec):
     world-model``) from the folder ``path``."""
 
     path: str
-
-    def env_requirements(self) -> dict:
-        """A model that reads the previous states and actions needs the env to give
-        them (``state_history``, read from the folder's ``config.json``; an unreadable
-        folder is reported when it is loaded)."""
-        return history_requirements(self.path)
 
     def build(self, task: str, env=None, *, chunk_size: int | None = None):
         return _load(self.path, StateEnsembleWorldModel, "state-ensemble")

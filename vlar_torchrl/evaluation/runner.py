@@ -311,6 +311,11 @@ def _difference(saved: dict, cfg: EvalConfig) -> tuple[list[str], bool]:
     if isinstance(saved.get("env"), dict) and dataclasses.is_dataclass(cfg.env):
         defaults = _field_defaults(type(cfg.env))
         saved["env"] = {**{k: v for k, v in defaults.items() if k in mine["env"]}, **saved["env"]}
+        # and one removed since, saved at the value the env still has, changed nothing
+        removed = getattr(type(cfg.env), "REMOVED_OPTIONS", {})
+        saved["env"] = {
+            k: v for k, v in saved["env"].items() if k not in removed or v != removed[k]
+        }
     # the policy's options are JSON: the order of their keys does not change results
     for options in (saved, mine):
         options["policy_args"] = _parsed_options(options.get("policy_args"))

@@ -191,27 +191,12 @@ def reads_frames(folder) -> bool:
 
 def reasoner_env_requirements(kwargs: dict) -> dict:
     """What the reasoner needs (exact states, camera frames when its world model or
-    value reads them, the previous states and actions a state world model reads) and
-    what its base policy needs."""
+    value reads them) and what its base policy needs."""
     base = load_policy_factory(kwargs.get("base", "drifting-expert"))
     required = factory_env_requirements(base, kwargs.get("base_args"))
     model = kwargs.get("world_model")
     frames = any(reads_frames(folder) for folder in (model, kwargs.get("value")))
-    history = history_requirements(model)
-    return {
-        **required,
-        **REASONER_ENV_REQUIREMENTS,
-        **({"render": True} if frames else {}),
-        **history,
-    }
-
-
-def history_requirements(folder) -> dict:
-    """``{"state_history": K}`` for the saved state world model in ``folder`` that reads
-    the K previous states and actions; ``{}`` for one that reads none, a name or an
-    unreadable folder (whatever loads it then reports the folder)."""
-    history = _saved_config(folder)[1].get("history")
-    return {"state_history": history} if isinstance(history, int) and history > 0 else {}
+    return {**required, **REASONER_ENV_REQUIREMENTS, **({"render": True} if frames else {})}
 
 
 def _check_reasoner_args(kwargs: dict) -> None:

@@ -40,7 +40,6 @@ from vlar_torchrl.pretrained import PretrainedMixin
 
 from .initial_states import SampledReset
 from .state_ensemble_config import StateEnsembleConfig
-from .state_history import HISTORY, shift_history
 
 __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
@@ -79,10 +78,6 @@ class StateEnsemble(nn.Module):
         dims = [config.input_dim] + [width] * config.layers
         self.hidden = nn.ModuleList(_EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.out = _EnsembleLinear(e, dims[-1], config.state_dim + 1)  # the delta, the logit
-        #: the linear path from the (normalised) input to the delta, beside the MLP
-        self.linear = (
-            _EnsembleLinear(e, config.input_dim, config.state_dim) if config.linear_skip else None
-        )
         self.register_buffer("input_mean", torch.zeros(config.input_dim))
         self.register_buffer("input_std", torch.ones(config.input_dim))
         self.register_buffer("delta_mean", torch.zeros(config.state_dim))
@@ -94,13 +89,10 @@ class StateEnsemble(nn.Module):
         ``[E, N, in]`` (one batch per member, as in bootstrapped training)."""
         e = self.config.members
         x = (inputs - self.input_mean) / self.input_std
-        x = x0 = x.expand(e, *x.shape[-2:])
+        x = x.expand(e, *x.shape[-2:])
         for layer in self.hidden:
             x = nn.functional.silu(layer(x))
         out = self.out(x)
-        if self.linear is not None:
-            skip = self.linear(x0)
-            out = torch.cat([out[..., : skip.shape[-1]] + skip, out[..., skip.shape[-1] :]], -1)
         return out[..., :-1], out[..., -1]
 
     def task_index(self, instructions) -> torch.LongTensor:
@@ -141,23 +133,10 @@ class StateEnsemble(nn.Module):
         state: torch.Tensor,
         action: torch.Tensor,
         task: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The raw input ``[N, in]``: the state, the flat action, for a model with a
-        ``history`` the previous pairs ``[N, history_dim]`` and, for a task-conditioned
+        """The raw input ``[N, in]``: the state, the flat action and, for a task-conditioned
         model, the one-hot of ``task`` ``[N]`` (indices in ``config.tasks``)."""
         parts = [state, action.reshape(action.shape[0], -1)]
-        if self.config.history:
-            width = self.config.history_dim
-            if history is None or history.shape != (state.shape[0], width):
-                got = None if history is None else tuple(history.shape)
-                raise ValueError(
-                    f"this world model reads the {self.config.history} previous (state, "
-                    f"action) pairs: pass history [{state.shape[0]}, {width}], got {got} "
-                    "(an env gives them with state_history="
-                    f"{self.config.history})"
-                )
-            parts.append(_as_differences(history.to(state.dtype), state, self.config))
         if self.config.tasks is not None:
             if task is None:
                 raise ValueError(
@@ -177,22 +156,20 @@ class StateEnsemble(nn.Module):
         state: torch.Tensor,
         action: torch.Tensor,
         task: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
     ) -> tuple:
         """:meth:`member_outputs` of ``state`` ``[N, S]``, ``action`` ``[N, ...]`` and, for
-        a task-conditioned model, ``task`` ``[N]`` (``history``: see :meth:`inputs`)."""
-        return self.member_outputs(self.inputs(state, action, task, history))
+        a task-conditioned model, ``task`` ``[N]``."""
+        return self.member_outputs(self.inputs(state, action, task))
 
     def forward(
         self,
         state: torch.Tensor,
         action: torch.Tensor,
         task: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
     ) -> tuple:
         """Next state ``[N, S]``, its ensemble std ``[N, S]`` and success probability ``[N]``
         (the members' mean, or their least, by ``config.success_rule``)."""
-        delta, logit = self.members_forward(state, action, task, history)
+        delta, logit = self.members_forward(state, action, task)
         nxt = state + delta * self.delta_std + self.delta_mean
         return nxt.mean(0), nxt.std(0, correction=0), self.success_probability(logit)
 
@@ -207,13 +184,8 @@ class _Transition(TensorDictModuleBase):
     def __init__(self, ensemble: StateEnsemble):
         super().__init__()
         self.ensemble = ensemble
-        #: ``False``: no row is ever predicted to succeed (see ``ends_on_success``)
-        self.ends_on_success = True
         self.in_keys = [STATE, "action"] + ([INSTRUCTION] if ensemble.config.tasks else [])
         self.out_keys = [STATE, STATE_STD, "success", SUCCESS_PROBABILITY, "reward"]
-        if ensemble.config.history:
-            self.in_keys.append(HISTORY)
-            self.out_keys.append(HISTORY)
         self.out_keys += ["done", "terminated", "truncated"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -239,18 +211,8 @@ class _Transition(TensorDictModuleBase):
                     "hold it"
                 )
             task = self.ensemble.task_index(instruction)
-        history = None
-        if cfg.history:
-            history = td.get(HISTORY, None)
-            if history is None:
-                raise KeyError(_history_message(cfg.history))
-            history = history.reshape(state.shape[0], -1).float()
-        nxt, std, p_success = self.ensemble(state, action, task, history)
-        if history is not None:
-            td.set(HISTORY, shift_history(history, state, action).reshape(*batch, -1))
+        nxt, std, p_success = self.ensemble(state, action, task)
         success = (p_success >= cfg.success_threshold).reshape(*batch, 1)
-        if not self.ends_on_success:
-            success = torch.zeros_like(success)
         td.set(STATE, nxt.reshape(*batch, cfg.state_dim))
         td.set(STATE_STD, std.reshape(*batch, cfg.state_dim))
         td.set("success", success)
@@ -313,8 +275,6 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool),
             success_probability=Bounded(0.0, 1.0, shape=(1,)),
         )
-        if config.history:
-            self.observation_spec["observation", "history"] = Unbounded(shape=(config.history_dim,))
         if config.tasks is not None:  # passed through unchanged, as the envs give it
             self.observation_spec[INSTRUCTION] = NonTensor(shape=(), example_data=config.tasks[0])
         shape = (
@@ -333,28 +293,12 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     def ensemble(self) -> StateEnsemble:
         return self.world_model.ensemble
 
-    @property
-    def ends_on_success(self) -> bool:
-        """Whether a step predicted to succeed (probability >= ``success_threshold``) sets
-        ``"success"`` and ``"done"`` (default). ``False``: never (the probability is still
-        written), so an imagined branch runs its full length: how ``vlar collect-branches``
-        records whole branches to label the success head by the simulator."""
-        return self.world_model.ends_on_success
-
-    @ends_on_success.setter
-    def ends_on_success(self, value: bool) -> None:
-        self.world_model.ends_on_success = bool(value)
-
     def _pretrained_module(self) -> StateEnsemble:
         return self.ensemble
 
     def _reset(self, tensordict=None, **kwargs):
         tensordict = self._roots(tensordict, STATE, "the states to start from under " + str(STATE))
         keys = [STATE] + ([INSTRUCTION] if self.config.tasks is not None else [])
-        if self.config.history:
-            if HISTORY not in tensordict.keys(True, True):
-                raise KeyError(_history_message(self.config.history))
-            keys.append(HISTORY)
         missing = [key for key in keys if key not in tensordict.keys(True, True)]
         if missing:
             raise KeyError(
@@ -367,24 +311,3 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
         out.set(SUCCESS_PROBABILITY, torch.zeros(*tensordict.batch_size, 1))
         out.update(self.full_done_spec.zero(tensordict.batch_size))
         return out
-
-
-def _history_message(length: int) -> str:
-    return (
-        f"this world model reads the {length} previous (state, action) pairs under "
-        f"{HISTORY}: start it from an env made with state_history={length} "
-        "(MetaWorldConfig.state_history), whose states hold them"
-    )
-
-
-def _as_differences(history: torch.Tensor, state: torch.Tensor, config) -> torch.Tensor:
-    """The history's states as the steps between them, ``s_t - s_{t-1}``, ``s_{t-1} -
-    s_{t-2}``... (its actions as they are): the same information, but a velocity of a
-    fraction of a centimetre is then an input of its own, not the difference of two
-    positions tens of centimetres large that the network would have to compute from
-    their normalised values."""
-    n, width = history.shape[0], config.state_dim
-    pairs = history.reshape(n, config.history, width + config.action_dim)
-    states = pairs[..., :width]  # s_{t-1}, s_{t-2}, ...
-    newer = torch.cat([state.unsqueeze(1), states[:, :-1]], 1)  # s_t, s_{t-1}, ...
-    return torch.cat([newer - states, pairs[..., width:]], -1).reshape(n, -1)

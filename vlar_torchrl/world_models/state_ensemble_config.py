@@ -2,9 +2,9 @@
 
 Examples:
     >>> from vlar_torchrl.world_models import StateEnsembleConfig
-    >>> config = StateEnsembleConfig(state_dim=39, action_dim=4, history=2)
-    >>> config.input_dim, config.history_dim
-    (129, 86)
+    >>> config = StateEnsembleConfig(state_dim=39, action_dim=4, tasks=("reach", "push"))
+    >>> config.input_dim
+    45
 """
 
 from __future__ import annotations
@@ -18,8 +18,14 @@ SUCCESS_RULES = ("mean", "min")
 #: options that models saved before their removal hold, each with the one value the model
 #: still implements (a model saved with another is refused when it is loaded): a
 #: separate success head measured no better than the shared one (BENCHMARKS.md section 1,
-#: "A success head of its own")
-REMOVED_OPTIONS = {"success_head": "shared", "relative_positions": []}
+#: "A success head of its own"), nor a history of previous steps or a linear path beside
+#: the MLP ("A world model that sees the previous steps")
+REMOVED_OPTIONS = {
+    "success_head": "shared",
+    "relative_positions": [],
+    "history": 0,
+    "linear_skip": False,
+}
 
 
 @dataclass
@@ -41,14 +47,6 @@ class StateEnsembleConfig:
             ``"min"`` trades recall for fewer false successes.
         tasks: the instructions the model is conditioned on, in the order of its one-hot
             input (``None``: task-blind, no instruction read).
-        history: K, the previous ``(state, action)`` pairs the model reads beside the
-            state (``("observation", "history")``, :mod:`.state_history`), and carries
-            along a branch; the env must give them (``state_history=K``). The network
-            reads the history's states as the steps between them (velocities). 0: none.
-        linear_skip: each member's state delta also has a linear path from its
-            normalised input, beside the MLP: the hand follows its actions nearly
-            linearly, and around ACT a least-squares fit of the hand's step predicted it
-            better (0.050 cm) than the MLP (0.072).
     """
 
     state_dim: int = 39
@@ -60,8 +58,6 @@ class StateEnsembleConfig:
     success_threshold: float = 0.5
     tasks: tuple[str, ...] | None = None
     success_rule: str = "mean"
-    history: int = 0
-    linear_skip: bool = False
 
     def __post_init__(self):
         if self.tasks is not None and not isinstance(self.tasks, str):
@@ -73,12 +69,6 @@ class StateEnsembleConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.chunk_size is not None and self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
-        if self.history < 0:
-            raise ValueError(f"history must be >= 0, got {self.history}")
-        if self.history and self.chunk_size is not None:
-            raise ValueError(
-                "history is read by a one-action model: leave chunk_size unset, or history 0"
-            )
         if not 0.0 < self.success_threshold < 1.0:
             raise ValueError(f"success_threshold must be in (0, 1), got {self.success_threshold}")
         if self.success_rule not in SUCCESS_RULES:
@@ -103,14 +93,9 @@ class StateEnsembleConfig:
         return 0 if self.tasks is None else len(self.tasks)
 
     @property
-    def history_dim(self) -> int:
-        """Width of ``("observation", "history")``: ``history`` pairs of state and action."""
-        return self.history * (self.state_dim + self.action_dim)
-
-    @property
     def input_dim(self) -> int:
         actions = self.action_dim * (self.chunk_size or 1)
-        return self.state_dim + actions + self.history_dim + self.num_tasks
+        return self.state_dim + actions + self.num_tasks
 
     @classmethod
     def from_saved(cls, saved: dict) -> StateEnsembleConfig:
