@@ -1,21 +1,17 @@
-"""The outcome-aware value (issue 16): its labels, its trainer, and the sibling bench."""
+"""The outcome-aware value (issue 16): its labels and its trainer."""
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
-from bench_scripts import load_bench_script
 from vlar_torchrl.envs import MetaWorldConfig
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.run_dir import held_out_episodes
 from vlar_torchrl.trainers.value import TrainValueConfig, outcome_aurocs, train_value
 
 from vlar_torchrl.data import read_columns
-from vlar_torchrl.search.horizon import HorizonConfig
 from vlar_torchrl.values import ProgressValue, outcome_labels, progress_labels
 from vlar_torchrl.values.outcome_labels import state_rewards
 
@@ -197,41 +193,6 @@ def test_outcome_needs_rollouts_with_failures(datasets, tmp_path):
         TrainValueConfig(gamma=1.5).validate()
 
 
-def _bench():
-    """bench/value_siblings.py as a module."""
-    return load_bench_script("value_siblings")
-
-
-def test_sibling_ranking_runs_on_two_roots(tmp_path):
-    bench = _bench()
-    torch.manual_seed(0)
-    ProgressValue().save_pretrained(tmp_path / "value")  # untrained: any ranking
-    small = HorizonConfig(horizon=2, continuation=2, num_children=3, num_expansions=2)
-    setup = bench.SiblingSetup(
-        values=(str(tmp_path / "value"),), horizon=small, episodes=2, roots=2, max_steps=15
-    )
-    oracle_spec, (learned_spec,) = setup.specs()
-    assert learned_spec.planner == oracle_spec.planner and learned_spec.value.type == "progress"
-    env, roots = bench.failed_states("reach", setup, oracle_spec)  # 15 steps: all fail
-    assert roots.batch_size == (2,)
-    layouts = set(range(setup.seed, setup.seed + setup.episodes))
-    assert set(roots.get("episode_seed").reshape(-1).tolist()) <= layouts  # seeded
-    oracle, learned = oracle_spec.build("reach", env), learned_spec.build("reach", env)
-    out = bench.sibling_ranking(roots, oracle, learned)
-    assert out["q_rho"].shape == (2,) and out["searched"].all()
-    assert ((out["q_rho"].abs() <= 1 + 1e-9) | out["q_rho"].isnan()).all()
-    # the oracle against itself ranks the same, and chooses the same child
-    twin = bench.sibling_ranking(roots, oracle, oracle_spec.build("reach", env))
-    assert torch.equal(twin["same_choice"], torch.ones(2, dtype=torch.float64))
-    spread = twin["oracle_spread"] > 0
-    assert torch.allclose(twin["q_rho"][spread], torch.ones(int(spread.sum())).double())
-    env.close()
-    rows = bench.measure("reach", setup)
-    row = rows[str(tmp_path / "value")]
-    assert row["roots"] == 2 and set(row) >= {"q_rho", "leaf_rho", "same_choice"}
-    assert bench._mean_row({"reach": row})["roots"] == 2
-
-
 def test_rollouts_with_other_features_are_refused_before_anything_is_written(datasets, tmp_path):
     """Rollouts whose state is another feature than the demonstrations' (here LeRobot's
     4-D agent_pos convention) are refused, naming both shapes, and leave nothing that
@@ -266,54 +227,6 @@ def test_rollouts_with_other_features_are_refused_before_anything_is_written(dat
     )
     train_value(fixed, progress=False)
     assert (tmp_path / "v" / "model.safetensors").is_file()
-
-
-def _write_siblings(root: Path, dim: int = 39, roots: int = 60) -> None:
-    """Siblings whose simulator score is a fixed monotone function of the state."""
-    from safetensors.torch import save_file
-
-    g = torch.Generator().manual_seed(3)
-    states = torch.randn(roots, 4, 3, dim, generator=g)
-    w = torch.randn(dim, generator=g)
-    labels = 0.5 * torch.sigmoid(states @ w / dim**0.5)
-    states[:, 3, 2], labels[:, 3, 2] = float("nan"), float("nan")  # a branch that ended
-    root.mkdir(parents=True)
-    save_file(
-        {"states": states, "labels": labels, "episode_seed": torch.arange(roots)},
-        str(root / "siblings.safetensors"),
-    )
-
-
-def test_siblings_teach_the_value_to_rank_the_search_children(datasets, tmp_path):
-    _write_siblings(tmp_path / "sib")
-    common = dict(data=datasets / "demos", siblings=(tmp_path / "sib",), steps=300)
-    ranked = train_value(TrainValueConfig(**common, out=tmp_path / "r"), progress=False)
-    plain = train_value(
-        TrainValueConfig(**common, rank_weight=0.0, out=tmp_path / "p"), progress=False
-    )
-    got, without = ranked["siblings"], plain["siblings"]
-    assert got["val_roots"] == without["val_roots"] == 12  # 20% of 60 roots, by seed
-    assert got["val_leaf_spearman"] > 0.8 > without["val_leaf_spearman"] + 0.3
-    saved = json.loads((tmp_path / "r" / "train_value_config.json").read_text())
-    assert saved["rank_weight"] == 1.0 and saved["siblings"] == [str(tmp_path / "sib")]
-    assert "siblings" not in TrainValueConfig().to_json()  # the options of runs before
-
-
-def test_bad_sibling_input_is_refused_before_training(datasets, tmp_path):
-    _write_siblings(tmp_path / "narrow", dim=4)
-    cfg = TrainValueConfig(data=datasets / "demos", siblings=(tmp_path / "narrow",), steps=5)
-    with pytest.raises(ValueError, match=r"siblings' states have \[4\] dims, the value reads 39"):
-        train_value(replace(cfg, out=tmp_path / "v"), progress=False)
-    with pytest.raises(FileNotFoundError, match="not a `vlar collect-siblings` folder"):
-        train_value(replace(cfg, siblings=(tmp_path,), out=tmp_path / "w"), progress=False)
-    with pytest.raises(ValueError, match="rank_groups"):
-        replace(cfg, rank_groups=0).validate()
-    with pytest.raises(ValueError, match="rank_weight"):
-        replace(cfg, rank_weight=-1.0).validate()
-    from vlar_torchrl.values import ProgressValueConfig
-
-    with pytest.raises(ValueError, match="--value.input state"):
-        replace(cfg, value=ProgressValueConfig(input="image")).validate()
 
 
 def test_normalize_state_standardises_by_the_training_frames_and_saves_it(datasets, tmp_path):

@@ -43,7 +43,6 @@ from typing import Literal
 import torch
 
 from vlar_torchrl.data import read_columns, read_images
-from vlar_torchrl.evaluation.stats import rank_correlation
 from vlar_torchrl.values import (
     ProgressValue,
     ProgressValueConfig,
@@ -60,8 +59,6 @@ __all__ = [
     "TrainValueConfig",
     "auroc",
     "final_state_auroc",
-    "leaf_scores",
-    "sibling_rank_loss",
     "outcome_aurocs",
     "spearman",
     "train_value",
@@ -102,16 +99,6 @@ class TrainValueConfig(TrainingOptions):
             successes from failures; the reward ranks nearby states, such as the search's
             sibling candidates, whose returns are alike.
         reward_scale: the reward that means done (Meta-World's: 10), as the oracle's.
-        siblings: ``vlar collect-siblings`` folders: the search's own children, imagined
-            in the simulator with the simulator's score of every state. With them, each
-            step adds ``rank_weight`` times a pairwise ranking loss among the children of
-            a root at the same imagined step (``rank_groups`` such sets per step): the
-            value learns to order the states the search compares, which no recorded
-            episode holds side by side. Held out by the roots' episode seeds; the
-            report gives the held-out Spearman of the leaf scores (the best value along
-            each branch, as the search scores it) with the simulator's.
-        rank_weight: the ranking loss's weight (with ``siblings``).
-        rank_groups: sibling sets per training step (with ``siblings``).
     """
 
     data: Path = Path("data/mw-dev")
@@ -123,9 +110,6 @@ class TrainValueConfig(TrainingOptions):
     gamma: float = DEFAULT_GAMMA
     reward_weight: float = 0.0
     reward_scale: float = 10.0
-    siblings: tuple[Path, ...] = ()
-    rank_weight: float = 1.0
-    rank_groups: int = 64
 
     def validate(self) -> None:
         self.value.validate()
@@ -145,15 +129,6 @@ class TrainValueConfig(TrainingOptions):
             )
         if not (self.reward_scale > 0 and math.isfinite(self.reward_scale)):
             raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale}")
-        if not (self.rank_weight >= 0 and math.isfinite(self.rank_weight)):
-            raise ValueError(f"rank_weight must be a finite number >= 0, got {self.rank_weight}")
-        if self.rank_groups < 1:
-            raise ValueError(f"rank_groups must be >= 1, got {self.rank_groups}")
-        if self.siblings and self.value.input != "state":
-            raise ValueError(
-                "siblings hold imagined states, not images: train a state value "
-                "(--value.input state) with --siblings"
-            )
 
     def to_json(self) -> dict:
         """The options as JSON; a ``progress`` run leaves out ``target`` and ``gamma``, so
@@ -163,8 +138,6 @@ class TrainValueConfig(TrainingOptions):
             del out["target"], out["gamma"]
         if self.reward_weight == 0.0 and self.reward_scale == 10.0:  # as runs before them
             del out["reward_weight"], out["reward_scale"]
-        if not self.siblings:  # as runs before them
-            del out["siblings"], out["rank_weight"], out["rank_groups"]
         return out
 
 
@@ -313,81 +286,13 @@ def _progress_data(cfg: TrainValueConfig) -> tuple[torch.Tensor, torch.Tensor, t
     return frames[index], label, ep, info
 
 
-def sibling_rank_loss(logits: torch.Tensor, labels: torch.Tensor, margin: float = 1e-4):
-    """The pairwise logistic ranking loss of ``[n, k]`` sibling ``logits`` against their
-    ``labels`` (NaN: the branch had ended): the mean over ordered pairs ``(i, j)`` of one
-    set with ``labels_i > labels_j + margin`` of ``softplus(logits_j - logits_i)``; 0
-    without such a pair.
-
-    Example:
-        >>> import torch
-        >>> labels = torch.tensor([[0.1, 0.3, float("nan")]])
-        >>> right = sibling_rank_loss(torch.tensor([[0.0, 5.0, 9.0]]), labels)
-        >>> wrong = sibling_rank_loss(torch.tensor([[5.0, 0.0, 9.0]]), labels)
-        >>> bool(right < 0.01 < 4.9 < wrong)
-        True
-    """
-    ok = torch.isfinite(labels)
-    y = torch.where(ok, labels, torch.zeros_like(labels))
-    pairs = (y.unsqueeze(-1) > y.unsqueeze(-2) + margin) & ok.unsqueeze(-1) & ok.unsqueeze(-2)
-    if not bool(pairs.any()):
-        return logits.sum() * 0.0
-    gaps = logits.unsqueeze(-2) - logits.unsqueeze(-1)  # [n, i, j]: logits_j - logits_i
-    return torch.nn.functional.softplus(gaps[pairs]).mean()
-
-
-def leaf_scores(values: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """``[..., T]`` values along imagined branches -> their leaf scores ``[...]`` as the
-    horizon search forms them (``leaf_score="max"``): the best value of the steps taken
-    (``labels`` finite), 1 where the simulator's score says success (``labels >= 1``)."""
-    ok = torch.isfinite(labels)
-    best = torch.where(ok, values, torch.full_like(values, -float("inf"))).amax(-1)
-    success = (labels >= 1.0).any(-1)
-    return torch.where(success, torch.ones_like(best), best)
-
-
-def _sibling_data(cfg: TrainValueConfig) -> dict | None:
-    """The siblings' states ``[G, k, T, D]``, labels and root episode seeds, merged."""
-    if not cfg.siblings:
-        return None
-    from .siblings import load_siblings
-
-    parts = [load_siblings(root) for root in cfg.siblings]
-    dims = {p["states"].shape[-1] for p in parts}
-    if dims != {cfg.value.state_dim}:
-        raise ValueError(
-            f"the siblings' states have {sorted(dims)} dims, the value reads "
-            f"{cfg.value.state_dim}: collect them on the value's benchmark"
-        )
-    return {key: torch.cat([p[key] for p in parts]) for key in ("states", "labels", "episode_seed")}
-
-
-def _sibling_metrics(model, states, labels) -> dict:
-    """Held-out sibling agreement: the mean over roots of the Spearman correlation of the
-    model's leaf scores of the k children with the simulator's, and how often both pick
-    the same child."""
-    g, k, t, d = states.shape
-    x = torch.nan_to_num(states.reshape(-1, d))
-    with torch.no_grad():
-        v = torch.cat([torch.sigmoid(model.logits(c)) for c in x.split(4096)]).reshape(g, k, t)
-    mine, oracle = leaf_scores(v, labels), leaf_scores(labels, labels)
-    rhos = rank_correlation(mine, oracle)
-    rhos = rhos[~rhos.isnan()]  # roots whose children all tie have no ranking
-    same = (mine.argmax(-1) == oracle.argmax(-1)).double().mean()
-    return {
-        "val_roots": g,
-        "val_leaf_spearman": float(rhos.mean()) if rhos.numel() else float("nan"),
-        "val_same_choice": float(same),
-    }
-
-
 def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     """Train (or resume) a value to ``cfg.target``; returns metrics, times and the folder."""
     cfg.validate()
     outcome = cfg.target == "outcome"
     if outcome:
         _check_failures(cfg)
-    run = RunDir.for_config(cfg, RUN_CONFIG, data=(cfg.data, *cfg.rollouts, *cfg.siblings))
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=(cfg.data, *cfg.rollouts))
     t0 = time.perf_counter()
     if outcome:
         cols = _outcome_data(cfg)
@@ -398,15 +303,6 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
     held = held_out_episodes(ep, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     val = torch.isin(ep, held)
     x_train, y_train, x_val, y_val = x[~val], y[~val], x[val], y[val]
-    sib = _sibling_data(cfg)
-    if sib is not None:
-        seeds = held_out_episodes(
-            sib["episode_seed"], cfg.val_fraction, torch.Generator().manual_seed(cfg.seed + 2)
-        )
-        sib_val = torch.isin(sib["episode_seed"], seeds)
-        sib_states, sib_labels = sib["states"][~sib_val], sib["labels"][~sib_val]
-        # every (root, step) with at least two branches still running
-        sets = (torch.isfinite(sib_labels).sum(1) >= 2).nonzero()
 
     torch.manual_seed(cfg.seed)
     model = ProgressValue(cfg.value)
@@ -425,13 +321,6 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
             loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, y_train[batch])
         else:
             loss = torch.nn.functional.mse_loss(torch.sigmoid(logits), y_train[batch])  # eq. 7
-        if sib is not None and cfg.rank_weight > 0:
-            pick = sets[torch.randint(0, sets.shape[0], (cfg.rank_groups,), generator=g)]
-            states = sib_states[pick[:, 0], :, pick[:, 1]]  # [n, k, D]
-            labels = sib_labels[pick[:, 0], :, pick[:, 1]]
-            n, k, d = states.shape
-            ranked = model.logits(torch.nan_to_num(states.reshape(n * k, d))).reshape(n, k)
-            loss = loss + cfg.rank_weight * sibling_rank_loss(ranked, labels)
         return loss
 
     run.fit(
@@ -465,9 +354,5 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
         }
     elif cfg.rollouts:
         metrics["rollouts"] = {"held_out": True, **final_state_auroc(model, cfg.rollouts)}
-    if sib is not None:
-        metrics["siblings"] = _sibling_metrics(
-            model, sib["states"][sib_val], sib["labels"][sib_val]
-        )
     model.save_pretrained(run.partial, extra={"metrics": metrics})
     return {"out": str(run.finish()), **metrics}

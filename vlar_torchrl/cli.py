@@ -73,7 +73,6 @@ def _commands(benchmark: str | None = None):
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.policy import TrainPolicyConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
-    from vlar_torchrl.trainers.siblings import CollectSiblingsConfig
     from vlar_torchrl.trainers.value import TrainValueConfig
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
 
@@ -95,7 +94,6 @@ def _commands(benchmark: str | None = None):
             EvalConfig = _with_env_type(EvalConfig, env_type)  # noqa: N806
     return {
         "collect": CollectConfig,
-        "collect-siblings": CollectSiblingsConfig,
         "fit-prior": FitPriorConfig,
         "train": train,
         "eval": EvalConfig,
@@ -157,7 +155,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
-    from vlar_torchrl.trainers.siblings import CollectSiblingsConfig, collect_siblings
     from vlar_torchrl.trainers.value import TrainValueConfig, train_value
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
@@ -170,12 +167,6 @@ def _main(argv: list[str] | None) -> int:
                 f"{info['out']}"
             )
             print(json.dumps(info["tasks"], indent=1))
-        elif isinstance(cfg, CollectSiblingsConfig):
-            info = collect_siblings(cfg)
-            print(
-                f"recorded {info['roots']} roots x {info['children']} children x "
-                f"{info['steps']} imagined steps ({info['states']} states) -> {info['out']}"
-            )
         elif isinstance(cfg, FitPriorConfig):
             info = fit_prior(cfg)
             print(
@@ -201,13 +192,6 @@ def _main(argv: list[str] | None) -> int:
                 )
                 at = ", ".join(f"{k} {v:.3f}" for k, v in r["auroc_at"].items())
                 print(f"AUROC of the final outcome from the state at {at} of each episode")
-            if "siblings" in info:
-                s = info["siblings"]
-                print(
-                    f"held-out siblings ({s['val_roots']} roots): leaf-score Spearman with "
-                    f"the simulator's {s['val_leaf_spearman']:.3f}, same choice "
-                    f"{s['val_same_choice']:.3f}"
-                )
         elif isinstance(cfg, TrainWorldModelConfig):
             info = train_world_model(cfg)
             print(

@@ -187,9 +187,6 @@ class HorizonPlanner(RootPlannerBase):
         self.instruction_key = instruction_key
         self.in_keys = list(self.state_keys) + [proposal_key]
         self.out_keys = [action_key, stats_key]
-        #: ``None``, or :func:`~.imagine.imagine`'s ``trace``, given to every expansion's
-        #: rollout: how the value's sibling data are recorded from the search itself
-        self.trace = None
 
     @property
     def horizon(self) -> int:
@@ -364,7 +361,6 @@ class HorizonPlanner(RootPlannerBase):
             leaf_score=cfg.leaf_score,
             low=self._low,
             high=self._high,
-            trace=self.trace,
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s

@@ -98,7 +98,6 @@ def imagine(
     leaf_score: str = "max",
     low: torch.Tensor | None = None,
     high: torch.Tensor | None = None,
-    trace=None,
 ) -> ImaginedRollout:
     """Roll ``policy`` out for ``steps`` steps in ``world_model`` from the ``[N]`` rows of
     ``start``; the first ``correction_steps`` actions get ``correction`` ``[N, A]`` added.
@@ -143,12 +142,6 @@ def imagine(
             chunk and acts its first action at every step).
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
-        trace: ``None``, or a callable ``trace(t, rows, next_states, step)`` called after
-            each step's value, with the step index ``t``, the indices into ``[0, N)`` of
-            the rows that stepped, their next states (the value's output set) and the
-            step's input (the states stepped from and the executed action): what a caller
-            records of the imagined rollouts (the value's training siblings,
-            :mod:`vlar_torchrl.trainers.siblings`). Not called in the search.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -201,8 +194,6 @@ def imagine(
         nxt = value(nxt)
         value_time += time.perf_counter() - t1
         model_time += t1 - t0
-        if trace is not None:
-            trace(t, torch.arange(n, device=device) if rows is None else rows, nxt, sub)
         v = nxt.get(value_key).reshape(-1).to(device=device, dtype=torch.get_default_dtype())
         ended = nxt.get("done").reshape(-1).to(device=device, dtype=torch.bool)
         hit = nxt.get(success_key, None)
