@@ -307,51 +307,23 @@ def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path):
         replace(cfg("x"), lr_schedule="linear").validate()
 
 
-def test_separate_success_head_reads_relative_positions_and_round_trips(demos, tmp_path):
-    from vlar_torchrl.envs.metaworld_scene import RELATIVE_POSITIONS
+def test_a_model_saved_with_a_removed_option_loads_at_its_kept_value_only(tmp_path):
+    import json
 
-    from vlar_torchrl.data import read_columns
-
-    config = StateEnsembleConfig(
-        state_dim=6, action_dim=1, success_head="separate", relative_positions=((0, 3),)
-    )
-    ens = StateEnsembleWorldModel(config).ensemble
-    inputs = torch.tensor([[1.0, 2.0, 3.0, 1.0, 0.0, 7.0, 9.0]])
-    # the input, then the offset state[0:3] - state[3:6] and its length
-    expected = [1.0, 2.0, 3.0, 1.0, 0.0, 7.0, 9.0, 0.0, 2.0, -4.0, 20**0.5]
-    assert ens.success_inputs(inputs)[0].tolist() == pytest.approx(expected)
-    assert config.success_input_dim == 11
-
-    out = tmp_path / "separate"
-    model = StateEnsembleConfig(success_head="separate", relative_positions=RELATIVE_POSITIONS)
-    cfg = TrainWorldModelConfig(data=(demos,), out=out, steps=300, per_task=False, model=model)
-    info = train_world_model(cfg, progress=False)
-    assert info["val_mse_1"] < info["val_mse_1_copy_last"]
-    loaded = StateEnsembleWorldModel.from_pretrained(out)
-    assert loaded.config.relative_positions == RELATIVE_POSITIONS  # tuples again from JSON
-    cols = read_columns(demos, ["observation.state", "action", "next.success"])
-    hit = cols["next.success"].reshape(-1) > 0.5
-    with torch.no_grad():
-        _, _, p = loaded.ensemble(cols["observation.state"], cols["action"][:, None])
-    # the separate head learned where the successes are
-    assert float(p[hit].mean()) > float(p[~hit].mean()) + 0.3
-    again = StateEnsembleWorldModel.from_pretrained(out)
-    with torch.no_grad():
-        _, _, q = again.ensemble(cols["observation.state"], cols["action"][:, None])
-    assert torch.equal(p, q)
-
-
-@pytest.mark.parametrize(
-    "options, match",
-    [
-        ({"success_head": "joint"}, "success_head must be one of"),
-        ({"relative_positions": ((0, 36),)}, "relative_positions feed the separate"),
-        (
-            {"success_head": "separate", "relative_positions": ((0, 37),)},
-            r"pairs \(i, j\) of state dims in \[0, 36\]",
-        ),
-    ],
-)
-def test_bad_success_head_options_name_the_option(options, match):
-    with pytest.raises(ValueError, match=match):
-        StateEnsembleConfig(**options).validate()
+    model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=6, action_dim=1, hidden=8))
+    model.save_pretrained(tmp_path / "wm")
+    meta = json.loads((tmp_path / "wm" / "config.json").read_text())
+    # as a model saved before the separate head and the history were removed holds them
+    meta["config"].update(success_head="shared", relative_positions=[], history=0)
+    meta["config"].update(linear_skip=False)
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    loaded = StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
+    assert loaded.config == model.config
+    meta["config"]["success_head"] = "separate"
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="success_head='separate', an option that was removed"):
+        StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")
+    meta["config"].update(success_head="shared", history=2)  # the removed history model
+    (tmp_path / "wm" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="history=2, an option that was removed"):
+        StateEnsembleWorldModel.from_pretrained(tmp_path / "wm")

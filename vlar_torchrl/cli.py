@@ -67,22 +67,18 @@ def _commands(benchmark: str | None = None):
     from vlar_torchrl.evaluation import EvalConfig
     from vlar_torchrl.evaluation.inspect_run import InspectConfig
     from vlar_torchrl.evaluation.report import ReportConfig
-    from vlar_torchrl.trainers.branch_replay import CollectBranchesConfig
     from vlar_torchrl.trainers.collect import CollectConfig
     from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
     from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.policy import TrainPolicyConfig
     from vlar_torchrl.trainers.prior import FitPriorConfig
-    from vlar_torchrl.trainers.siblings import CollectSiblingsConfig
-    from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig
     from vlar_torchrl.trainers.value import TrainValueConfig
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig
 
     train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
         Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
-        Annotated[TrainSuccessHeadConfig, tyro.conf.subcommand("success-head")],
         Annotated[TrainImageWorldModelConfig, tyro.conf.subcommand("image-world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
         Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
@@ -98,8 +94,6 @@ def _commands(benchmark: str | None = None):
             EvalConfig = _with_env_type(EvalConfig, env_type)  # noqa: N806
     return {
         "collect": CollectConfig,
-        "collect-siblings": CollectSiblingsConfig,
-        "collect-branches": CollectBranchesConfig,
         "fit-prior": FitPriorConfig,
         "train": train,
         "eval": EvalConfig,
@@ -152,7 +146,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
     from vlar_torchrl.evaluation.inspect_run import InspectConfig, format_inspect, run_inspect
     from vlar_torchrl.evaluation.report import ReportConfig, write_report
-    from vlar_torchrl.trainers.branch_replay import CollectBranchesConfig, collect_branches
     from vlar_torchrl.trainers.collect import CollectConfig, collect
     from vlar_torchrl.trainers.image_world_model import (
         TrainImageWorldModelConfig,
@@ -162,8 +155,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
     from vlar_torchrl.trainers.prior import FitPriorConfig, fit_prior
-    from vlar_torchrl.trainers.siblings import CollectSiblingsConfig, collect_siblings
-    from vlar_torchrl.trainers.success_head import TrainSuccessHeadConfig, train_success_head
     from vlar_torchrl.trainers.value import TrainValueConfig, train_value
     from vlar_torchrl.trainers.world_model import TrainWorldModelConfig, train_world_model
 
@@ -176,30 +167,6 @@ def _main(argv: list[str] | None) -> int:
                 f"{info['out']}"
             )
             print(json.dumps(info["tasks"], indent=1))
-        elif isinstance(cfg, CollectSiblingsConfig):
-            info = collect_siblings(cfg)
-            print(
-                f"recorded {info['roots']} roots x {info['children']} children x "
-                f"{info['steps']} imagined steps ({info['states']} states) -> {info['out']}"
-            )
-        elif isinstance(cfg, CollectBranchesConfig):
-            info = collect_branches(cfg)
-            print(
-                f"replayed {info['branches']} branches of {info['steps']} steps in the "
-                f"simulator: {info['real_successes']} succeed, the model says "
-                f"{info['predicted_successes']} ({info['both']} of them both) -> {info['out']}"
-            )
-        elif isinstance(cfg, TrainSuccessHeadConfig):
-            info = train_success_head(cfg)
-            for when in ("before", "after"):
-                m = info[f"val_{when}"]
-                print(
-                    f"held-out branches ({info['val_roots']} roots) {when}: step BCE "
-                    f"{m['bce']:.4f}, AUROC {m['auroc']:.3f}; branches said to succeed "
-                    f"{m['branches_said']} of {m['branches']} (precision "
-                    f"{m['branch_precision']:.3f}, recall {m['branch_recall']:.3f})"
-                )
-            print(f"tuned the success head in {info['seconds']:.1f} s -> {info['out']}")
         elif isinstance(cfg, FitPriorConfig):
             info = fit_prior(cfg)
             print(
@@ -225,13 +192,6 @@ def _main(argv: list[str] | None) -> int:
                 )
                 at = ", ".join(f"{k} {v:.3f}" for k, v in r["auroc_at"].items())
                 print(f"AUROC of the final outcome from the state at {at} of each episode")
-            if "siblings" in info:
-                s = info["siblings"]
-                print(
-                    f"held-out siblings ({s['val_roots']} roots): leaf-score Spearman with "
-                    f"the simulator's {s['val_leaf_spearman']:.3f}, same choice "
-                    f"{s['val_same_choice']:.3f}"
-                )
         elif isinstance(cfg, TrainWorldModelConfig):
             info = train_world_model(cfg)
             print(
