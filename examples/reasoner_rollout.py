@@ -1,10 +1,12 @@
-"""Wrap a weak base policy with VLA-Reasoner and compare both on the same layouts.
+"""Wrap a weak base policy with the default reasoner and compare both on the same layouts.
 
-Builds every part by hand, as a TorchRL user would: a KDE prior fitted on a LeRobot
-dataset, the simulator world model (a ``ModelBasedEnvBase``), the oracle value, and the
-reasoner dropped in where the base policy was, in a plain ``env.rollout``.
+The base is the drifting expert (Meta-World's expert with a consistent error in where it
+believes the hand is: something to fix). The reasoner is the default horizon search,
+gated as for a learned value (``value_weight`` 0.5, ``min_improvement`` 0.1), imagining
+in the exact simulator and scored by the oracle value, dropped in where the base was in
+a plain ``env.rollout`` (docs/reasoner.md lists every option).
 
-python examples/reasoner_rollout.py --dataset data/mw-dev --task push --episodes 4
+python examples/reasoner_rollout.py --task push --episodes 4
 """
 
 from __future__ import annotations
@@ -13,49 +15,36 @@ import argparse
 
 import torch
 from tensordict import TensorDict
-from vlar_torchrl.envs import MetaWorldConfig, make_batched_env, make_env
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
 
-from vlar_torchrl.policies import DriftingExpert
-from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
-from vlar_torchrl.reasoner import ReasonerConfig, VLAReasoner
-from vlar_torchrl.search import MCTSConfig
-from vlar_torchrl.values import OracleRewardValue
-from vlar_torchrl.world_models import SimulatorWorldModel
+from vlar_torchrl.components import ReasonerSpec
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--dataset", required=True, help="a LeRobot dataset (vlar collect)")
     parser.add_argument("--task", default="push")
     parser.add_argument("--episodes", type=int, default=4)
-    parser.add_argument("--alpha", type=float, default=0.6)
+    parser.add_argument("--max-steps", type=int, default=500, help="steps per episode")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    prior = KDEPrior.from_lerobot_dataset(args.dataset, KDEPriorConfig(per_task=True))
-    world_model = SimulatorWorldModel(
-        lambda: make_env(args.task, render=False, return_sim_state=True),
-        pool_size=args.episodes,
-    )
-    base = DriftingExpert(args.task)
-    reasoner = VLAReasoner(
-        base,
-        prior,
-        world_model,
-        OracleRewardValue(),
-        ReasonerConfig(alpha=args.alpha, search=MCTSConfig(q_normalization="minmax")),
-    )
-    seeds = TensorDict(
+    spec = ReasonerSpec.from_dict({
+        "base": {"policy": "drifting-expert"},
+        "planner": {"type": "horizon", "horizon": {"value_weight": 0.5, "min_improvement": 0.1}},
+    })  # fmt: skip
+    cfg = MetaWorldConfig(render=False, max_steps=args.max_steps, **spec.env_requirements())
+    layouts = TensorDict(
         {"episode_seed": torch.arange(args.episodes)[:, None] + 20_000}, [args.episodes]
     )
-    for name, policy in (("base", base), ("reasoner", reasoner)):
-        env = make_batched_env(
-            args.task, args.episodes, MetaWorldConfig(render=False, return_sim_state=True)
+    for name in ("base", "reasoner"):
+        env = make_batched_env(args.task, args.episodes, cfg)
+        policy = (
+            spec.build(args.task, env) if name == "reasoner" else spec.base.build(args.task, env)
         )
         td = env.rollout(
-            500,
+            args.max_steps,
             policy,
-            tensordict=env.reset(seeds.clone()),
+            tensordict=env.reset(layouts.clone()),
             auto_reset=False,
             break_when_any_done=False,
             break_when_all_done=True,
@@ -63,11 +52,14 @@ def main() -> None:
         success = td["next", "success"].any(1).float().mean().item()
         print(f"{name:>8}: success {100 * success:.0f}% over {args.episodes} layouts")
         if name == "reasoner":
-            stats = td["reasoner", "search"]
+            searched = td["reasoner", "searched"]
+            stats = td["reasoner", "search"][searched]
             print(
-                f"          {stats['time_s'].mean().item() * 1e3:.0f} ms per decision, "
-                f"{stats['expansions'].float().mean().item():.1f} expansions"
+                f"          {int(searched.sum())} searches, "
+                f"{stats['time_s'].mean().item() * 1e3:.0f} ms per search, "
+                f"a correction chosen in {int((stats['chosen'] > 0).sum())}"
             )
+        env.close()
 
 
 if __name__ == "__main__":
