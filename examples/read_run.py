@@ -16,10 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
-from vlar_torchrl.evaluation import read_episodes
-from vlar_torchrl.evaluation.inspect_run import search_statistics
-from vlar_torchrl.evaluation.mcap_read import iter_complete_messages
-from vlar_torchrl.evaluation.mcap_topics import SEARCH_TOPIC
+from vlar_torchrl.evaluation import inspect_mcap, read_episodes
+from vlar_torchrl.evaluation.mcap_log import SEARCH_TOPIC, iter_complete_messages
 
 
 def main() -> None:
@@ -47,7 +45,7 @@ def main() -> None:
                 + (" (fell back to the base)" if r["fallback"] else "")
             )
 
-    stats = search_statistics([r for rs in searches.values() for r in rs])
+    stats = inspect_mcap(path)["search"]  # what `vlar inspect` prints, over every search
     if stats is None:
         print("no searches: the run's policy is not a reasoner")
         return

@@ -8,7 +8,6 @@ the state world model and the state rollout policy, each trained for a few steps
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import subprocess
@@ -16,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from PIL import Image
 from vlar_torchrl.envs import MetaWorldConfig
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot
@@ -113,23 +113,26 @@ def test_expert_rollout_writes_its_strip(tmp_path):
     strip = tmp_path / "strip.png"
     out = _run("expert_rollout.py", "--task", "reach", "--num-envs", 1, "--out", strip)
     assert "seed 0:" in out and "restored the saved state exactly" in out
-    assert strip.stat().st_size > 0
+    assert Image.open(strip).size == (8 * 96, 96)  # eight 96 px frames, left to right
 
 
 def test_read_run_prints_episodes_and_searches(tmp_path):
     run = tmp_path / "run"
-    evaluate(
-        EvalConfig(
-            policy="reasoner", suite="reach", episodes=2, out=run,
-            env=MetaWorldConfig(render=False, max_steps=24),
-        )
-    )  # fmt: skip
+    env = MetaWorldConfig(render=False, max_steps=24)
+    evaluate(EvalConfig(policy="reasoner", suite="reach", episodes=2, out=run, env=env))
     out = _run("read_run.py", run, "--show", 2)
     episodes = read_episodes(run / "eval.mcap")
+    assert len(episodes) == 2
     for episode in episodes:
         outcome = "success" if episode["success"] else "failure"
-        assert f"{episode['episode']}: {outcome} in {episode['length']} steps" in out
-    assert len(re.findall(r"^  step +\d+: chose child -?\d+ of 8", out, re.M)) == 2 * len(episodes)
-    searches = inspect_mcap(run)["search"]["searches"]
-    assert searches > 0 and f"all: {searches} searches" in out
-    assert json.loads((run / "results.json").read_text())["overall"]["episodes"] == len(episodes)
+        searches = -(-episode["length"] // 8)  # a decision every H = 8 steps
+        line = f"{episode['episode']}: {outcome} in {episode['length']} steps, {searches} searches"
+        assert line in out
+    assert len(re.findall(r"^  step +\d+: chose child \d+ of 8, Q ", out, re.M)) == 4
+    total = inspect_mcap(run)["search"]["searches"]
+    assert f"all: {total} searches" in out and total == sum(-(-e["length"] // 8) for e in episodes)
+
+    base = tmp_path / "base"
+    evaluate(EvalConfig(policy="expert", suite="reach", episodes=1, out=base, env=env))
+    out = _run("read_run.py", base / "eval.mcap")
+    assert "reach-v3/0: " in out and "no searches" in out
