@@ -4,9 +4,11 @@ The base is a LeRobot ACT policy (``vlar train lerobot``). The default horizon s
 gated for a learned value (docs/reasoner.md, "The gate for a learned value"), imagines in
 the learned state world model (``vlar train world-model``) and scores what it imagines
 with the learned progress value (``vlar train value``). That world model renders no
-camera frames, so inside it a state policy (``vlar train policy --policy.no-use-image
---policy.chunk-size 1``) acts in ACT's place. The env is only the real world here: the
-search never steps it. It compares ACT alone and the reasoner on the same layouts.
+camera frames, so inside it a state policy acts in ACT's place: one distilled from ACT's
+own rollouts (``vlar collect --policy lerobot --keep all``, then ``vlar train policy
+--policy.no-use-image --policy.chunk-size 1``; docs/reasoner.md). The env is only the real
+world here: the search never steps it. It compares ACT alone and the reasoner on the same
+layouts.
 
 python examples/lerobot_reasoner.py --act runs/act --world-model runs/main/world-model \
     --value runs/main/value --rollout-policy runs/main/rollout-policy --task reach

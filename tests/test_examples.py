@@ -46,7 +46,8 @@ def _run(script: str, *args, timeout: float = 120) -> str:
 @pytest.fixture(scope="module")
 def parts(tmp_path_factory):
     """Tiny trained parts on two demonstrations of reach: ACT, value, world model and the
-    state policy that acts inside the world model."""
+    state policy that acts inside the world model (on the demonstrations here, not on ACT's
+    rollouts as docs/reasoner.md does it: the example runs the same either way)."""
     root = tmp_path_factory.mktemp("examples")
     demos = root / "demos"
     env = MetaWorldConfig(max_steps=150, steps_after_success=3)
