@@ -251,7 +251,8 @@ class PretrainedMixin:
         """Write ``config.json`` and the weights into ``directory`` (made if needed).
 
         Args:
-            directory: the folder; files of an earlier save there are replaced.
+            directory: the folder; files of an earlier save of this class there are
+                replaced, a folder saved by another class is refused (``FileExistsError``).
             extra: more JSON-serialisable entries for ``config.json`` (e.g. metrics).
         """
         from safetensors.torch import save_file
@@ -259,6 +260,7 @@ class PretrainedMixin:
         directory = Path(directory)
         if directory.exists() and not directory.is_dir():
             raise NotADirectoryError(f"{directory} exists and is not a folder")
+        self._check_own_folder(directory)
         meta = {"format": self.pretrained_format, "format_version": self.pretrained_version}
         meta.update(self._pretrained_metadata())
         clash = sorted(set(extra or {}) & set(meta))
@@ -276,6 +278,25 @@ class PretrainedMixin:
             lambda p: save_file(tensors, str(p), metadata={"format": "pt"}),
         )
         _write_atomic(directory / CONFIG_FILE, lambda p: p.write_text(text))
+
+    def _check_own_folder(self, directory: Path) -> None:
+        """Refuse a folder whose ``config.json`` is not this class's: saving would
+        overwrite another component's (or a saved reasoner's) files. The files of an
+        earlier save of this class are replaced, one by one (each written beside, then
+        renamed); other files in the folder are never touched."""
+        config = directory / CONFIG_FILE
+        if not config.is_file():
+            return
+        try:
+            found = json.loads(config.read_text()).get("format")
+        except (OSError, ValueError, AttributeError):
+            found = "(unreadable)"
+        if found != self.pretrained_format:
+            raise FileExistsError(
+                f"{directory} holds another saved folder ({CONFIG_FILE} of format {found!r}, "
+                f"not {self.pretrained_format!r}): saving would overwrite it; choose another "
+                "folder"
+            )
 
     @classmethod
     def from_pretrained(cls: type[T], directory: str | Path, *, device="cpu") -> T:

@@ -29,8 +29,10 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +40,14 @@ from vlar_torchrl.components import ReasonerSpec
 from vlar_torchrl.pretrained import CONFIG_FILE, PRETRAINED_FORMATS, read_pretrained_config
 from vlar_torchrl.reasoner import VLAReasoner
 
-__all__ = ["REASONER_FILE", "SpecReasoner", "load_reasoner", "read_reasoner", "save_reasoner"]
+__all__ = [
+    "REASONER_FILE",
+    "SpecReasoner",
+    "check_spec_matches",
+    "load_reasoner",
+    "read_reasoner",
+    "save_reasoner",
+]
 
 REASONER_FILE = CONFIG_FILE  # config.json, as every saved folder
 FORMAT = "vlar_torchrl.VLAReasoner"
@@ -83,37 +92,128 @@ class SpecReasoner(VLAReasoner):
 
 
 def _component_folders(spec: dict) -> dict[str, tuple[list, str]]:
-    """``{name: (where in the spec dict, folder)}`` of the components loaded from a folder."""
-    found = {}
-    for name in ("world_model", "value"):
-        part = spec.get(name) or {}
-        if isinstance(part.get("path"), str):
-            found[name] = ([name, "path"], part["path"])
-        paths = part.get("paths")  # a committee's members, each copied
-        if name == "world_model" and isinstance(paths, list):
-            for i, path in enumerate(paths):
-                if isinstance(path, str):
-                    found[f"world_model_{i}"] = ([name, "paths", i], path)
-    prior = spec.get("prior")
-    if isinstance(prior, dict) and isinstance(prior.get("path"), str):
-        found["prior"] = (["prior", "path"], prior["path"])
-    args = (spec.get("base") or {}).get("args") or {}
-    if isinstance(args.get("path"), str):
-        found["base"] = (["base", "args", "path"], args["path"])
+    """``{name: (where in the spec dict, folder)}`` of every folder the spec loads: each
+    string under a ``"path"`` key (the world model, value, prior, base policy, the horizon
+    search's rollout policy, a wrapped policy's ``policy_args``) and each string of a
+    ``"paths"`` list (a committee's members), wherever it sits in the spec. A name is the
+    dotted place of the folder in the spec, the top-level part's name where that is one
+    folder (``world_model``, ``value``, ``prior``, ``base``, ``rollout_policy``)."""
+    found: dict[str, tuple[list, str]] = {}
+
+    def walk(node, where: list) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "path" and isinstance(value, str):
+                    found[_folder_name(where)] = ([*where, key], value)
+                elif key == "paths" and isinstance(value, list):
+                    for i, path in enumerate(value):
+                        if isinstance(path, str):
+                            found[f"{_folder_name(where)}_{i}"] = ([*where, key, i], path)
+                else:
+                    walk(value, [*where, key])
+
+    walk(spec, [])
     return found
 
 
-def _holds_reasoner(directory: Path) -> bool:
+#: the saved folder's name of a component at a place of the spec
+_NAMES = {
+    ("world_model",): "world_model",
+    ("value",): "value",
+    ("prior",): "prior",
+    ("base", "args"): "base",
+    ("planner", "rollout_policy", "args"): "rollout_policy",
+}
+
+
+def _folder_name(where: list) -> str:
+    return _NAMES.get(tuple(where)) or "_".join(str(w) for w in where if w != "args")
+
+
+def _manifest(meta: dict) -> list[str]:
+    """The entries of a saved reasoner's folder that its save wrote (``"files"``; a folder
+    saved before that was recorded: ``config.json`` and its components' folders)."""
+    files = meta.get("files")
+    if isinstance(files, list) and all(isinstance(f, str) for f in files):
+        return files
+    components = meta.get("components")
+    folders = components.values() if isinstance(components, dict) else []
+    return [REASONER_FILE, *(f for f in folders if isinstance(f, str))]
+
+
+def _owned_files(directory: Path) -> list[str] | None:
+    """What an earlier save wrote into ``directory``: ``[]`` for a folder that does not
+    exist or is empty, the manifest of a saved reasoner, ``None`` for any other folder
+    (one this function never writes into)."""
+    if not directory.exists():
+        return []
+    if not directory.is_dir():
+        return None
+    if not any(directory.iterdir()):
+        return []
     try:
-        return read_pretrained_config(directory).get("format") == FORMAT
+        meta = read_pretrained_config(directory)
     except (OSError, ValueError):
-        return False
+        return None
+    if meta.get("format") != FORMAT:
+        return None
+    return [f for f in _manifest(meta) if f and "/" not in f and f not in (".", "..")]
 
 
 def _set(data: dict, where: list, value: Any) -> None:
     for key in where[:-1]:
         data = data[key]
     data[where[-1]] = value
+
+
+def _differences(mine, theirs, prefix: str) -> list[str]:
+    """The dotted fields in which two configs (dataclasses or values) differ."""
+    if dataclasses.is_dataclass(mine) and type(mine) is type(theirs):
+        found = []
+        for f in dataclasses.fields(mine):
+            found += _differences(
+                getattr(mine, f.name), getattr(theirs, f.name), f"{prefix}.{f.name}"
+            )
+        return found
+    return [] if mine == theirs else [f"{prefix} (spec {mine!r}, reasoner {theirs!r})"]
+
+
+def check_spec_matches(reasoner: VLAReasoner, spec: ReasonerSpec) -> None:
+    """Refuse ``spec`` where it describes another reasoner than ``reasoner``: its
+    reasoner options (alpha, search_every, chunk_size), its planner's kind and options
+    (the horizon search's H, R, k...; Algorithm 1's search; CEM's and MPPI's), each
+    compared with what ``reasoner`` runs. A ``ValueError`` names the fields."""
+    from vlar_torchrl.search import MCTSPlanner
+    from vlar_torchrl.search.horizon import HorizonPlanner
+    from vlar_torchrl.search.mpc import MPCPlanner
+
+    found = []
+    config = spec.reasoner_config()
+    if float(config.alpha) != float(reasoner.alpha):
+        found.append(f"alpha (spec {config.alpha!r}, reasoner {reasoner.alpha!r})")
+    for name in ("search_every", "chunk_size"):
+        mine, theirs = getattr(config, name), getattr(reasoner.config, name)
+        if mine != theirs:
+            found.append(f"{name} (spec {mine!r}, reasoner {theirs!r})")
+    planner = reasoner.planner
+    kinds = {HorizonPlanner: "horizon", MCTSPlanner: "paper", MPCPlanner: "cem"}
+    kind = next((k for cls, k in kinds.items() if isinstance(planner, cls)), None)
+    wanted = spec.planner.type
+    family = {"best-of-n": "paper", "mppi": "cem"}.get(wanted, wanted)
+    if kind is not None and family != kind:
+        found.append(f"planner.type (spec {wanted!r}, reasoner {type(planner).__name__})")
+    elif kind == "horizon":
+        found += _differences(spec.planner.horizon, planner.config, "planner.horizon")
+    elif kind == "paper":
+        found += _differences(spec.planner.search_config(), planner.config, "planner.search")
+    elif kind == "cem":
+        found += _differences(spec.planner.mpc, planner.config, "planner.mpc")
+    if found:
+        raise ValueError(
+            f"the spec given to save_reasoner describes another reasoner than the one "
+            f"saved, in {'; '.join(found)}: pass the spec the reasoner was built from "
+            "(or none, for a SpecReasoner)"
+        )
 
 
 def save_reasoner(
@@ -124,10 +224,17 @@ def save_reasoner(
     task: str | None = None,
 ) -> None:
     """Save ``reasoner``, built from ``spec`` (default: the one it remembers, see
-    :class:`SpecReasoner`) for ``task``, into ``directory``: ``reasoner.json`` and a copy
-    of each component folder. An earlier saved reasoner there is replaced; another
-    existing folder is refused."""
-    spec = spec if spec is not None else getattr(reasoner, "spec", None)
+    :class:`SpecReasoner`) for ``task``, into ``directory``: ``config.json`` and a copy
+    of every folder the spec loads (so the saved folder holds no path of the originals).
+
+    A spec that disagrees with the reasoner (:func:`check_spec_matches`) is refused.
+    ``directory`` may be new, empty, or hold a reasoner saved before: then only what that
+    save wrote (its ``config.json``'s ``"files"``) is replaced, the user's other files
+    there stay. Any other folder is refused. The new save is written into a sibling
+    folder first and moved in by renames, so a failed save leaves the old one whole.
+    """
+    remembered = getattr(reasoner, "spec", None)
+    spec = spec if spec is not None else remembered
     task = task if task is not None else getattr(reasoner, "task", None)
     if spec is None or task is None:
         raise ValueError(
@@ -135,46 +242,85 @@ def save_reasoner(
             "with SpecReasoner.from_spec(spec, task, env), or pass spec= and task="
         )
     spec = spec if isinstance(spec, ReasonerSpec) else ReasonerSpec.from_dict(spec)
+    check_spec_matches(reasoner, spec)
     directory = Path(directory)
-    if directory.exists() and not _holds_reasoner(directory):
-        if not directory.is_dir() or any(directory.iterdir()):
-            raise FileExistsError(
-                f"{directory} exists and holds no saved reasoner; choose another folder"
-            )
-    staging = directory.with_name(directory.name + ".partial")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir(parents=True)
+    old = _owned_files(directory)
+    if old is None:
+        what = "is not a folder" if not directory.is_dir() else "holds files but no saved reasoner"
+        raise FileExistsError(
+            f"{directory} {what}: save_reasoner writes only into a new or empty folder, "
+            "or over a reasoner it saved; choose another folder"
+        )
     data = json.loads(json.dumps(spec.to_dict()))  # tuples as lists
-    components: dict[str, str] = {}
-    copied: dict[str, str] = {}  # source folder -> its copy (one component may be two)
-    for name, (where, source) in _component_folders(data).items():
-        key = str(Path(source).resolve())
-        if key not in copied:
-            if name == "prior":
-                prior = spec.prior.build(chunk_size=spec.chunk_size or 1)
-                prior.save_pretrained(staging / name)
-            else:
-                if not Path(source).is_dir():
-                    raise FileNotFoundError(
-                        f"the reasoner's {name} folder {source} is gone: it cannot be saved "
-                        "with the reasoner; restore it or save the component again"
-                    )
-                shutil.copytree(source, staging / name)
-            copied[key] = name
-        _set(data, where, copied[key])
-        components[name] = copied[key]
-    meta = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "task": task,
-        "spec": data,
-        "components": components,
-    }
-    (staging / REASONER_FILE).write_text(json.dumps(meta, indent=2))
-    if directory.exists():
-        shutil.rmtree(directory)
+    folders = _component_folders(data)
+    for name, (_, source) in folders.items():
+        if name != "prior" and not Path(source).is_dir():
+            raise FileNotFoundError(
+                f"the reasoner's {name} folder {source} is gone: it cannot be saved "
+                "with the reasoner; restore it or save the component again"
+            )
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.saving-", dir=directory.parent))
+    try:
+        components: dict[str, str] = {}
+        copied: dict[str, str] = {}  # source folder -> its copy (one component may be two)
+        for name, (where, source) in folders.items():
+            key = str(Path(source).resolve())
+            if key not in copied:
+                if name == "prior":  # a saved prior, or one fitted on a dataset: saved fitted
+                    prior = spec.prior.build(chunk_size=spec.chunk_size or 1)
+                    prior.save_pretrained(staging / name)
+                else:
+                    shutil.copytree(source, staging / name)
+                copied[key] = name
+            _set(data, where, copied[key])
+            components[name] = copied[key]
+        files = [REASONER_FILE, *sorted(set(copied.values()))]
+        meta = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "task": task,
+            "spec": data,
+            "components": components,
+            "files": files,
+        }
+        (staging / REASONER_FILE).write_text(json.dumps(meta, indent=2))
+        _move_in(staging, directory, old)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+
+
+def _move_in(staging: Path, directory: Path, old: list[str]) -> None:
+    """Make ``directory`` what ``staging`` holds, keeping the entries of ``directory``
+    that the earlier save (``old``) did not write: those are moved into ``staging``, then
+    ``staging`` takes the folder's place by renames, and only ``old``'s entries are
+    deleted."""
+    if not directory.exists():
+        staging.rename(directory)
+        return
+    keep = [p for p in directory.iterdir() if p.name not in old]
+    clash = [p.name for p in keep if (staging / p.name).exists()]
+    if clash:
+        raise FileExistsError(
+            f"{directory} holds {clash}, which the reasoner's save would write: move "
+            "them away, or save into another folder"
+        )
+    for path in keep:
+        path.rename(staging / path.name)
+    trash = Path(tempfile.mkdtemp(prefix=f".{directory.name}.old-", dir=directory.parent))
+    trash.rmdir()
+    directory.rename(trash)
     staging.rename(directory)
+    for name in old:
+        path = trash / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+    for path in trash.iterdir():  # written between the moves: kept
+        path.rename(directory / path.name)
+    trash.rmdir()
 
 
 def read_reasoner(directory: str | Path) -> tuple[ReasonerSpec, str]:
