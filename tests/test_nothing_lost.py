@@ -6,7 +6,9 @@ of the command line end in one line with exit status 2."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -157,3 +159,252 @@ def test_a_spec_that_disagrees_with_the_reasoner_is_refused_naming_the_fields(tm
     paper = {"planner": {"type": "paper", "search": {"max_depth": 1}}}
     with pytest.raises(ValueError, match=r"planner.type \(spec 'paper', reasoner HorizonPlanner"):
         save_reasoner(reasoner, tmp_path / "other", spec=paper, task="reach")
+
+
+# ------------------------------------------------------------------ 4. set-up errors
+def _eval(tmp_path, capsys, *argv):
+    from vlar_torchrl.cli import main
+
+    capsys.readouterr()
+    code = main(
+        [
+            "eval",
+            "--num-envs",
+            "1",
+            "--env.max-steps",
+            "10",
+            "--env.no-render",
+            "--no-log-images",
+            *argv,
+        ]
+    )
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.mark.parametrize("part", ["world_model", "prior", "base"])
+def test_a_part_that_cannot_serve_a_task_stops_the_run_before_its_first_episode(
+    tmp_path, capsys, part
+):
+    parts = _parts(tmp_path / "parts", tasks=("reach",))  # trained on reach alone
+    args = {"world_model": str(parts / "wm"), "value": str(parts / "v")}
+    if part == "prior":
+        args = {"prior": str(_per_task_prior(parts / "task-prior", ["reach"]))}
+    if part == "base":
+        args = {
+            "base": "visuomotor",
+            "base_args": {"path": str(parts / "rollout")},
+            "rollout_policy": "drifting-expert",
+        }
+    out = tmp_path / "run"
+    code, stdout, err = _eval(
+        tmp_path,
+        capsys,
+        "--policy",
+        "reasoner",
+        "--policy-args",
+        json.dumps(args),
+        "--suite",
+        "reach,push",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+    )
+    assert code == 2, stdout + err
+    line = err.strip()
+    assert "\n" not in line and "Traceback" not in err
+    role = {"world_model": "world model", "prior": "prior", "base": "base policy"}[part]
+    assert f"the reasoner's {role}" in line and "cannot serve task(s) push-v3" in line
+    assert "out of --suite" in line
+    assert not out.exists()  # nothing written
+
+
+def _per_task_prior(folder, tasks):
+    """A saved per-task KDE prior over the instructions of ``tasks``."""
+    from vlar_torchrl.prior import KDEPriorConfig
+
+    points = {instruction_for(t): torch.rand(40, 4) * 2 - 1 for t in tasks}
+    KDEPrior(points, KDEPriorConfig(per_task=True)).save_pretrained(folder)
+    return folder
+
+
+def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(tmp_path, capsys):
+    from vlar_torchrl.cli import main
+
+    out = tmp_path / "run"
+    code, stdout, err = _eval(
+        tmp_path,
+        capsys,
+        "--policy",
+        "crash_policy:make_policy",
+        "--policy-args",
+        '{"raise_seed": 1}',
+        "--suite",
+        "reach",
+        "--episodes",
+        "3",
+        "--out",
+        str(out),
+    )
+    assert code == 0, err
+    reason = "RuntimeError: simulated simulator failure on layout 1"
+    assert f"errors: 1 episode(s) of reach-v3 failed to run: {reason}" in stdout
+    results = json.loads((out / "results.json").read_text())
+    assert results["overall"]["errors"] == 1 and results["overall"]["episodes"] == 3
+    assert results["error_causes"] == [{"cause": reason, "episodes": 1, "tasks": ["reach-v3"]}]
+    capsys.readouterr()
+    assert main(["inspect", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert f"failed to run: {reason}" in shown and "this was not a reasoner run" in shown
+
+
+def test_a_reasoner_run_whose_episodes_all_failed_is_not_called_another_policy(tmp_path, capsys):
+    from vlar_torchrl.cli import main
+
+    out = tmp_path / "run"
+    args = {"base": "crash_policy:make_policy", "base_args": {"raise_seed": 0}}
+    code, stdout, err = _eval(
+        tmp_path,
+        capsys,
+        "--policy",
+        "reasoner",
+        "--policy-args",
+        json.dumps(args),
+        "--suite",
+        "reach",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+    )
+    assert code == 0, err
+    assert stdout.count("failed to run") == 1
+    capsys.readouterr()
+    assert main(["inspect", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert "simulated simulator failure on layout 0" in shown
+    assert "every episode failed to run" in shown and "not a reasoner run" not in shown
+
+
+# ------------------------------------------------------------------ 5. required options
+@pytest.mark.parametrize(
+    "policy, args, where",
+    [
+        ("visuomotor", {}, "--policy-args"),
+        ("reasoner", {"base": "visuomotor"}, "the reasoner's base_args"),
+        ("reasoner", {"rollout_policy": "visuomotor"}, "the reasoner's rollout_policy_args"),
+    ],
+)
+def test_a_missing_required_option_is_one_line_before_anything_runs(
+    tmp_path, capsys, policy, args, where
+):
+    out = tmp_path / "run"
+    code, stdout, err = _eval(
+        tmp_path,
+        capsys,
+        "--policy",
+        policy,
+        "--policy-args",
+        json.dumps(args),
+        "--suite",
+        "reach",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+    )
+    assert code == 2
+    assert err.strip() == (
+        f"vlar: error: policy 'visuomotor' needs option(s) 'path': give them in {where} "
+        '(e.g. {"path": "..."})'
+    )
+    assert not out.exists()
+
+
+def test_a_spec_missing_a_required_option_is_refused_before_building():
+    from vlar_torchrl.components import ReasonerSpec
+
+    spec = ReasonerSpec.from_dict({"base": {"policy": "visuomotor"}})
+    with pytest.raises(ValueError, match="policy 'visuomotor' needs option\\(s\\) 'path'"):
+        spec.build("reach")
+
+
+# ------------------------------------------------------------------ 6. an unwritable --out
+@pytest.fixture
+def unwritable(tmp_path):
+    """A folder this process cannot write into: one without write permission, or, for
+    root (whom permissions do not stop), a read-only file system."""
+    if os.geteuid() != 0:
+        folder = tmp_path / "locked"
+        folder.mkdir()
+        folder.chmod(0o555)
+        yield folder
+        folder.chmod(0o755)
+    elif os.path.isdir("/sys"):  # sysfs: no folder can be made there, not even by root
+        yield Path("/sys")
+    else:
+        pytest.skip("no unwritable folder for root here")
+
+
+@pytest.mark.parametrize("command", ["eval", "collect"])
+def test_an_unwritable_out_is_one_line(unwritable, capsys, command):
+    from vlar_torchrl.cli import main
+
+    out = unwritable / "vlar-run"
+    argv = ["--suite", "reach", "--env.max-steps", "10", "--out", str(out)]
+    argv += ["--episodes", "1"] if command == "eval" else ["--episodes-per-task", "1"]
+    capsys.readouterr()
+    assert main([command, *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err
+    assert err.startswith(f"vlar: error: --out {out}: cannot write into {unwritable}")
+    assert "choose a folder you can write to" in err
+    assert not out.exists()
+
+
+def test_an_out_below_a_file_is_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    code, _, err = _eval(
+        tmp_path,
+        capsys,
+        "--suite",
+        "reach",
+        "--episodes",
+        "1",
+        "--out",
+        str(tmp_path / "file" / "run"),
+    )
+    assert code == 2
+    assert err.strip() == (
+        f"vlar: error: --out {tmp_path / 'file' / 'run'}: {tmp_path / 'file'} is a file, "
+        "not a folder; choose another --out"
+    )
+
+
+# ------------------------------------------------------------------ 7. corrupt weights
+@pytest.mark.parametrize("part", ["rollout", "v", "wm"])
+def test_a_truncated_weights_file_is_named_not_taken_for_a_retrained_part(tmp_path, part):
+    from vlar_torchrl.trainers.pipeline import PipelineConfig
+    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
+    from vlar_torchrl.trainers.stage_inputs import check_stage_inputs
+
+    run = tmp_path / "run"
+    parts = _parts(run / "parts")
+    args = {
+        "world_model": str(parts / "wm"),
+        "value": str(parts / "v"),
+        "base": "visuomotor",
+        "base_args": {"path": str(parts / "rollout")},
+    }
+    out = run / "search-episodes"
+    check_stage_inputs(run, "collect-search-episodes", out, args)  # recorded as it started
+    out.mkdir()
+    weights = parts / part / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-100])  # truncated
+    cfg = PipelineConfig(search_episodes_per_task=1)
+    with pytest.raises(ValueError) as err:
+        collect_search_episodes(cfg, args, out, progress=False)
+    assert str(err.value).startswith(f"{weights} is corrupt or truncated")
+    assert "trained again" not in str(err.value)
+    assert out.is_dir()  # the episodes are kept

@@ -51,9 +51,14 @@ from vlar_torchrl.benchmarks import (
     get_benchmark,
     policy_factory,
 )
+from vlar_torchrl.checks import check_writable_folder
 from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
-from vlar_torchrl.policies.registry import parse_json_object
+from vlar_torchrl.policies.registry import (
+    check_policy_args,
+    check_policy_tasks,
+    parse_json_object,
+)
 
 from .collect_features import FULL_STATE, dataset_features, existing_seed_start
 from .collect_workers import collect_tasks
@@ -150,7 +155,10 @@ class CollectConfig:
         if self.keep not in KEEP:
             raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
         if self.policy != "expert":
-            policy_factory(bench, self.policy)
+            factory = policy_factory(bench, self.policy)
+            check_policy_args(factory, self.policy_kwargs(), self.policy)
+            instructions = {t: bench.instruction_for(t) for t in tasks}
+            check_policy_tasks(factory, self.policy_kwargs(), instructions)
             if self.action_noise:
                 raise ValueError("action_noise applies to the scripted expert only")
         elif bench.expert(tasks[0]) is None:
@@ -158,6 +166,7 @@ class CollectConfig:
                 f"benchmark {bench.name!r} has no scripted expert: collect with --policy"
             )
         self.policy_kwargs()
+        check_writable_folder(self.out, "--out")
 
     def policy_kwargs(self) -> dict:
         return parse_json_object(self.policy_args, "policy_args")

@@ -28,10 +28,11 @@ from pathlib import Path
 from vlar_torchrl.components.base_policy import BasePolicySpec
 from vlar_torchrl.components.policy_args import ReasonerPolicyArgs
 from vlar_torchrl.policies.visuomotor import VisuomotorConfig
+from vlar_torchrl.pretrained import check_weight_files
 
 from .collect import collect
 from .policy import TrainPolicyConfig, train_policy
-from .stage_inputs import check_stage_inputs
+from .stage_inputs import check_stage_inputs, parts_of
 
 __all__ = [
     "ROLLOUT_POLICY_SEED_OFFSET",
@@ -170,6 +171,7 @@ def collect_rollout_policy_episodes(
     # a folder collected with another rollout policy or correction rate is refused
     stage = "collect-rollout-policy-episodes"
     asked = {"policy": policy, "policy_args": policy_args}
+    check_weight_files(*parts_of(asked).values())  # damage is not a retrained part
     check_stage_inputs(out.parent, stage, out, asked)
     if (out / "meta" / "info.json").exists():
         print(f"[{stage}] {out} exists, skipping")

@@ -20,8 +20,9 @@ from pathlib import Path
 from vlar_torchrl.evaluation import EvalConfig, evaluate, format_table
 from vlar_torchrl.evaluation.compare import comparison_table, paired_outcomes
 from vlar_torchrl.evaluation.report import ReportConfig, write_report
+from vlar_torchrl.pretrained import check_weight_files
 
-from .stage_inputs import check_stage_inputs
+from .stage_inputs import check_stage_inputs, parts_of
 
 __all__ = ["COLUMN_NAMES", "EVAL_SEED_OFFSET", "evaluate_columns", "evaluate_expert"]
 
@@ -71,6 +72,7 @@ def evaluate_columns(cfg, out: Path, columns: dict, progress: bool) -> dict:
         if stage in cfg.skip:
             print(f"[{stage}] skipped this run (skip)")
             continue
+        check_weight_files(*parts_of(args).values())  # damage is not a retrained part
         check_stage_inputs(out, stage, out / stage, args)
         runs[stage] = evaluate(
             EvalConfig(

@@ -25,9 +25,10 @@ import json
 from pathlib import Path
 
 from vlar_torchrl.benchmarks import get_benchmark
+from vlar_torchrl.pretrained import check_weight_files
 
 from .collect import collect
-from .stage_inputs import check_stage_inputs
+from .stage_inputs import check_stage_inputs, parts_of
 
 __all__ = ["SEARCH_EPISODES_SEED_OFFSET", "collect_search_episodes", "search_episodes_seed"]
 
@@ -68,6 +69,7 @@ def collect_search_episodes(
             "options name no world_model"
         )
     # a model trained again since would mix its episodes with the old model's
+    check_weight_files(*parts_of(reasoner_args).values())  # damage is not a retrained part
     check_stage_inputs(out.parent, f"collect-{out.name}", out, reasoner_args)
     asked = cfg.search_episodes_per_task
     missing = asked

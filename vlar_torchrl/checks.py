@@ -18,9 +18,19 @@ Examples:
 
 from __future__ import annotations
 
+import os
+import tempfile
+from pathlib import Path
+
 import torch
 
-__all__ = ["check_device", "check_image", "image_as_float", "state_dtype_message"]
+__all__ = [
+    "check_device",
+    "check_image",
+    "check_writable_folder",
+    "image_as_float",
+    "state_dtype_message",
+]
 
 
 def check_image(image: torch.Tensor, what: str = "('observation', 'image')") -> torch.Tensor:
@@ -105,3 +115,26 @@ def check_device(device, what: str = "the model") -> torch.device | None:
             f"this machine; {fix}"
         )
     return dev
+
+
+def check_writable_folder(folder, option: str = "--out") -> None:
+    """A ``ValueError`` naming ``option``, the folder and the fix where ``folder`` cannot be
+    made or written (no permission, a read-only file system, a file in its way), found
+    before anything is written: the nearest existing folder on its path is probed with an
+    empty folder made and removed at once (the permission bits do not tell for root or
+    for a read-only mount); nothing is left behind."""
+    folder = Path(folder)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(
+            f"{option} {folder}: {existing} is a file, not a folder; choose another {option}"
+        )
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".vlar-write-check-", dir=existing))
+    except OSError as err:
+        raise ValueError(
+            f"{option} {folder}: cannot write into {existing} ({err.strerror or err}); "
+            f"choose a folder you can write to, or fix its permissions"
+        ) from None

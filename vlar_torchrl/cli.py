@@ -315,6 +315,13 @@ def _main(argv: list[str] | None) -> int:
     except (ValueError, FileExistsError, FileNotFoundError, KeyError) as err:
         print(f"vlar: error: {err}", file=sys.stderr)
         return 2
+    except (PermissionError, NotADirectoryError, IsADirectoryError) as err:  # a folder in the way
+        print(
+            f"vlar: error: cannot write {err.filename} ({err.strerror}); choose a folder you "
+            "can write to (--out), or fix its permissions",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:  # Ctrl-C, or the SIGTERM below: what finished is kept
         print("vlar: interrupted; run the same command again to continue", file=sys.stderr)
         return 130

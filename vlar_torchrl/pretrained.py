@@ -68,6 +68,7 @@ __all__ = [
     "WEIGHTS_FILE",
     "PretrainedMixin",
     "TensorMismatchError",
+    "check_weight_files",
     "read_pretrained_config",
 ]
 
@@ -151,6 +152,26 @@ def read_pretrained_config(
             f"an object; the file is corrupt; {hint}"
         )
     return meta
+
+
+def check_weight_files(*folders: str | Path) -> None:
+    """A ``ValueError`` naming the file where a ``*.safetensors`` file under one of
+    ``folders`` is corrupt or truncated (its header, and that the file holds every tensor
+    the header lists, read with ``safetensors.safe_open``; the tensors themselves are not
+    read). Whoever compares saved parts by content calls it first, so a damaged file is
+    named as such, not taken for a part trained again."""
+    from safetensors import SafetensorError, safe_open
+
+    for folder in folders:
+        for path in sorted(Path(folder).rglob("*.safetensors")):
+            try:
+                with safe_open(str(path), "pt"):
+                    pass
+            except (SafetensorError, OSError, ValueError) as err:
+                raise ValueError(
+                    f"{path} is corrupt or truncated ({err}): restore it, or train (or save) "
+                    f"{Path(folder)} again"
+                ) from None
 
 
 def _write_atomic(path: Path, write) -> None:

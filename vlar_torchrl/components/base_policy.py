@@ -11,7 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from vlar_torchrl.policies.registry import POLICIES, factory_env_requirements, load_policy_factory
+from vlar_torchrl.policies.registry import (
+    POLICIES,
+    check_policy_args,
+    factory_env_requirements,
+    load_policy_factory,
+)
 
 __all__ = ["BasePolicySpec"]
 
@@ -35,7 +40,10 @@ class BasePolicySpec:
         return tuple(sorted(POLICIES))
 
     def validate(self) -> None:
-        load_policy_factory(self.policy)  # an unknown name or path fails here
+        """An unknown name or path, and options its factory cannot take (unknown or
+        missing ones, wrong types: :func:`~vlar_torchrl.policies.check_policy_args`)."""
+        factory = load_policy_factory(self.policy)
+        check_policy_args(factory, self.args, self.policy, f"the args of policy {self.policy!r}")
 
     def factory(self):
         return load_policy_factory(self.policy)

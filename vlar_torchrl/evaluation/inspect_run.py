@@ -66,6 +66,7 @@ from .mcap_log import (
     recorded_episodes,
 )
 from .search_log import IMAGINED_WIDTH, crop_frame, display_width, render_tile
+from .summary import error_causes, format_error_causes
 
 __all__ = [
     "STRIP_WIDTH",
@@ -286,6 +287,9 @@ def inspect_mcap(path: str | os.PathLike, episode: str | None = None) -> dict:
         "tasks": tasks,
         "policies": sorted({str(s.get("policy", "?")) for s in summaries}),
         "episode": episode,
+        "error_causes": error_causes(
+            [s for s in summaries if episode is None or s["episode"] == episode]
+        ),
         "search": search_statistics(records),
         "closed": check.closed,
         "damage": check.damage,
@@ -311,13 +315,20 @@ def format_inspect(summary: dict) -> str:
             f"  {task}: {block['successes']}/{block['episodes']} "
             f"({_percent(block['success_rate'])})"
         )
+    causes = summary.get("error_causes") or []
+    lines += format_error_causes(causes)
     search = summary["search"]
     scope = f"episode {summary['episode']}" if summary.get("episode") else "all episodes"
     if search is None:
         policies = ", ".join(summary.get("policies", [])) or "unknown"
-        lines.append(
-            f"no search records in {scope}: this was not a reasoner run (policy: {policies})"
-        )
+        failed = sum(c["episodes"] for c in causes)
+        if causes and failed >= (1 if summary.get("episode") else summary["episodes"]):
+            why = "every episode failed to run (errors above)"
+        elif "reasoner" in summary.get("policies", []):
+            why = "the reasoner ran no search (search_every, or episodes that failed to run)"
+        else:
+            why = "this was not a reasoner run"
+        lines.append(f"no search records in {scope}: {why} (policy: {policies})")
         return "\n".join(lines)
     t = search["time_s"]
     lines += [

@@ -60,10 +60,12 @@ from vlar_torchrl.benchmarks import (
     get_benchmark,
     policy_factory,
 )
+from vlar_torchrl.checks import check_writable_folder
 from vlar_torchrl.components.flags import ReasonerFlags, flag_options, merge_options
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
 from vlar_torchrl.policies.registry import (
     check_policy_args,
+    check_policy_tasks,
     inline_options,
     parse_json_object,
 )
@@ -182,7 +184,12 @@ class EvalConfig:
             merged = merge_options(self.policy_kwargs(), flags)
             self.policy_args = json.dumps(merged, sort_keys=True)
             self.reasoner = ReasonerFlags()  # merged: the run is its policy_args
-        check_policy_args(policy_factory(bench, self.policy), self.policy_kwargs(), self.policy)
+        factory = policy_factory(bench, self.policy)
+        check_policy_args(factory, self.policy_kwargs(), self.policy)
+        tasks = bench.resolve_tasks(self.suite)
+        check_policy_tasks(
+            factory, self.policy_kwargs(), {t: bench.instruction_for(t) for t in tasks}
+        )
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.num_envs < 1:
@@ -193,6 +200,7 @@ class EvalConfig:
             )
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        check_writable_folder(self.out, "--out")
 
     def policy_kwargs(self) -> dict:
         return parse_json_object(self.policy_args, "policy_args")

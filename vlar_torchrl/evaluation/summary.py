@@ -24,6 +24,7 @@ Examples:
     reach-v3         2    50.0%  [9.5, 90.5]         40.0       40       1        40         40
     -------------------------------------------------------------------------------------------
     overall          2    50.0%  [9.5, 90.5]         40.0       40       1        40         40
+    errors: 1 episode(s) of reach-v3 failed to run: killed
     >>> print(fallback_warning(result))  # doctest: +ELLIPSIS
     vlar: warning: the search fell back ... in 40 of 40 searches (reach-v3: 40/40), ...
 """
@@ -33,7 +34,14 @@ from __future__ import annotations
 from .stats import wilson_interval
 from .tables import text_table
 
-__all__ = ["fallback_warning", "format_table", "search_counts", "summarise"]
+__all__ = [
+    "error_causes",
+    "fallback_warning",
+    "format_error_causes",
+    "format_table",
+    "search_counts",
+    "summarise",
+]
 
 
 def search_counts(records: list[dict]) -> dict:
@@ -71,12 +79,38 @@ def summarise(episodes: list[dict], tasks: list[str]) -> dict:
         }
 
     per_task = {t: block([e for e in episodes if e["task"] == t]) for t in tasks}
-    return {"tasks": per_task, "overall": block(episodes)}
+    return {"tasks": per_task, "overall": block(episodes), "error_causes": error_causes(episodes)}
+
+
+def error_causes(episodes: list[dict]) -> list[dict]:
+    """The distinct reasons of the episodes that failed to run (``"error"``), most
+    frequent first: ``{"cause", "episodes", "tasks"}`` each, the cause on one line."""
+    causes: dict[str, dict] = {}
+    for e in episodes:
+        if not e.get("error"):
+            continue
+        cause = " ".join(str(e["error"]).split())
+        entry = causes.setdefault(cause, {"cause": cause, "episodes": 0, "tasks": []})
+        entry["episodes"] += 1
+        if e.get("task") not in entry["tasks"]:
+            entry["tasks"].append(e.get("task"))
+    return sorted(causes.values(), key=lambda c: -c["episodes"])
+
+
+def format_error_causes(causes: list[dict], width: int = 300) -> list[str]:
+    """One line per distinct cause of :func:`error_causes`."""
+    lines = []
+    for c in causes:
+        cause = c["cause"] if len(c["cause"]) <= width else c["cause"][: width - 3] + "..."
+        tasks = ", ".join(str(t) for t in c["tasks"])
+        lines.append(f"errors: {c['episodes']} episode(s) of {tasks} failed to run: {cause}")
+    return lines
 
 
 def format_table(result: dict) -> str:
-    """``vlar eval``'s table: the errors column only when a job failed, the searches and
-    fallbacks columns only when the policy searched."""
+    """``vlar eval``'s table: the errors column only when a job failed (and below the
+    table one line per distinct reason), the searches and fallbacks columns only when
+    the policy searched."""
     overall = result["overall"]
     errors = bool(overall.get("errors"))
     searched = bool(overall.get("searches"))
@@ -97,7 +131,8 @@ def format_table(result: dict) -> str:
             + (str(r.get("errors", 0)),) * errors
             + (str(r.get("searches", 0)), str(r.get("fallbacks", 0))) * searched
         )
-    return text_table(rows[0], rows[1:], total=True)
+    table = text_table(rows[0], rows[1:], total=True)
+    return "\n".join([table, *format_error_causes(result.get("error_causes") or [])])
 
 
 def fallback_warning(result: dict) -> str | None:
