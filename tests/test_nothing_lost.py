@@ -408,3 +408,102 @@ def test_a_truncated_weights_file_is_named_not_taken_for_a_retrained_part(tmp_pa
     assert str(err.value).startswith(f"{weights} is corrupt or truncated")
     assert "trained again" not in str(err.value)
     assert out.is_dir()  # the episodes are kept
+
+
+# ------------------------------------------------------------------ 8. multiprocess collectors
+_COLLECTOR_SCRIPT = """
+import sys
+from functools import partial
+
+from torchrl.collectors import MultiSyncCollector
+from vlar_torchrl.envs import make_env
+from vlar_torchrl.policies import DriftingExpert
+from vlar_torchrl.reasoner import VLAReasoner
+from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+from vlar_torchrl.values import OracleRewardValue
+from vlar_torchrl.world_models import SimulatorWorldModel
+
+if __name__ == "__main__":
+    picklable = sys.argv[1] == "partial"
+    world_env = dict(render=False, return_sim_state=True, terminate_on_success=True,
+                     steps_after_success=0)
+    if picklable:  # the README's example, its env factory a partial
+        factory = partial(make_env, "push", **world_env)
+    else:  # the README's example as it was, with a lambda
+        factory = lambda: make_env("push", **world_env)  # noqa: E731
+    base_policy = DriftingExpert("push")
+    world_model = SimulatorWorldModel(factory)
+    config = HorizonConfig(horizon=2, continuation=2, num_children=2, num_expansions=1)
+    planner = HorizonPlanner(world_model, base_policy, OracleRewardValue(), config)
+    reasoner = VLAReasoner(base_policy, planner=planner)
+    try:
+        collector = MultiSyncCollector(
+            [partial(make_env, "push", render=False, return_sim_state=True)] * 2,
+            reasoner,
+            frames_per_batch=4,
+            total_frames=8,
+        )
+    except Exception as err:
+        print(f"REFUSED {type(err).__name__}: {err}")
+        sys.exit(3)
+    frames = 0
+    for batch in collector:
+        frames += batch.numel()
+        assert batch["reasoner", "searched"].any()
+    collector.shutdown()
+    print(f"FRAMES {frames}")
+"""
+
+
+@pytest.mark.parametrize("factory", ["partial", "lambda"])
+def test_the_readme_reasoner_in_a_multisync_collector_works_or_is_refused_at_once(
+    tmp_path, factory
+):
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "collect.py"
+    script.write_text(_COLLECTOR_SCRIPT)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    start = time.time()
+    done = subprocess.run(
+        [sys.executable, str(script), factory],
+        capture_output=True,
+        text=True,
+        timeout=400,
+        env=env,
+        cwd=tmp_path,
+    )  # never a hang
+    if factory == "partial":
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert "FRAMES 8" in done.stdout
+    else:
+        assert done.returncode == 3, done.stdout + done.stderr
+        line = next(x for x in done.stdout.splitlines() if x.startswith("REFUSED"))
+        assert line.startswith(
+            "REFUSED UnpicklableFactoryError: SimulatorWorldModel's env "
+            "factory <lambda> cannot be pickled"
+        )
+        assert "functools.partial(make_env" in line
+        assert time.time() - start < 120  # before any worker started
+
+
+def test_a_reasoner_built_from_a_spec_pickles_and_a_lambda_one_still_deep_copies():
+    import copy
+    import pickle
+
+    from vlar_torchrl.envs import make_env
+
+    from vlar_torchrl.components import ReasonerSpec
+    from vlar_torchrl.world_models import SimulatorWorldModel
+    from vlar_torchrl.world_models.simulator import UnpicklableFactoryError
+
+    spec = ReasonerSpec.from_dict({"planner": {"type": "horizon", "horizon": TINY_HORIZON}})
+    reasoner = spec.build("reach")
+    again = pickle.loads(pickle.dumps(reasoner))  # its simulator's env factory is a partial
+    assert torch.equal(_actions(again), _actions(reasoner))
+    model = SimulatorWorldModel(lambda: make_env("reach", render=False, return_sim_state=True))
+    copy.deepcopy(model)  # a lambda factory: copies as before
+    with pytest.raises(UnpicklableFactoryError, match="functools.partial"):
+        pickle.dumps(model)

@@ -10,6 +10,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,18 +90,17 @@ class SimulatorWorldModelSpec(WorldModelSpec):
         frame = {}
         if self.imagine_frames and env is not None and IMAGE_KEY in env.observation_spec.keys(True):
             frame["image_size"] = int(env.observation_spec[IMAGE_KEY].shape[-1])
-        render = self.imagine_frames
-
-        def world_env():
-            return make_env(
-                task,
-                render=render,
-                **frame,
-                return_sim_state=True,
-                terminate_on_success=True,
-                steps_after_success=0,
-            )
-
+        # a partial of a module-level function, not a local one: the reasoner pickles,
+        # as TorchRL's multiprocess collectors need
+        world_env = functools.partial(
+            make_env,
+            task,
+            render=self.imagine_frames,
+            **frame,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        )
         pool = self.pool_size
         if pool is None:
             # a pool of one env per episode being searched (each stays on its episode's scene)

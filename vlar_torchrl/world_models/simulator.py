@@ -32,9 +32,52 @@ from vlar_torchrl.checks import check_device, state_dtype_message
 
 from .initial_states import SampledReset
 
-__all__ = ["SimulatorTransition", "SimulatorWorldModel"]
+__all__ = ["SimulatorTransition", "SimulatorWorldModel", "UnpicklableFactoryError"]
 
 _REDUCTIONS = ("sum", "last")
+
+
+class UnpicklableFactoryError(RuntimeError):
+    """The world model's env factory cannot be pickled (a lambda, a local function), so
+    the world model, and a reasoner holding it, cannot be sent to a worker process."""
+
+
+class _NamedUnpicklable:
+    """An env factory that ``pickle`` cannot serialise, called as is, whose pickling is
+    a :class:`UnpicklableFactoryError` saying what to pass instead. TorchRL's
+    multiprocess collectors (``MultiSyncCollector``, ``MultiAsyncCollector``) pickle the
+    policy for each worker when they start it; a ``pickle`` error there is no clear
+    message (and may leave the collector waiting for a worker that never started), so
+    this error is raised, in the main process, before any worker starts."""
+
+    def __init__(self, factory, why: str):
+        self.factory, self.why = factory, why
+
+    def __call__(self):
+        return self.factory()
+
+    def __deepcopy__(self, memo):  # a deep copy keeps the same function, as for functions
+        return self
+
+    def __reduce__(self):
+        name = getattr(self.factory, "__qualname__", None) or type(self.factory).__name__
+        raise UnpicklableFactoryError(
+            f"SimulatorWorldModel's env factory {name} cannot be pickled ({self.why}), so "
+            "this world model, and a reasoner holding it, cannot go to a worker process "
+            "(a MultiSyncCollector's, a ParallelEnv's): pass a module-level function or "
+            'functools.partial(make_env, "push", render=False, return_sim_state=True, ...)'
+        )
+
+
+def _picklable_or_named(factory):
+    """``factory``, or :class:`_NamedUnpicklable` around it where ``pickle`` fails on it."""
+    import pickle
+
+    try:
+        pickle.dumps(factory)
+    except (pickle.PicklingError, TypeError, AttributeError) as err:
+        return _NamedUnpicklable(factory, str(err).split("\n")[0])
+    return factory
 
 
 class SimulatorTransition(TensorDictModuleBase):
@@ -79,7 +122,7 @@ class SimulatorTransition(TensorDictModuleBase):
         pool_size: int = 32,
     ):
         super().__init__()
-        self._factory = None if isinstance(env, EnvBase) else env
+        self._factory = None if isinstance(env, EnvBase) else _picklable_or_named(env)
         if self._factory is not None:
             env = self._factory()
         if pool_size < 1:
@@ -118,6 +161,25 @@ class SimulatorTransition(TensorDictModuleBase):
         self.in_keys = [state_key, action_key]
         self.out_keys = list(self._tensor_obs_keys) + ["reward", "done", "terminated", "truncated"]
         self._row_keys = list(self.out_keys)  # what _step_row returns, in order
+
+    def __getstate__(self):
+        """Pickled (for a worker process: TorchRL's multiprocess collectors, a
+        ``ParallelEnv``) without its live envs where it has their factory: an unpickled
+        simulator env does not restore states to the same next states (measured on
+        Meta-World: next states off by up to 0.1), so the copy builds fresh envs from the
+        factory, which step exactly as this one's."""
+        state = super().__getstate__()
+        if self._factory is not None:
+            modules = state["_modules"]
+            state["_modules"] = type(modules)((k, v) for k, v in modules.items() if k != "env")
+            state["_pool"], state["_spare"] = OrderedDict(), []
+        return state
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        if self._factory is not None and "env" not in self._modules:
+            self.env = self._factory()
+            self._spare = [self.env]
 
     def env_for(self, state: torch.Tensor) -> EnvBase:
         """The env of the pool to restore ``state`` into (see the class docstring)."""
