@@ -507,3 +507,125 @@ def test_a_reasoner_built_from_a_spec_pickles_and_a_lambda_one_still_deep_copies
     copy.deepcopy(model)  # a lambda factory: copies as before
     with pytest.raises(UnpicklableFactoryError, match="functools.partial"):
         pickle.dumps(model)
+
+
+# ------------------------------------------------------------------ 9. one way to save any reasoner
+_RELOAD_SCRIPT = """
+import sys
+
+import torch
+from tensordict import TensorDict
+from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
+
+from vlar_torchrl.reasoner import VLAReasoner
+
+folder, out = sys.argv[1], sys.argv[2]
+reasoner = VLAReasoner.from_pretrained(folder)
+actions = []
+for seed in (4, 5):
+    env = make_batched_env("reach", 1, MetaWorldConfig(render=False, max_steps=20))
+    td = env.reset(TensorDict({"episode_seed": torch.tensor([[seed]])}, [1]))
+    actions.append(env.rollout(4, reasoner, tensordict=td, auto_reset=False)["action"])
+torch.save(actions, out)
+"""
+
+
+def _by_hand(parts):
+    """The README's way: the parts built, then put together."""
+    import functools
+
+    from vlar_torchrl.envs import make_env
+
+    from vlar_torchrl.policies import DriftingExpert
+    from vlar_torchrl.reasoner import VLAReasoner
+    from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
+    from vlar_torchrl.world_models import SimulatorWorldModel
+
+    base = DriftingExpert("reach", seed=3)
+    world_model = SimulatorWorldModel(
+        functools.partial(
+            make_env,
+            "reach",
+            render=False,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        )
+    )
+    value = ProgressValue.from_pretrained(parts / "v").eval()
+    rollout = VisuomotorPolicy.from_pretrained(parts / "rollout")
+    planner = HorizonPlanner(
+        world_model,
+        rollout,
+        value,
+        HorizonConfig(**TINY_HORIZON),
+        prior=KDEPrior.from_pretrained(parts / "prior"),
+    )
+    return VLAReasoner(base, planner=planner)
+
+
+def test_every_reasoner_however_built_saves_whole_and_reloads_in_a_new_process(tmp_path):
+    import subprocess
+    import sys
+
+    from vlar_torchrl.policies import load_policy_factory
+    from vlar_torchrl.policies.registry import parse_json_object
+
+    parts = _parts(tmp_path / "parts")
+    options = {
+        "base_args": {"seed": 3},
+        "value": str(parts / "v"),
+        "prior": str(parts / "prior"),
+        "horizon": TINY_HORIZON,
+        "rollout_policy": "visuomotor",
+        "rollout_policy_args": {"path": str(parts / "rollout")},
+    }
+    yaml_file = tmp_path / "reasoner.yaml"
+    import yaml
+
+    yaml_file.write_text(yaml.safe_dump(options))
+    factory = load_policy_factory("reasoner")
+    env = make_batched_env("reach", 1, MetaWorldConfig(render=False, return_sim_state=True))
+    built = {
+        "by-hand": _by_hand(parts),
+        "json": factory("reach", env, **json.loads(json.dumps(options))),
+        "yaml": factory("reach", env, **parse_json_object(str(yaml_file))),
+    }
+    script = tmp_path / "reload.py"
+    script.write_text(_RELOAD_SCRIPT)
+    environ = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    for name, reasoner in built.items():
+        expected = [_actions(reasoner, seed) for seed in (4, 5)]
+        folder = tmp_path / f"saved-{name}"
+        reasoner.save_pretrained(folder)
+        assert str(tmp_path / "parts") not in (folder / "config.json").read_text(), name
+        out = tmp_path / f"{name}.pt"
+        done = subprocess.run(
+            [sys.executable, str(script), str(folder), str(out)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=environ,
+        )
+        assert done.returncode == 0, done.stderr
+        for got, want in zip(torch.load(out), expected):
+            assert torch.equal(got, want), name
+    # the three ways are one reasoner: the same actions
+    first = [_actions(built["by-hand"], seed) for seed in (4, 5)]
+    assert all(
+        torch.equal(a, b) for a, b in zip(first, [_actions(built["json"], s) for s in (4, 5)])
+    )
+
+
+def test_a_part_no_spec_describes_is_refused_by_name(tmp_path):
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+
+    from vlar_torchrl.reasoner import VLAReasoner
+
+    reasoner = _by_hand(_parts(tmp_path / "parts"))
+    net = TensorDictModule(nn.Linear(39, 4), [("observation", "state")], ["action"])
+    hand = VLAReasoner(net, planner=reasoner.planner)
+    with pytest.raises(ValueError, match="its base policy is a TensorDictModule, which no spec"):
+        hand.save_pretrained(tmp_path / "saved")
+    assert not (tmp_path / "saved").exists()

@@ -198,6 +198,24 @@ class VLAReasoner(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
         self.out_keys = [action_key] + [("reasoner", key) for key in keys]
 
+    def save_pretrained(self, directory) -> None:
+        """Save the whole reasoner into ``directory``, as LeRobot's policies save
+        (:func:`vlar_torchrl.reasoner_io.save_reasoner`: the spec it was built from, or,
+        for one built by hand from its parts, the spec they read back as, and a copy of
+        every folder it loads); :meth:`from_pretrained` rebuilds it."""
+        from vlar_torchrl.reasoner_io import save_reasoner
+
+        save_reasoner(self, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory, env=None, *, task: str | None = None):
+        """The reasoner saved in ``directory`` (by :meth:`save_pretrained`), built around
+        ``env`` for its saved task, or ``task``: a
+        :class:`~vlar_torchrl.reasoner_io.SpecReasoner`."""
+        from vlar_torchrl.reasoner_io import load_reasoner
+
+        return load_reasoner(directory, env, task=task)
+
     def extra_repr(self) -> str:
         return f"config={asdict(self.config)}"
 

@@ -2,16 +2,25 @@
 saved component it loads, in one folder that rebuilds it anywhere.
 
 The folder holds ``config.json`` (``{"format": "vlar_torchrl.VLAReasoner",
-"format_version", "task", "spec", "components"}``: the spec as JSON, with the folder of
-each component it loads rewritten relative to the saved folder) and one sub-folder per
-component: ``world_model/`` and ``value/`` (copies of their saved folders), ``prior/``
+"format_version", "task", "spec", "components", "files"}``: the spec as JSON, with the
+folder of each component it loads rewritten relative to the saved folder, and the
+entries the save wrote) and one sub-folder per folder the spec loads (every ``"path"``
+in it): ``world_model/`` and ``value/`` (copies of their saved folders), ``prior/``
 (the KDE prior, saved with :meth:`~vlar_torchrl.prior.KDEPrior.save_pretrained`; one
-fitted on a dataset is saved fitted) and ``base/`` (the base policy's ``"path"``
-argument, a LeRobot or visuomotor policy folder). Components without a folder (the
-simulator, the oracle value, a scripted base policy) are rebuilt from the spec. Loading
-reads it back with the checks of :mod:`vlar_torchrl.pretrained` (a missing folder or
-file, corrupt JSON, another format, a newer version: an error naming the file and the
-fix) and builds the same reasoner.
+fitted on a dataset is saved fitted), ``base/`` (the base policy's ``"path"`` argument,
+a LeRobot or visuomotor policy folder) and ``rollout_policy/`` (the horizon search's
+rollout policy's). The saved ``config.json`` holds no path of the originals. Components
+without a folder (the simulator, the oracle value, a scripted base policy) are rebuilt
+from the spec. Loading reads it back with the checks of :mod:`vlar_torchrl.pretrained`
+(a missing folder or file, corrupt JSON, another format, a newer version: an error
+naming the file and the fix) and builds the same reasoner.
+
+Saving never deletes what it did not write: it writes into a new or empty folder, or
+over a reasoner it saved before, where it replaces only the entries of that save's
+``"files"`` (the user's notes or runs beside them stay); any other folder is refused.
+The new save is written into a sibling folder first and moved in by renames. A spec
+given to :func:`save_reasoner` that disagrees with the reasoner (its H, R, k, alpha...)
+is refused, naming the fields.
 
 Examples:
     >>> import tempfile
@@ -227,22 +236,36 @@ def save_reasoner(
     :class:`SpecReasoner`) for ``task``, into ``directory``: ``config.json`` and a copy
     of every folder the spec loads (so the saved folder holds no path of the originals).
 
-    A spec that disagrees with the reasoner (:func:`check_spec_matches`) is refused.
+    A spec that disagrees with the reasoner (:func:`check_spec_matches`) is refused. A
+    reasoner built by hand from its parts, without a spec, is read back into one
+    (:func:`~vlar_torchrl.reasoner_spec_of.spec_of`: its learned parts saved with theirs).
     ``directory`` may be new, empty, or hold a reasoner saved before: then only what that
     save wrote (its ``config.json``'s ``"files"``) is replaced, the user's other files
     there stay. Any other folder is refused. The new save is written into a sibling
     folder first and moved in by renames, so a failed save leaves the old one whole.
     """
-    remembered = getattr(reasoner, "spec", None)
-    spec = spec if spec is not None else remembered
-    task = task if task is not None else getattr(reasoner, "task", None)
-    if spec is None or task is None:
-        raise ValueError(
-            "this reasoner does not know the spec and task it was built from: build it "
-            "with SpecReasoner.from_spec(spec, task, env), or pass spec= and task="
-        )
-    spec = spec if isinstance(spec, ReasonerSpec) else ReasonerSpec.from_dict(spec)
-    check_spec_matches(reasoner, spec)
+    with tempfile.TemporaryDirectory(prefix="vlar-reasoner-parts-") as scratch:
+        remembered = getattr(reasoner, "spec", None)
+        if spec is None and remembered is None:  # built by hand: its parts read back
+            from vlar_torchrl.reasoner_spec_of import spec_of
+
+            spec, derived_task = spec_of(reasoner, scratch)
+            task = task if task is not None else derived_task
+        spec = spec if spec is not None else remembered
+        task = task if task is not None else getattr(reasoner, "task", None)
+        if task is None:
+            raise ValueError(
+                "this reasoner does not know the task it was built for: build it with "
+                "SpecReasoner.from_spec(spec, task, env), or pass task="
+            )
+        spec = spec if isinstance(spec, ReasonerSpec) else ReasonerSpec.from_dict(spec)
+        check_spec_matches(reasoner, spec)
+        _save(spec, task, Path(directory))
+
+
+def _save(spec: ReasonerSpec, task: str, directory: Path) -> None:
+    """Write the saved reasoner of ``spec`` for ``task`` into ``directory`` (see
+    :func:`save_reasoner`)."""
     directory = Path(directory)
     old = _owned_files(directory)
     if old is None:

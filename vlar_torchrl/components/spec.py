@@ -149,7 +149,9 @@ class ReasonerSpec:
 def make_reasoner_from_spec(task: str, env=None, **spec):
     """Policy factory of a :class:`ReasonerSpec` given as JSON: ``vlar eval --policy
     vlar_torchrl.components:make_reasoner_from_spec --policy-args SPEC_JSON``."""
-    return ReasonerSpec.from_dict(spec).build(task, env)
+    from vlar_torchrl.reasoner_io import SpecReasoner  # it imports the components
+
+    return SpecReasoner.from_spec(ReasonerSpec.from_dict(spec), task, env)
 
 
 make_reasoner_from_spec.env_requirements = lambda spec: ReasonerSpec.from_dict(
