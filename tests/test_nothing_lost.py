@@ -229,7 +229,17 @@ def _per_task_prior(folder, tasks):
     return folder
 
 
-def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "fault, reason",
+    [
+        ("raise_seed", "RuntimeError: simulated simulator failure on layout 1"),
+        ("nan_seed", "ValueError: action [nan, nan, nan, nan] for reach-v3 holds NaN or inf"),
+        ("shape_seed", "ValueError: action for reach-v3 must have shape (4,) per env"),
+    ],
+)
+def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(
+    tmp_path, capsys, fault, reason
+):
     from vlar_torchrl.cli import main
 
     out = tmp_path / "run"
@@ -239,7 +249,7 @@ def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(tmp_path,
         "--policy",
         "crash_policy:make_policy",
         "--policy-args",
-        '{"raise_seed": 1}',
+        json.dumps({fault: 1}),
         "--suite",
         "reach",
         "--episodes",
@@ -248,11 +258,13 @@ def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(tmp_path,
         str(out),
     )
     assert code == 0, err
-    reason = "RuntimeError: simulated simulator failure on layout 1"
-    assert f"errors: 1 episode(s) of reach-v3 failed to run: {reason}" in stdout
+    lines = [line for line in stdout.splitlines() if line.startswith("errors:")]
+    assert len(lines) == 1  # one line per distinct cause
+    assert lines[0].startswith(f"errors: 1 episode(s) of reach-v3 failed to run: {reason}")
     results = json.loads((out / "results.json").read_text())
     assert results["overall"]["errors"] == 1 and results["overall"]["episodes"] == 3
-    assert results["error_causes"] == [{"cause": reason, "episodes": 1, "tasks": ["reach-v3"]}]
+    (cause,) = results["error_causes"]
+    assert cause["cause"].startswith(reason) and cause["tasks"] == ["reach-v3"]
     capsys.readouterr()
     assert main(["inspect", str(out)]) == 0
     shown = capsys.readouterr().out
