@@ -76,6 +76,16 @@ class ReasonerConfig:
         self.search.validate()
 
 
+def _reasoner_io(name: str):
+    """A function of :mod:`vlar_torchrl.reasoner_io`, by name, not by an import: saving
+    builds the reasoner's spec (``vlar_torchrl.components``), which builds this class,
+    so this module refers to it by name (no import cycle), as the policy registry does
+    to the reasoner's factory."""
+    from vlar_torchrl.import_path import import_attribute
+
+    return import_attribute(f"vlar_torchrl.reasoner_io:{name}", "saving a reasoner")
+
+
 class VLAReasoner(TensorDictModuleBase):
     """Drop-in policy: ``a = alpha * a_VLA + (1 - alpha) * a_Reasoner`` (eq. 1), clipped.
 
@@ -203,18 +213,14 @@ class VLAReasoner(TensorDictModuleBase):
         (:func:`vlar_torchrl.reasoner_io.save_reasoner`: the spec it was built from, or,
         for one built by hand from its parts, the spec they read back as, and a copy of
         every folder it loads); :meth:`from_pretrained` rebuilds it."""
-        from vlar_torchrl.reasoner_io import save_reasoner
-
-        save_reasoner(self, directory)
+        _reasoner_io("save_reasoner")(self, directory)
 
     @classmethod
     def from_pretrained(cls, directory, env=None, *, task: str | None = None):
         """The reasoner saved in ``directory`` (by :meth:`save_pretrained`), built around
         ``env`` for its saved task, or ``task``: a
         :class:`~vlar_torchrl.reasoner_io.SpecReasoner`."""
-        from vlar_torchrl.reasoner_io import load_reasoner
-
-        return load_reasoner(directory, env, task=task)
+        return _reasoner_io("load_reasoner")(directory, env, task=task)
 
     def extra_repr(self) -> str:
         return f"config={asdict(self.config)}"

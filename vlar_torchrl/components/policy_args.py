@@ -256,10 +256,7 @@ def make_reasoner_policy(task: str, env=None, **policy_args):
             "the env does not write 'sim_state': build it with return_sim_state=True "
             "(vlar eval does this for the reasoner)"
         )
-    from vlar_torchrl.reasoner_io import SpecReasoner  # it imports the components
-
-    # a SpecReasoner remembers its spec and task: it saves whole (save_pretrained)
-    return SpecReasoner.from_spec(args.to_spec(), task, env)
+    return args.to_spec().build(task, env)  # it remembers the spec: it saves whole
 
 
 make_reasoner_policy.env_requirements = reasoner_env_requirements

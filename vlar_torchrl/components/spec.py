@@ -133,7 +133,8 @@ class ReasonerSpec:
 
     def build(self, task: str, env=None) -> VLAReasoner:
         """The reasoner for ``task`` around the evaluation env ``env`` (batched; ``None``
-        for a pool of one simulator env)."""
+        for a pool of one simulator env); it keeps this spec and ``task`` (``.spec``,
+        ``.task``), so ``save_pretrained`` saves it whole."""
         self.validate()
         self.check_env(env)
         base_policy = self.base.build(task, env)
@@ -143,15 +144,16 @@ class ReasonerSpec:
         planner = self.planner.build(
             model, scorer, in_model, self.prior, chunk_size=self.chunk_size
         )
-        return VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
+        reasoner = VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
+        # what it was built from, so that it saves whole (VLAReasoner.save_pretrained)
+        reasoner.spec, reasoner.task = self, task
+        return reasoner
 
 
 def make_reasoner_from_spec(task: str, env=None, **spec):
     """Policy factory of a :class:`ReasonerSpec` given as JSON: ``vlar eval --policy
     vlar_torchrl.components:make_reasoner_from_spec --policy-args SPEC_JSON``."""
-    from vlar_torchrl.reasoner_io import SpecReasoner  # it imports the components
-
-    return SpecReasoner.from_spec(ReasonerSpec.from_dict(spec), task, env)
+    return ReasonerSpec.from_dict(spec).build(task, env)
 
 
 make_reasoner_from_spec.env_requirements = lambda spec: ReasonerSpec.from_dict(

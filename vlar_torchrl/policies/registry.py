@@ -232,6 +232,7 @@ def _check_reasoner_args(kwargs: dict) -> None:
         load_policy_factory(args.base), args.base_args or {}, args.base, "the reasoner's base_args"
     )
     if args.rollout_policy is not None:
+        args.planner_spec()  # a planner that runs no policy in the model refuses one first
         check_policy_args(
             load_policy_factory(args.rollout_policy),
             args.rollout_policy_args or {},
