@@ -99,7 +99,8 @@ def test_a_changed_input_is_refused_downstream(run):
 def test_a_damaged_input_is_named_as_damaged(run):
     weights = run / "policy" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:20])  # truncated
-    with pytest.raises(StaleStageError, match=r"policy .* is damaged \(model.safetensors cannot"):
+    damaged = r"policy is damaged: .*model.safetensors is corrupt or truncated"
+    with pytest.raises(StaleStageError, match=damaged):
         plan(_graph(run), run)
 
 

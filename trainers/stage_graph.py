@@ -37,6 +37,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vlar_torchrl.pretrained import check_weight_files
+
 __all__ = ["Stage", "StaleStageError", "fingerprint", "plan", "record_start"]
 
 #: where a run keeps the records of its stages, under its folder
@@ -193,28 +195,13 @@ def _differences(saved: dict, stage: Stage, prints: dict) -> list[str]:
         if path not in prints:
             prints[path] = fingerprint(path) if path.exists() else "(missing)"
         if prints[path] != was_inputs[name]["sha256"]:
-            damage = damaged_weights(path)
-            why.append(
-                f"{name} ({path}) is damaged ({damage}): restore it, or make it again"
-                if damage
-                else f"{name} ({path}) changed since it was made from it"
-            )
+            try:  # a damaged file is named as such, not taken for a part trained again
+                check_weight_files(path)
+            except ValueError as damage:
+                why.append(f"{name} is damaged: {damage}")
+            else:
+                why.append(f"{name} ({path}) changed since it was made from it")
     return why
-
-
-def damaged_weights(folder: Path) -> str | None:
-    """Why a ``*.safetensors`` file under ``folder`` cannot be read (truncated,
-    overwritten), or ``None`` when every one opens."""
-    from safetensors import safe_open
-
-    for path in sorted(Path(folder).rglob("*.safetensors")):
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                for key in f.keys():
-                    f.get_slice(key)
-        except Exception as err:  # safetensors raises its own error types
-            return f"{path.name} cannot be read: {err}"
-    return None
 
 
 def record_start(out: Path, stage: Stage) -> None:

@@ -76,6 +76,16 @@ class ReasonerConfig:
         self.search.validate()
 
 
+def _reasoner_io(name: str):
+    """A function of :mod:`vlar_torchrl.reasoner_io`, by name, not by an import: saving
+    builds the reasoner's spec (``vlar_torchrl.components``), which builds this class,
+    so this module refers to it by name (no import cycle), as the policy registry does
+    to the reasoner's factory."""
+    from vlar_torchrl.import_path import import_attribute
+
+    return import_attribute(f"vlar_torchrl.reasoner_io:{name}", "saving a reasoner")
+
+
 class VLAReasoner(TensorDictModuleBase):
     """Drop-in policy: ``a = alpha * a_VLA + (1 - alpha) * a_Reasoner`` (eq. 1), clipped.
 
@@ -197,6 +207,20 @@ class VLAReasoner(TensorDictModuleBase):
         self._weights_checked = False
         self.in_keys = list(dict.fromkeys(list(base_policy.in_keys) + self.planner.state_keys))
         self.out_keys = [action_key] + [("reasoner", key) for key in keys]
+
+    def save_pretrained(self, directory) -> None:
+        """Save the whole reasoner into ``directory``, as LeRobot's policies save
+        (:func:`vlar_torchrl.reasoner_io.save_reasoner`: the spec it was built from, or,
+        for one built by hand from its parts, the spec they read back as, and a copy of
+        every folder it loads); :meth:`from_pretrained` rebuilds it."""
+        _reasoner_io("save_reasoner")(self, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory, env=None, *, task: str | None = None):
+        """The reasoner saved in ``directory`` (by :meth:`save_pretrained`), built around
+        ``env`` for its saved task, or ``task``: a
+        :class:`~vlar_torchrl.reasoner_io.SpecReasoner`."""
+        return _reasoner_io("load_reasoner")(directory, env, task=task)
 
     def extra_repr(self) -> str:
         return f"config={asdict(self.config)}"

@@ -247,7 +247,7 @@ def make_reasoner_policy(task: str, env=None, **policy_args):
             "the env does not write 'sim_state': build it with return_sim_state=True "
             "(vlar eval does this for the reasoner)"
         )
-    return args.to_spec().build(task, env)
+    return args.to_spec().build(task, env)  # it remembers the spec: it saves whole
 
 
 make_reasoner_policy.env_requirements = reasoner_env_requirements

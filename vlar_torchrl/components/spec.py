@@ -128,7 +128,8 @@ class ReasonerSpec:
 
     def build(self, task: str, env=None) -> VLAReasoner:
         """The reasoner for ``task`` around the evaluation env ``env`` (batched; ``None``
-        for a pool of one simulator env)."""
+        for a pool of one simulator env); it keeps this spec and ``task`` (``.spec``,
+        ``.task``), so ``save_pretrained`` saves it whole."""
         self.validate()
         self.check_env(env)
         base_policy = self.base.build(task, env)
@@ -138,7 +139,10 @@ class ReasonerSpec:
         planner = self.planner.build(
             model, scorer, in_model, self.prior, chunk_size=self.chunk_size
         )
-        return VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
+        reasoner = VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
+        # what it was built from, so that it saves whole (VLAReasoner.save_pretrained)
+        reasoner.spec, reasoner.task = self, task
+        return reasoner
 
 
 def make_reasoner_from_spec(task: str, env=None, **spec):
