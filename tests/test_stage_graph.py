@@ -23,25 +23,23 @@ def _weights(folder: Path, value: float) -> None:
     save_file({"w": torch.full((4,), value)}, str(folder / "model.safetensors"))
 
 
+def _trained(name: str, folder: Path, demos: Path, options: dict, weight: float) -> Stage:
+    return Stage(
+        name,
+        folder,
+        inputs=(("demos", demos),),
+        options=options,
+        run=lambda: _weights(folder, weight),
+    )
+
+
 def _graph(out: Path, steps: int = 10, seed: int = 0, eval_episodes: int = 1):
     """demos (external) -> policy -> eval; policy -> value -> eval."""
     demos, policy, value, ev = out / "demos", out / "policy", out / "value", out / "eval"
     return [
         Stage("collect", demos, external=True),
-        Stage(
-            "train-policy",
-            policy,
-            inputs=(("demos", demos),),
-            options={"steps": steps},
-            run=lambda: _weights(policy, steps),
-        ),
-        Stage(
-            "train-value",
-            value,
-            inputs=(("demos", demos),),
-            options={"seed": seed},
-            run=lambda: _weights(value, seed),
-        ),
+        _trained("train-policy", policy, demos, {"steps": steps}, steps),
+        _trained("train-value", value, demos, {"seed": seed}, seed),
         Stage(
             "eval",
             ev,
