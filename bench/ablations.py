@@ -14,11 +14,7 @@ the paper's Fig. 5 for alpha):
   root), the same number of world-model steps;
 * ``depth``: depth in {1, 2, 3, 5} at k = 8; ``children``: k in {2, 4, 8, 16} at depth 3;
 * ``sparse``: search at every m-th step, m in {1, 2, 4, 8}; the table adds the time the
-  search costs per executed step (search time over all steps / steps);
-* ``value``: on one image world model (``--image-world-model``, trained with
-  ``--model.progress-head``), the image value (``--image-value``) against the model's
-  reward head on its latent (``"latent"``) and against the state value
-  (``--state-value``) scoring its predicted states.
+  search costs per executed step (search time over all steps / steps).
 
 The base policy alone runs on the same layouts too (``--out/runs/base``), and a second
 report (``--out/ABLATION/report-vs-base``) pairs every setting against it: the episodes
@@ -61,28 +57,7 @@ ABLATIONS = {
     "depth": [(f"depth-{d}", {"search": {"max_depth": d}}) for d in (1, 2, 3, 5)],
     "children": [(f"k-{k}", {"search": {"num_children": k}}) for k in (2, 4, 8, 16)],
     "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4, 8)],
-    "value": [(f"{v} value", {"value": v}) for v in ("image", "latent", "state")],
 }
-#: the value ablation's trained values: kind -> the argument naming its folder
-VALUE_FOLDERS = {"image": "image_value", "state": "state_value"}
-
-
-def _value_options(kind: str, args) -> dict:
-    """The world model and value options of the value ablation's ``kind``."""
-    if args.image_world_model is None:
-        raise SystemExit(
-            "the value ablation runs on an image world model: pass --image-world-model DIR "
-            "(`vlar train image-world-model --model.progress-head`)"
-        )
-    if kind == "latent":
-        return {"world_model": str(args.image_world_model), "value": "latent"}
-    folder = getattr(args, VALUE_FOLDERS[kind])
-    if folder is None:
-        flag = "--" + VALUE_FOLDERS[kind].replace("_", "-")
-        raise SystemExit(
-            f"the {kind} value of the value ablation: pass {flag} DIR (`vlar train value`)"
-        )
-    return {"world_model": str(args.image_world_model), "value": str(folder)}
 
 
 def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
@@ -90,8 +65,6 @@ def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
     one order whatever the ablation, so equal settings give equal options."""
     defaults = MCTSConfig()
     search = {k: v for k, v in (options.get("search") or {}).items() if getattr(defaults, k) != v}
-    if "value" in options:  # the value ablation: its own world model and value
-        common = {**common, **options["models"]}
     a = options.get("alpha", alpha)
     proposal = options.get("proposal", "kde")
     every = options.get("search_every", 1)
@@ -105,8 +78,6 @@ def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
     parts += [f"proposal-{proposal}"] if proposal != "kde" else []
     parts += [f"every-{every}"] if every != 1 else []
     parts += [f"{short.get(k, k)}-{v}" for k, v in sorted(search.items())]
-    if "value" in options:
-        parts = [f"image-wm_value-{options['value']}", *parts]
     return "_".join(parts) or "default", full
 
 
@@ -115,16 +86,11 @@ def main() -> None:
     parser.add_argument("--ablation", required=True, choices=sorted(ABLATIONS))
     add_setting_arguments(parser, episodes=20)
     parser.add_argument("--out", default="bench_runs/ablations")
-    parser.add_argument("--image-world-model", type=Path, help="value ablation: the model")
-    parser.add_argument("--image-value", type=Path, help="value ablation: an image value")
-    parser.add_argument("--state-value", type=Path, help="value ablation: a state value")
     args = parser.parse_args()
     root = Path(args.out) / args.ablation
     runs = Path(args.out) / "runs"
     common = {**reasoner_options(args), "proposal_std": args.noise}
     models = f"world model {args.world_model}, value {args.value}"
-    if args.ablation == "value":
-        models = f"world model {args.image_world_model}, value per setting"
     print(
         f"ablation {args.ablation}: {args.episodes} episodes per task of {args.tasks} "
         f"(layout seeds {args.seed}...), base {args.base}, {models}, "
@@ -135,8 +101,6 @@ def main() -> None:
     base_row = run_setting(runs / "base", args.base, json.loads(args.base_args), args)
     rows, folders = [], []
     for name, options in ABLATIONS[args.ablation]:
-        if "value" in options:
-            options = {**options, "models": _value_options(options["value"], args)}
         folder, full = _canonical(options, common, args.alpha)
         row = run_setting(runs / folder, "reasoner", full, args)
         rows.append({"setting": name, "run": folder, **row})

@@ -50,8 +50,8 @@ def _actions(env, policy, steps=4, seed=3):
 
 def test_the_registry_lists_each_kinds_names():
     assert components.choices() == {
-        "world_model": ("image", "simulator", "state-ensemble"),
-        "value": ("latent", "oracle", "progress", "success"),
+        "world_model": ("simulator", "state-ensemble"),
+        "value": ("oracle", "progress", "success"),
         "planner": ("best-of-n", "cem", "horizon", "mppi", "paper"),
         "proposal": ("gaussian", "kde"),
         "base_policy": (
@@ -114,8 +114,8 @@ def test_nested_components_round_trip():
     # best-of-N is Algorithm 1's tree one level deep, n children
     best = BestOfNPlannerSpec(n=3)
     assert best.search_config() == MCTSConfig(num_samples=3, num_children=3, max_depth=1)
-    assert WorldModelSpec.from_dict({"type": "image", "path": "p"}).env_requirements() == {
-        "render": True
+    assert WorldModelSpec.from_dict({"type": "simulator"}).env_requirements() == {
+        "return_sim_state": True
     }
 
 
@@ -166,8 +166,8 @@ def test_unknown_key_lists_the_valid_ones():
         ({"planner": {"type": "paper", "proposal": {"type": "gaussian", "std": "x"}}}, "std"),
         ({"alpha": 2.0}, r"alpha must be in \[0, 1\]"),
         ({"planner": {"type": "cem", "mpc": {"method": "mppi"}}}, "planner='cem' but mpc"),
-        ({"world_model": {"type": "image", "path": "wm"}}, "oracle value reads the simulator"),
-        ({"value": "latent"}, 'value "latent" is the image world model'),
+        ({"world_model": {"type": "state-ensemble", "path": "wm"}}, "oracle value reads the"),
+        ({"value": "latent"}, r"unknown value 'latent': choose one of oracle, progress"),
         ({"chunk_size": 4}, r"chunk_size is for the planners of whole chunks \(best-of-n, paper"),
     ],
 )

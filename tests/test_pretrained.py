@@ -15,8 +15,6 @@ from vlar_torchrl.pretrained import PRETRAINED_FORMATS, PretrainedMixin, read_pr
 from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
 from vlar_torchrl.values import ProgressValue, ProgressValueConfig
 from vlar_torchrl.world_models import (
-    ImageWorldModel,
-    ImageWorldModelConfig,
     StateEnsembleConfig,
     StateEnsembleWorldModel,
     load_world_model,
@@ -62,22 +60,6 @@ def _state_wm_out(model):
     return [out["observation", "state"], out["observation", "state_std"], out["reward"]]
 
 
-def _image_wm():
-    torch.manual_seed(0)
-    return ImageWorldModel(ImageWorldModelConfig(latent_dim=16, channels=4, hidden=32))
-
-
-def _image_wm_out(model):
-    image = torch.randint(0, 256, (2, 3, 64, 64), generator=_gen(6), dtype=torch.uint8)
-    roots = TensorDict(
-        {("observation", "image"): image, ("observation", "state"): torch.zeros(2, 39)}, [2]
-    )
-    td = model.reset(roots).unsqueeze(1).expand(2, 3).clone()
-    td["action"] = torch.rand(2, 3, 4, generator=_gen(7)) * 2 - 1
-    out = model.step(td)["next"]
-    return [out["observation", "image"], out["observation", "state"], out["reward"]]
-
-
 def _policy():
     torch.manual_seed(0)
     config = VisuomotorConfig(instructions=[REACH], image_size=32, hidden=32, chunk_size=2)
@@ -110,7 +92,6 @@ def _value_out(value):
 COMPONENTS = {
     "prior": (KDEPrior, _prior, _prior_out),
     "state-world-model": (StateEnsembleWorldModel, _state_wm, _state_wm_out),
-    "image-world-model": (ImageWorldModel, _image_wm, _image_wm_out),
     "policy": (VisuomotorPolicy, _policy, _policy_out),
     "value": (ProgressValue, _value, _value_out),
 }
@@ -328,9 +309,7 @@ def test_save_refuses_extra_that_overrides_its_keys_and_writes_nothing(tmp_path)
 
 def test_load_world_model_dispatches_by_format(tmp_path):
     _state_wm().save_pretrained(tmp_path / "state")
-    _image_wm().save_pretrained(tmp_path / "image")
     assert type(load_world_model(tmp_path / "state")) is StateEnsembleWorldModel
-    assert type(load_world_model(tmp_path / "image")) is ImageWorldModel
     _value().save_pretrained(tmp_path / "value")
     with pytest.raises(ValueError, match="does not hold a world model.*ProgressValue"):
         load_world_model(tmp_path / "value")

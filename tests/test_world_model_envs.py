@@ -11,8 +11,6 @@ from torchrl.envs.utils import check_env_specs
 from vlar_torchrl.envs import make_env
 
 from vlar_torchrl.world_models import (
-    ImageWorldModel,
-    ImageWorldModelConfig,
     InitialStates,
     SimulatorWorldModel,
     StateEnsembleConfig,
@@ -116,16 +114,3 @@ def test_the_state_ensemble_is_a_torchrl_env_given_initial_states():
         _ensemble(initial_states=TensorDict({"x": torch.zeros(2)}, [2])).reset()
     with pytest.raises(ValueError, match=r"batch size \[N\]"):
         InitialStates(TensorDict({STATE: torch.zeros(2, 3, 39)}, [2, 3]))
-
-
-def test_the_image_world_model_is_a_torchrl_env_given_initial_frames():
-    torch.manual_seed(0)
-    config = ImageWorldModelConfig(image_size=32, latent_dim=32, channels=4, hidden=64)
-    frames = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
-    states = TensorDict({("observation", "image"): frames, STATE: torch.randn(4, 39)}, [4])
-    model = ImageWorldModel(config, initial_states=states)
-    check_env_specs(model)
-    rollout = model.rollout(5, break_when_any_done=False)
-    assert rollout["next", "observation", "image"].shape == (5, 3, 32, 32)
-    with pytest.raises(KeyError, match="initial_states="):
-        ImageWorldModel(config).reset()

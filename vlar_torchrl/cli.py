@@ -68,7 +68,6 @@ def _commands(benchmark: str | None = None):
     from vlar_torchrl.evaluation.inspect_run import InspectConfig
     from vlar_torchrl.evaluation.report import ReportConfig
     from vlar_torchrl.trainers.collect import CollectConfig
-    from vlar_torchrl.trainers.image_world_model import TrainImageWorldModelConfig
     from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig
     from vlar_torchrl.trainers.pipeline import PipelineConfig
     from vlar_torchrl.trainers.policy import TrainPolicyConfig
@@ -79,7 +78,6 @@ def _commands(benchmark: str | None = None):
     train = Union[  # noqa: UP007  (tyro reads the Union of subcommands)
         Annotated[TrainValueConfig, tyro.conf.subcommand("value")],
         Annotated[TrainWorldModelConfig, tyro.conf.subcommand("world-model")],
-        Annotated[TrainImageWorldModelConfig, tyro.conf.subcommand("image-world-model")],
         Annotated[FitPriorConfig, tyro.conf.subcommand("prior")],
         Annotated[TrainPolicyConfig, tyro.conf.subcommand("policy")],
         Annotated[TrainLeRobotConfig, tyro.conf.subcommand("lerobot")],
@@ -147,10 +145,6 @@ def _main(argv: list[str] | None) -> int:
     from vlar_torchrl.evaluation.inspect_run import InspectConfig, format_inspect, run_inspect
     from vlar_torchrl.evaluation.report import ReportConfig, write_report
     from vlar_torchrl.trainers.collect import CollectConfig, collect
-    from vlar_torchrl.trainers.image_world_model import (
-        TrainImageWorldModelConfig,
-        train_image_world_model,
-    )
     from vlar_torchrl.trainers.lerobot_policy import TrainLeRobotConfig, train_lerobot
     from vlar_torchrl.trainers.pipeline import PipelineConfig, run_pipeline
     from vlar_torchrl.trainers.policy import TrainPolicyConfig, train_policy
@@ -223,33 +217,6 @@ def _main(argv: list[str] | None) -> int:
                 f"{info['val_action_mse_mean_baseline']:.4f}), chunk MSE "
                 f"{info['val_chunk_mse']:.4f} -> {info['out']}"
             )
-        elif isinstance(cfg, TrainImageWorldModelConfig):
-            info = train_image_world_model(cfg)
-            print(
-                f"trained an image world model in {info['seconds']:.1f} s: held-out image MSE "
-                f"1 step {info['val_mse_1']:.3g} (copy last {info['val_mse_1_copy_last']:.3g}), "
-                f"5 steps {info['val_mse_5']:.3g} (copy last {info['val_mse_5_copy_last']:.3g})"
-                f" over {info['val_windows']} windows of {info['val_episodes']} episodes; "
-                f"frames: {info['out']}/strip.png -> {info['out']}"
-            )
-            if "val_progress_spearman" in info:
-                print(
-                    f"  progress head: held-out Spearman {info['val_progress_spearman']:.3f} "
-                    f"from encoded frames, {info.get('val_progress_spearman_5', float('nan')):.3f}"
-                    " from latents imagined 5 steps ahead"
-                )
-            if "val_scene_mse" in info:
-                print(
-                    f"  scene decoder: held-out pixel MSE {info['val_scene_mse']:.3g} from the "
-                    f"frame's latent alone, {info['val_scene_mse_shuffled']:.3g} from another "
-                    f"frame's (the mean frame: {info['val_scene_mse_mean_frame']:.3g})"
-                )
-            for root, e in info.get("val_by_data", {}).items():
-                print(
-                    f"  held-out episodes of {root}: 1 step {e['val_mse_1']:.3g} (copy last "
-                    f"{e['val_mse_1_copy_last']:.3g}), 5 steps {e['val_mse_5']:.3g} (copy last "
-                    f"{e['val_mse_5_copy_last']:.3g})"
-                )
         elif isinstance(cfg, EvalConfig):
             result = evaluate(cfg)
             print(format_table(result))

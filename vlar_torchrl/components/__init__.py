@@ -4,9 +4,8 @@ One module per kind; each choice is a dataclass registered by name on its kind
 (:mod:`~vlar_torchrl.components.base`, LeRobot's ``register_subclass`` idea), read from
 JSON strictly (an unknown key or a wrong type is a ``ValueError`` naming it):
 
-* world model (:class:`WorldModelSpec`): ``simulator``, ``state-ensemble`` (folder),
-  ``image`` (folder);
-* value (:class:`ValueSpec`): ``oracle``, ``progress`` (folder), ``latent``, ``success``;
+* world model (:class:`WorldModelSpec`): ``simulator``, ``state-ensemble`` (folder);
+* value (:class:`ValueSpec`): ``oracle``, ``progress`` (folder), ``success``;
 * planner (:class:`PlannerSpec`): ``horizon`` (the default), ``paper`` (Algorithm 1),
   ``best-of-n``, ``cem``, ``mppi``;
 * proposal (:class:`ProposalSpec`, of ``paper`` and ``best-of-n``): ``kde``, ``gaussian``;
@@ -45,14 +44,12 @@ from .prior import PriorSpec, load_prior
 from .proposal import GaussianProposalSpec, KDEProposalSpec, ProposalSpec
 from .spec import ReasonerSpec, make_reasoner_from_spec
 from .value import (
-    LatentValueSpec,
     OracleValueSpec,
     ProgressValueSpec,
     SuccessValueSpec,
     ValueSpec,
 )
 from .world_model import (
-    ImageWorldModelSpec,
     SimulatorWorldModelSpec,
     StateEnsembleWorldModelSpec,
     WorldModelSpec,
@@ -66,9 +63,7 @@ __all__ = [
     "ComponentSpec",
     "GaussianProposalSpec",
     "HorizonPlannerSpec",
-    "ImageWorldModelSpec",
     "KDEProposalSpec",
-    "LatentValueSpec",
     "MPPIPlannerSpec",
     "OracleValueSpec",
     "PaperPlannerSpec",

@@ -51,7 +51,6 @@ from .prior import PriorSpec
 from .proposal import GaussianProposalSpec, KDEProposalSpec
 from .spec import ReasonerSpec
 from .value import (
-    LatentValueSpec,
     OracleValueSpec,
     ProgressValueSpec,
     SuccessValueSpec,
@@ -84,21 +83,16 @@ class ReasonerPolicyArgs:
         per_task_prior: when fitting from a dataset, one KDE per instruction.
         value: ``"oracle"`` (the simulator's shaped reward), the folder of a trained
             :class:`~vlar_torchrl.values.ProgressValue` (``vlar train value``, state or
-            image), or ``"latent"``: the image world model's own progress head on its
-            latent (:class:`~vlar_torchrl.values.LatentProgressValue`, the paper's
-            reward head; needs an image world model trained with
-            ``--model.progress-head``), or ``"success"``: 1 where the world model predicts
+            image), or ``"success"``: 1 where the world model predicts
             success, else 0 (:class:`~vlar_torchrl.values.PredictedSuccessValue`, the
             ablation of the value).
         world_model: ``"simulator"`` (exact Meta-World branches) or the folder of a
             trained :class:`~vlar_torchrl.world_models.StateEnsembleWorldModel`
-            (``vlar train world-model``) or
-            :class:`~vlar_torchrl.world_models.ImageWorldModel` (``vlar train
-            image-world-model``); the oracle value needs the simulator.
+            (``vlar train world-model``); the oracle value needs the simulator.
         imagine_frames: the simulator world model renders each branch's camera frame
             (at the evaluation env's image size), so the planner records the imagined
-            frames of the search and the logs show them (an image world model always
-            imagines frames). It costs one render per branch step.
+            frames of the search and the logs show them. It costs one render per branch
+            step.
         planner: ``"horizon"`` (the default, unless ``search`` or ``proposal`` options
             are given, which choose ``"paper"``: corrections held for H closed-loop steps of
             the base, leaves continued by the base, ``horizon`` options, see
@@ -211,8 +205,6 @@ class ReasonerPolicyArgs:
     def value_spec(self) -> ValueSpec:
         if self.value == "oracle":
             return OracleValueSpec(reward_scale=10.0)
-        if self.value == "latent":
-            return LatentValueSpec()
         if self.value == "success":
             return SuccessValueSpec()
         return ProgressValueSpec(path=self.value)

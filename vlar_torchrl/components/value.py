@@ -1,10 +1,10 @@
-"""Values of the reasoner: the simulator's reward, a trained progress value, the image
-world model's own progress head, or the world model's predicted success alone.
+"""Values of the reasoner: the simulator's reward, a trained progress value, or the world
+model's predicted success alone.
 
 Examples:
     >>> from vlar_torchrl.components import ValueSpec
     >>> ValueSpec.choices()
-    ('latent', 'oracle', 'progress', 'success')
+    ('oracle', 'progress', 'success')
     >>> ValueSpec.from_dict("oracle")
     OracleValueSpec(type='oracle', reward_scale=10.0)
 """
@@ -14,18 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from vlar_torchrl.policies.registry import reads_frames
-from vlar_torchrl.values import (
-    LatentProgressValue,
-    OracleRewardValue,
-    PredictedSuccessValue,
-    ProgressValue,
-)
-from vlar_torchrl.world_models import ImageWorldModel
+from vlar_torchrl.values import OracleRewardValue, PredictedSuccessValue, ProgressValue
 
 from .base import ComponentSpec
 
 __all__ = [
-    "LatentValueSpec",
     "OracleValueSpec",
     "ProgressValueSpec",
     "SuccessValueSpec",
@@ -82,31 +75,6 @@ class ProgressValueSpec(ValueSpec):
 
     def build(self, world_model, world_model_spec=None):
         return ProgressValue.from_pretrained(self.path).eval()
-
-
-@ValueSpec.register_subclass("latent")
-@dataclass
-class LatentValueSpec(ValueSpec):
-    """The image world model's own progress head on its latent
-    (:class:`~vlar_torchrl.values.LatentProgressValue`, the paper's reward head); it needs
-    an image world model trained with ``--model.progress-head``."""
-
-    def check_world_model(self, world_model_spec) -> None:
-        if world_model_spec.is_simulator:
-            raise ValueError(
-                'value "latent" is the image world model\'s progress head: pass "world_model": '
-                "the folder of an image world model trained with --model.progress-head"
-            )
-
-    def build(self, world_model, world_model_spec=None):
-        if not isinstance(world_model, ImageWorldModel):
-            where = getattr(world_model_spec, "path", "the world model")
-            raise ValueError(
-                f'value "latent" reads an image world model\'s latent, but {where} holds '
-                f"a {type(world_model).__name__}; train one with `vlar train image-world-model "
-                "--model.progress-head`"
-            )
-        return LatentProgressValue(world_model).eval()
 
 
 @ValueSpec.register_subclass("success")

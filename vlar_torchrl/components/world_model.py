@@ -3,29 +3,21 @@
 Examples:
     >>> from vlar_torchrl.components import WorldModelSpec
     >>> WorldModelSpec.choices()
-    ('image', 'simulator', 'state-ensemble')
+    ('simulator', 'state-ensemble')
     >>> WorldModelSpec.from_dict({"type": "simulator", "imagine_frames": True})
     SimulatorWorldModelSpec(type='simulator', imagine_frames=True, pool_size=None)
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 from vlar_torchrl.envs import make_env
-from vlar_torchrl.world_models import (
-    ImageWorldModel,
-    SimulatorWorldModel,
-    StateEnsembleWorldModel,
-    load_world_model,
-)
+from vlar_torchrl.world_models import SimulatorWorldModel, load_world_model
 
 from .base import ComponentSpec
 
 __all__ = [
-    "ImageWorldModelSpec",
     "SimulatorWorldModelSpec",
     "StateEnsembleWorldModelSpec",
     "WorldModelSpec",
@@ -114,17 +106,6 @@ class SimulatorWorldModelSpec(WorldModelSpec):
         return model
 
 
-def _load(path: str, cls: type, kind: str):
-    model = load_world_model(path)  # its clear errors for a missing or foreign folder
-    if not isinstance(model, cls):
-        other = "image" if isinstance(model, ImageWorldModel) else "state-ensemble"
-        raise ValueError(
-            f"{path} holds a {type(model).__name__}, not a {cls.__name__}: use the "
-            f'world model {{"type": "{other}", "path": ...}} (not "{kind}")'
-        )
-    return model
-
-
 @WorldModelSpec.register_subclass("state-ensemble")
 @dataclass
 class StateEnsembleWorldModelSpec(WorldModelSpec):
@@ -134,34 +115,13 @@ class StateEnsembleWorldModelSpec(WorldModelSpec):
     path: str
 
     def build(self, task: str, env=None, *, chunk_size: int | None = None):
-        return _load(self.path, StateEnsembleWorldModel, "state-ensemble")
-
-
-@WorldModelSpec.register_subclass("image")
-@dataclass
-class ImageWorldModelSpec(WorldModelSpec):
-    """A trained :class:`~vlar_torchrl.world_models.ImageWorldModel` (``vlar train
-    image-world-model``) from the folder ``path``; it starts from camera frames."""
-
-    path: str
-
-    def env_requirements(self) -> dict:
-        return {"render": True}
-
-    def build(self, task: str, env=None, *, chunk_size: int | None = None):
-        return _load(self.path, ImageWorldModel, "image")
+        return load_world_model(self.path)  # its clear errors for a missing or foreign folder
 
 
 def world_model_spec_for(name: str, *, imagine_frames: bool = False) -> WorldModelSpec:
-    """The spec of the ``reasoner`` policy's ``"world_model"`` option: ``"simulator"``, a
-    folder, whose ``config.json`` tells an image world model from a state ensemble (an
-    unreadable folder is taken for a state ensemble, whose loading then reports it)."""
+    """The spec of the ``reasoner`` policy's ``"world_model"`` option: ``"simulator"``, or
+    the folder of a trained state ensemble (whose loading reports a folder that holds
+    none)."""
     if name == "simulator":
         return SimulatorWorldModelSpec(imagine_frames=imagine_frames)
-    try:
-        meta = json.loads((Path(name) / "config.json").read_text())
-    except (OSError, ValueError):
-        meta = None
-    if isinstance(meta, dict) and meta.get("format") == ImageWorldModel.pretrained_format:
-        return ImageWorldModelSpec(path=name)
     return StateEnsembleWorldModelSpec(path=name)

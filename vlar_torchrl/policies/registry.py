@@ -182,11 +182,9 @@ REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
 
 
 def reads_frames(folder) -> bool:
-    """Whether the saved world model or value in ``folder`` starts from camera frames
-    (an image world model, an image value); ``False`` for names and unreadable folders
-    (the factory then reports them)."""
-    meta, config = _saved_config(folder)
-    return meta.get("format") == "vlar_torchrl.ImageWorldModel" or config.get("input") == "image"
+    """Whether the saved value in ``folder`` starts from camera frames (an image value);
+    ``False`` for names and unreadable folders (the factory then reports them)."""
+    return _saved_config(folder)[1].get("input") == "image"
 
 
 def reasoner_env_requirements(kwargs: dict) -> dict:

@@ -89,8 +89,7 @@ class MCTSPlanner(RootPlannerBase):
       ``fallback`` ``[*B]`` (no usable search result: the proposal is returned);
     * ``time_s``, ``model_time_s``, ``value_time_s`` ``[*B]`` (the whole decision, and
       the parts spent in the world model and in the value; the same for every root);
-    * when the world model's state holds the frame ``image_key`` (an
-      :class:`~vlar_torchrl.world_models.ImageWorldModel`, a rendering
+    * when the world model's state holds the frame ``image_key`` (a rendering
       :class:`~vlar_torchrl.world_models.SimulatorWorldModel`) and
       ``config.record_images`` is not ``"none"``: ``chosen_image`` uint8 ``[*B, C, H, W]``,
       the imagined frame of the returned root child (zeros on fallback), and for

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from .latent_progress import LatentProgressValue
 from .oracle import OracleRewardValue
 from .outcome_labels import episode_outcomes, outcome_labels
 from .predicted_success import PredictedSuccessValue
@@ -10,7 +9,6 @@ from .progress_labels import dense_progress_labels, keyframes, progress_labels
 from .progress_value import ProgressValue, ProgressValueConfig
 
 __all__ = [
-    "LatentProgressValue",
     "OracleRewardValue",
     "PredictedSuccessValue",
     "ProgressValue",

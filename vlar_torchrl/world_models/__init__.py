@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-from .image_latent import ImageLatentModel, ImageWorldModel, ImageWorldModelConfig
 from .initial_states import InitialStates
 from .pretrained import WORLD_MODEL_FORMATS, load_world_model
 from .simulator import SimulatorTransition, SimulatorWorldModel
 from .state_ensemble import StateEnsemble, StateEnsembleConfig, StateEnsembleWorldModel
 
 __all__ = [
-    "ImageLatentModel",
-    "ImageWorldModel",
-    "ImageWorldModelConfig",
     "InitialStates",
     "SimulatorTransition",
     "SimulatorWorldModel",

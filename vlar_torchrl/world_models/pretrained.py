@@ -17,22 +17,18 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from vlar_torchrl.pretrained import read_pretrained_config
 
-from .image_latent import ImageWorldModel
 from .state_ensemble import StateEnsembleWorldModel
 
 __all__ = ["WORLD_MODEL_FORMATS", "load_world_model"]
 
 #: ``config.json``'s ``"format"`` of each saved world model, and its class
-WORLD_MODEL_FORMATS = {
-    cls.pretrained_format: cls for cls in (StateEnsembleWorldModel, ImageWorldModel)
-}
-_HINT = "train one with `vlar train world-model` or `vlar train image-world-model`"
+WORLD_MODEL_FORMATS = {StateEnsembleWorldModel.pretrained_format: StateEnsembleWorldModel}
+_HINT = "train one with `vlar train world-model`"
 
 
 def load_world_model(path: str | Path, *, device="cpu") -> ModelBasedEnvBase:
-    """The world model saved in ``path`` (``vlar train world-model`` or ``vlar train
-    image-world-model``), through its class's ``from_pretrained`` (which checks the
-    weights)."""
+    """The world model saved in ``path`` (``vlar train world-model``), through its class's
+    ``from_pretrained`` (which checks the weights)."""
     meta = read_pretrained_config(path, name="world model", hint=_HINT)
     fmt = meta.get("format")
     if fmt not in WORLD_MODEL_FORMATS:
