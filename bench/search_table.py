@@ -13,8 +13,7 @@ horizon search at a time (the rest at its defaults):
 * ``horizon``: H in {4, 8, 16} control steps per edge (and between decisions);
 * ``continuation``: R in {0, 8, 16, 24, 56} steps of the base after each new child;
 * ``depth``: (expansions, depth) in {(1, 1), (2, 2), (4, 2)};
-* ``candidates``: seeded directions of norm 0.5, of norms 0.25 / 0.5 / 1.0, and the KDE
-  prior's samples as directions (``--prior``), without the previous correction as child 1;
+* ``candidates``: seeded directions of norm 0.5, and of norms 0.25 / 0.5 / 1.0;
 * ``sparse``: the search at every m-th decision, m in {1, 2, 4}.
 
 Prints, per run: success (95% Wilson interval, successes / episodes), what it fixed and
@@ -63,8 +62,6 @@ ABLATIONS = {
     "candidates": [
         ("directions", {}),
         ("directions-3-scales", {"horizon": {"scales": [0.25, 0.5, 1.0]}}),
-        ("kde", {"horizon": {"source": "kde", "visit_prior": "kde"}}),
-        ("no-previous", {"horizon": {"keep_previous": False}}),
     ],
     "sparse": [(f"every-{m}", {"search_every": m}) for m in (1, 2, 4)],
 }

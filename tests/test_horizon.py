@@ -230,9 +230,6 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
         ({"continuation": -1}, "continuation must be an integer >= 0"),
         ({"num_children": 0}, "num_children must be an integer >= 1"),
         ({"scales": (0.0,)}, "scales must be finite numbers > 0"),
-        ({"source": "grid"}, "source must be one of"),
-        ({"leaf_score": "mean"}, "leaf_score must be one of"),
-        ({"continue_with": "expert"}, "continue_with must be"),
         ({"correction_dims": (5,)}, "correction_dims"),
         ({"value_weight": 1.5}, r"value_weight must be a number in \[0, 1\]"),
     ],
@@ -250,37 +247,6 @@ def test_rollout_policy_must_read_what_the_world_model_produces():
         HorizonPlanner(
             PointMassWorld(), sees_images, distance_value(), HorizonConfig(correction_dims=None)
         )
-
-
-def test_kde_corrections_need_a_prior_of_the_edge_action_dim():
-    config = HorizonConfig(source="kde", correction_dims=None)
-    with pytest.raises(ValueError, match="needs a prior"):
-        HorizonPlanner(PointMassWorld(), _biased_controller(), distance_value(), config)
-    with pytest.raises(ValueError, match="models 3-dim actions"):
-        HorizonPlanner(
-            PointMassWorld(),
-            _biased_controller(),
-            distance_value(),
-            config,
-            prior=KDEPrior(torch.rand(50, 3)),
-        )
-    planner = HorizonPlanner(
-        PointMassWorld(),
-        _biased_controller(),
-        distance_value(),
-        HorizonConfig(
-            source="kde",
-            visit_prior="kde",
-            correction_dims=None,
-            num_samples=16,
-            num_children=6,
-            num_expansions=1,
-        ),
-        prior=KDEPrior(torch.rand(50, 2) * 2 - 1),
-    )
-    stats = planner.search(_toy_roots([[0.0, 0.0]]))[1]
-    counts = stats["child_count"][0]
-    assert torch.isfinite(stats["child_log_prior"]).all() and counts.sum() == pytest.approx(6.0)
 
 
 def _row_by_row_imagine(world_model, policy, value, start, steps, **kw):
@@ -313,7 +279,7 @@ def _row_by_row_imagine(world_model, policy, value, start, steps, **kw):
             recorded, recorded_done = td.clone(), ended
         score = values[0]
         for v in values[1:]:
-            score = torch.maximum(score, v) if kw["leaf_score"] == "max" else v
+            score = torch.maximum(score, v)  # the best value along the branch
         results.append((score, ended, recorded, recorded_done, len(values)))
     score, done, recorded, recorded_done, taken = zip(*results)
     return ImaginedRollout(
@@ -328,10 +294,7 @@ def _row_by_row_imagine(world_model, policy, value, start, steps, **kw):
     )
 
 
-@pytest.mark.parametrize(
-    "source, continue_with", [("directions", "base"), ("kde", "base"), ("directions", "correction")]
-)
-def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source, continue_with):
+def test_optimized_search_equals_a_row_by_row_reference(monkeypatch):
     """Seeded: the batched search (rollouts of all roots and children at once, rows leaving
     the batch as they end) chooses the same correction, with the same child Q, bit for bit,
     as the same search whose rollouts are computed one row at a time by a plain loop."""
@@ -339,16 +302,11 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source, con
 
     torch.manual_seed(0)
     world = PointMassWorld(done_within=0.15)  # corrections towards the goal end rollouts
-    options = dict(
-        num_expansions=4, max_depth=2, scales=(0.15, 0.3), seed=7, continue_with=continue_with
-    )
-    if source == "kde":
-        options.update(source="kde", visit_prior="kde", num_samples=24)
+    options = dict(num_expansions=4, max_depth=2, scales=(0.15, 0.3), seed=7)
     config = HorizonConfig(
         horizon=3, continuation=4, num_children=6, correction_dims=None, **options
     )
-    prior = KDEPrior(torch.rand(300, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1)
-    planner = HorizonPlanner(world, _biased_controller(), distance_value(), config, prior=prior)
+    planner = HorizonPlanner(world, _biased_controller(), distance_value(), config)
     roots = _toy_roots([[0.0, 0.0], [0.1, 0.6], [0.3, 0.45], [-0.3, 0.4], [0.2, 0.7]])
     roots["reasoner", "correction"] = torch.randn(5, 2) * 0.1
     correction, stats = planner.search(roots.clone())
@@ -362,33 +320,6 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch, source, con
     full = config.num_expansions * config.num_children * (config.horizon + config.continuation)
     assert bool((stats["world_model_steps"] < full).any())
     assert bool((stats["chosen"] > 0).any())
-
-
-@pytest.mark.parametrize("continue_with, held", [("base", 3), ("correction", 3 + 4)])
-def test_continue_with_sets_how_long_the_correction_is_held(monkeypatch, continue_with, held):
-    """``continue_with="correction"`` keeps each child's correction on during its R
-    continuation steps; ``"base"`` lets the base act alone after the H-step edge. Holding
-    it moves the children's scores (the biased base drifts back without it)."""
-    import vlar_torchrl.search.horizon as horizon
-
-    seen = []
-
-    def recording(*args, **kw):
-        seen.append(kw["correction_steps"])
-        return imagine(*args, **kw)
-
-    monkeypatch.setattr(horizon, "imagine", recording)
-    planner, _ = _toy_planner(num_expansions=1, max_depth=1, continue_with=continue_with)
-    q = planner.search(_toy_roots([[0.0, 0.0]]))[1]["child_q"]
-    assert seen == [held]
-    other, _ = _toy_planner(
-        num_expansions=1,
-        max_depth=1,
-        continue_with="base" if continue_with == "correction" else "correction",
-    )
-    q_other = other.search(_toy_roots([[0.0, 0.0]]))[1]["child_q"]
-    assert torch.equal(q[:, 0], q_other[:, 0])  # child 0 has no correction to hold
-    assert not torch.equal(q[:, 1:], q_other[:, 1:])
 
 
 class _DoneDynamics(TensorDictModule):
@@ -456,45 +387,6 @@ def test_imagined_disagreement_is_the_mean_spread_along_each_rollout():
     assert out.steps.min() < 7 < out.steps.max() + 1  # a row ended early, one ran on
     no_key = imagine(world, base, distance_value(), roots, 7)
     assert no_key.disagreement is None
-
-
-def test_disagreement_penalty_lowers_each_leaf_by_beta_times_its_disagreement():
-    roots = _toy_roots([[0.0, 0.0], [0.3, 0.45]])
-    roots.set(("observation", "state_std"), torch.zeros(2, 2))  # the model's state
-    options = {"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None}
-    plain = HorizonPlanner(
-        _UnsureWorld(), _biased_controller(), distance_value(), HorizonConfig(**options)
-    )
-    unsure = HorizonPlanner(
-        _UnsureWorld(),
-        _biased_controller(),
-        distance_value(),
-        HorizonConfig(**options, disagreement_penalty=0.5),
-    )
-    _, a = plain.search(roots.clone())
-    _, b = unsure.search(roots.clone())
-    assert torch.equal(a["child_correction"], b["child_correction"])
-    starts = roots.unsqueeze(1).expand(2, 6).reshape(-1).clone()
-    out = imagine(
-        _UnsureWorld(),
-        _biased_controller(),
-        distance_value(),
-        starts,
-        7,
-        correction=a["child_correction"].reshape(12, 2),
-        correction_steps=3,
-        disagreement_key=("observation", "state_std"),
-    )
-    expected = a["child_value"] - 0.5 * out.disagreement.reshape(2, 6)
-    torch.testing.assert_close(b["child_value"], expected.float())
-    assert not torch.equal(a["child_value"], b["child_value"])
-
-
-def test_disagreement_penalty_needs_a_world_model_that_predicts_it():
-    with pytest.raises(ValueError, match="disagreement_penalty must be a finite number >= 0"):
-        _toy_planner(disagreement_penalty=-1.0)
-    with pytest.raises(ValueError, match=r"disagreement_penalty 0.1 reads the world model's"):
-        _toy_planner(disagreement_penalty=0.1)  # the point mass predicts no spread
 
 
 def test_a_base_that_reads_the_step_count_sees_it_advance_in_a_learned_world_model():
@@ -586,28 +478,12 @@ def test_imagine_scores_a_predicted_success_by_its_probability_where_asked():
     assert torch.equal(unread.score, binary.score)
 
 
-def test_success_margin_scores_a_predicted_success_one_minus_margin_times_its_doubt():
-    roots = _toy_roots([[0.3, 0.3], [0.6, 0.2]])
-    roots.set("success", torch.zeros(2, 1, dtype=torch.bool))  # the model's state
-    roots.set("success_probability", torch.zeros(2, 1))
-    options = {"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None}
-    base = _biased_controller(bias=(0.2, -0.1), gain=0.5)
+def test_removed_options_are_read_at_their_value_and_refused_at_another():
+    # a reasoner saved before they were removed names them at the values the search runs
+    from vlar_torchrl.components import ReasonerPolicyArgs
 
-    def search(margin):
-        config = HorizonConfig(**options, success_margin=margin)
-        return HorizonPlanner(_SureWorld(), base, distance_value(), config).search(roots.clone())
-
-    _, binary = search(0.0)
-    _, sure = search(1.0)
-    _, half = search(0.5)
-    assert torch.equal(binary["child_correction"], sure["child_correction"])
-    hit = binary["child_value"] == 1
-    assert hit.any() and not hit.all()
-    p = sure["child_value"][hit]  # margin 1: the probability itself
-    assert (p < 1).all() and (p > 0.85 - 1e-6).all()  # success: within 0.15 of the goal
-    torch.testing.assert_close(half["child_value"][hit], 1 - 0.5 * (1 - p))
-    for other in (sure, half):  # the leaves the model does not say succeed are unchanged
-        torch.testing.assert_close(other["child_value"][~hit], binary["child_value"][~hit])
-    for bad in (-0.1, 1.5, True):
-        with pytest.raises(ValueError, match=r"success_margin must be a number in \[0, 1\]"):
-            _toy_planner(success_margin=bad)
+    saved = {"source": "directions", "keep_previous": True, "success_margin": 0.0}
+    _, horizon, _ = ReasonerPolicyArgs.from_dict({"horizon": {**saved, "horizon": 4}}).options()
+    assert horizon == HorizonConfig(horizon=4)
+    with pytest.raises(ValueError, match=r"'horizon.source' of .* was removed .* 'directions'"):
+        ReasonerPolicyArgs.from_dict({"horizon": {"source": "kde"}})

@@ -452,9 +452,8 @@ def test_act_executes_its_chunks_in_the_look_ahead_as_in_the_env(act, carry):
         from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
 
         planner = HorizonPlanner(
-            world, policy, value, HorizonConfig(horizon=2, continuation=2, num_children=2),
-            prior=KDEPrior(torch.rand(200, 4) * 2 - 1),
-        )  # fmt: skip
+            world, policy, value, HorizonConfig(horizon=2, continuation=2, num_children=2)
+        )
         assert sorted(planner.policy_state_keys) == sorted(queue)
         roots = root.clone()
         roots["reasoner", "proposal"] = policy(root.clone())["action"]

@@ -70,8 +70,8 @@ def test_a_stage_whose_part_changed_is_refused_until_moved_aside(tmp_path):
     with pytest.raises(FileExistsError, match=r"value \(.*other\) is new to this run's"):
         check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, extra)
     # another option (not a part) is a change too, named with both values
-    margin = {**options, "horizon": {"value_weight": 0.5, "success_margin": 0.05}}
-    with pytest.raises(FileExistsError, match=r"success_margin was '\(unset\)', is now 0.05"):
+    margin = {**options, "horizon": {"value_weight": 0.5, "min_improvement": 0.05}}
+    with pytest.raises(FileExistsError, match=r"min_improvement was '\(unset\)', is now 0.05"):
         check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, margin)
     stage.rename(tmp_path / "aside")
     check_stage_inputs(tmp_path, "eval-reasoner-learned", stage, options)  # afresh
@@ -86,7 +86,7 @@ def test_a_record_made_before_the_options_were_recorded_checks_the_parts_only(tm
     (tmp_path / "inputs").mkdir()
     old = {"world_model": {"path": str(model), "sha256": fingerprint(model)}}
     (tmp_path / "inputs" / "collect-search-episodes.json").write_text(json.dumps(old))
-    options = {"world_model": str(model), "horizon": {"success_margin": 0.05}}
+    options = {"world_model": str(model), "horizon": {"min_improvement": 0.05}}
     check_stage_inputs(tmp_path, "collect-search-episodes", stage, options)
     _part(model, 2.0)
     with pytest.raises(FileExistsError, match="changed"):

@@ -54,7 +54,7 @@ def test_trained_model_beats_copying_the_last_state(demos, tmp_path):
     out = model.step(td)["next"]
     assert out["observation", "state"].shape == (3, 8, 39)
     assert out["observation", "state_std"].shape == (3, 8, 39)
-    # the success probability the search's success_margin reads, and its threshold
+    # the success probability, and its threshold
     p = out["success_probability"]
     assert p.shape == (3, 8, 1) and torch.equal(p, out["reward"])
     assert torch.equal(out["success"], p >= model.config.success_threshold)

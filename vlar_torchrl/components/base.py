@@ -171,13 +171,24 @@ def _join(path: str, key) -> str:
 
 def decode_dataclass(cls, data, path: str = "", label: str | None = None, extra: tuple = ()):
     """An instance of the dataclass ``cls`` from the JSON object ``data``, each value read
-    by :func:`decode`; an unknown key is a ``ValueError`` listing the valid ones."""
+    by :func:`decode`; an unknown key is a ``ValueError`` listing the valid ones. An
+    option ``cls.REMOVED_OPTIONS`` names (``{name: the value it still runs}``), as
+    reasoners saved before its removal hold it, is dropped at that value and refused at
+    another."""
     label = label or cls.__name__
     if not isinstance(data, dict):
         raise ValueError(
             f"option {path or cls.__name__!r} must be a JSON object of {label} options, "
             f"got {data!r}"
         )
+    removed = getattr(cls, "REMOVED_OPTIONS", {})
+    for key in [k for k in data if k in removed]:
+        if data[key] != removed[key]:
+            raise ValueError(
+                f"option {_join(path, key)!r} of {label} was removed (it measured no gain): "
+                f"only its value {removed[key]!r} remains; drop it"
+            )
+    data = {k: v for k, v in data.items() if k not in removed}
     settable = [f.name for f in dataclasses.fields(cls) if f.init]
     valid = [*extra, *settable]
     for key in data:

@@ -77,7 +77,8 @@ class PlannerSpec(ComponentSpec):
 class HorizonPlannerSpec(PlannerSpec):
     """Corrections held for H closed-loop steps of the base, leaves continued by the base
     (:class:`~vlar_torchrl.search.horizon.HorizonPlanner`); the reasoner's ``prior`` is
-    loaded (and so checked) when given, and drawn on by ``source="kde"``."""
+    loaded (and so checked) when given, though the search's directions do not draw on
+    it."""
 
     horizon: HorizonConfig = field(default_factory=HorizonConfig)
     #: the policy that acts inside the world model (the held correction's closed loop and
@@ -104,13 +105,9 @@ class HorizonPlannerSpec(PlannerSpec):
         return self.rollout_policy.build(task)
 
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
-        kde = None if prior is None else prior.build()
-        if self.horizon.source == "kde" and kde is None:
-            raise ValueError(
-                'the horizon search\'s "kde" corrections need "prior": a saved prior or a '
-                "LeRobot dataset folder"
-            )
-        return HorizonPlanner(world_model, base_policy, value, self.horizon, prior=kde)
+        if prior is not None:
+            prior.build()  # a missing or broken prior is reported, as before
+        return HorizonPlanner(world_model, base_policy, value, self.horizon)
 
 
 @PlannerSpec.register_subclass("paper")

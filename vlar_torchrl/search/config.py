@@ -23,10 +23,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from . import phases
-from .corrections import CORRECTION_SOURCES
-from .imagine import LEAF_SCORES
 
 __all__ = ["RECORD_IMAGES", "SEARCH_MODES", "HorizonConfig", "MCTSConfig"]
 
@@ -126,72 +125,61 @@ class HorizonConfig:
     Attributes:
         horizon: H, control steps per tree edge (and between two decisions).
         continuation: R, steps of the base policy alone after a new child's edge.
-        num_children: k, children per expansion (child 0: no correction).
+        num_children: k, children per expansion: child 0 no correction, child 1 the
+            node's own correction (at the root, the one the previous decision executed),
+            the others seeded directions (:func:`~.corrections.direction_corrections`).
         num_expansions: expansions per decision: the first expands the root, each later
-            one descends from the root by eq. 5 to a leaf (at most ``max_depth`` deep)
-            and expands it.
+            one descends from the root by eq. 5 (``c`` = 1/sqrt(2) on min-max normalised
+            Q, a uniform visit prior) to a leaf (at most ``max_depth`` deep) and expands
+            it.
         max_depth: levels of edges below the root.
-        source: where the corrections come from, ``"directions"`` or ``"kde"`` (see
-            :mod:`vlar_torchrl.search.corrections`).
         scales: norms of the corrections (in action units), cycled over the children.
-        num_samples: N, prior samples drawn per expansion for ``"kde"``.
         correction_dims: indices of the action dims that get corrected (``None``: all).
-        keep_previous: child 1 is the node's own correction (at the root, the one the
-            previous decision executed).
-        leaf_score: ``"max"`` or ``"last"`` value along edge and continuation.
-        continue_with: what acts during the R continuation steps: ``"base"`` (the base
-            policy alone) or ``"correction"`` (the base with the child's correction still
-            held, the commitment the next decision's child 1 keeps on the table).
-        exploration: c of eq. 5.
-        q_normalization: ``"minmax"`` or ``"none"`` (see :class:`MCTSConfig`).
-        visit_prior: ``"uniform"`` or ``"kde"`` (only with ``source="kde"``).
         min_improvement: the root child with the highest Q replaces the base policy's
             (child 0) only if its Q is higher by more than this.
         value_weight: w: a leaf the world model predicts to succeed scores 1, any other
-            w times its value. At 1 (the default) the value and predicted success share
-            one scale; below 1 a predicted success outranks every value, and with
-            ``min_improvement`` m a correction that reaches no success replaces the base's
-            only where its value is higher by more than m / w (a learned value's noise
-            then moves nothing; 0: predicted success alone).
-        success_margin: m: a leaf the world model predicts to succeed scores
-            ``1 - m (1 - p)``, with ``p`` the model's success probability at that step
-            (``"success_probability"``, which the learned world models write; 1 where the
-            model writes none, as the simulator). 0 (the default): every predicted success
-            scores 1. Above 0, of the children the model says succeed the surer one ranks
-            higher: below ``min_improvement`` that only orders the corrections (the base's
-            child keeps its place against any of them); above it a correction the model is
-            surer of also replaces a base's child it says succeeds.
-        disagreement_penalty: beta: a leaf's score is lowered by beta times the world
-            model's disagreement along its rollout (the mean over steps of the mean over
-            state dims of ``("observation", "state_std")``, the state ensemble's spread, in
-            state units). 0 (the default) reads no disagreement; above 0 the world model
-            must predict it (the simulator does not).
+            w times its best value along its edge and continuation. At 1 (the default)
+            the value and predicted success share one scale; below 1 a predicted success
+            outranks every value, and with ``min_improvement`` m a correction that
+            reaches no success replaces the base's only where its value is higher by more
+            than m / w (a learned value's noise then moves nothing; 0: predicted success
+            alone).
         seed: seed of the search's random draws.
     """
+
+    #: options removed since, with the value the search still runs (a saved reasoner or
+    #: a JSON option that names one at that value is read as before; another value is
+    #: refused): each measured no better than the default (BENCHMARKS.md section 2,
+    #: "The horizon search's ablations": the KDE's candidates, no previous correction;
+    #: section 0: the correction held through the continuation; section 1: a predicted
+    #: success scored by its probability; section 5: the disagreement penalty), or eq.
+    #: 5's selection options, which only a deeper tree reads and no table varies
+    REMOVED_OPTIONS: ClassVar[dict] = {
+        "source": "directions",
+        "num_samples": 64,
+        "keep_previous": True,
+        "leaf_score": "max",
+        "continue_with": "base",
+        "exploration": 1.0 / math.sqrt(2.0),
+        "q_normalization": "minmax",
+        "visit_prior": "uniform",
+        "success_margin": 0.0,
+        "disagreement_penalty": 0.0,
+    }
 
     horizon: int = 8
     continuation: int = 16
     num_children: int = 8
     num_expansions: int = 1
     max_depth: int = 1
-    source: str = "directions"
     scales: tuple[float, ...] = (0.5,)
-    num_samples: int = 64
     correction_dims: tuple[int, ...] | None = (0, 1, 2)
-    keep_previous: bool = True
-    leaf_score: str = "max"
-    continue_with: str = "base"
-    exploration: float = 1.0 / math.sqrt(2.0)
-    q_normalization: str = "minmax"
-    visit_prior: str = "uniform"
     min_improvement: float = 0.0
     value_weight: float = 1.0
-    success_margin: float = 0.0
-    disagreement_penalty: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:
-        for name in ("horizon", "num_children", "num_expansions", "max_depth", "num_samples"):
+        for name in ("horizon", "num_children", "num_expansions", "max_depth"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -201,31 +189,14 @@ class HorizonConfig:
             or self.continuation < 0
         ):
             raise ValueError(f"continuation must be an integer >= 0, got {self.continuation!r}")
-        if self.source not in CORRECTION_SOURCES:
-            raise ValueError(f"source must be one of {CORRECTION_SOURCES}, got {self.source!r}")
         scales = tuple(self.scales)
         if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
             raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
-        if self.leaf_score not in LEAF_SCORES:
-            raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {self.leaf_score!r}")
-        if self.continue_with not in ("base", "correction"):
-            raise ValueError(
-                f'continue_with must be "base" or "correction", got {self.continue_with!r}'
-            )
-        phases.validate_selection(self.exploration, self.q_normalization, self.visit_prior)
-        if self.visit_prior == "kde" and self.source != "kde":
-            raise ValueError('visit_prior "kde" needs source "kde" (the only one with a density)')
         if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
             raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
         weight = self.value_weight
         if isinstance(weight, bool) or not (0.0 <= weight <= 1.0):
             raise ValueError(f"value_weight must be a number in [0, 1], got {weight!r}")
-        margin = self.success_margin
-        if isinstance(margin, bool) or not (0.0 <= margin <= 1.0):
-            raise ValueError(f"success_margin must be a number in [0, 1], got {margin!r}")
-        penalty = self.disagreement_penalty
-        if isinstance(penalty, bool) or not (penalty >= 0 and math.isfinite(penalty)):
-            raise ValueError(f"disagreement_penalty must be a finite number >= 0, got {penalty!r}")
 
     @property
     def world_model_steps_per_decision(self) -> int:

@@ -9,15 +9,10 @@ held for H closed-loop steps of the base policy: the world model steps
 * child 1, with ``keep_previous``: the correction of the node's own edge (at the root,
   the correction the last decision executed): once a correction works, keeping it is
   always on the table, which turns a receding-horizon search into a running estimate;
-* the others, from one of two sources:
-
-  * ``"directions"``: seeded random directions in the corrected action dims, at the
-    scales of ``scales`` (children cycle through them), centred on the node's correction;
-  * ``"kde"``: the KDE prior's samples (eq. 2's candidates, eq. 6's density) taken as
-    actions ``a``; the correction towards ``a`` from the node's action, ``a - a_node``,
-    rescaled to the next scale of ``scales``. The k - 1 kept are spread over the sorted
-    distances (a mix of near and far Top-k, not only the nearest), and their density
-    (the prior's ``expansion_log_prob``) gives the visit-count prior of sec. 3.3.
+* the others: seeded random directions in the corrected action dims, at the scales of
+  ``scales`` (children cycle through them), centred on the node's correction. (The KDE
+  prior's samples as directions gave the same 53 of 80 layouts: BENCHMARKS.md section
+  2, "Candidate form".)
 
 All draws are counter-based (:mod:`vlar_torchrl.search.counter_rng`): a root gets the
 same candidates whatever batch it is searched in.
@@ -40,9 +35,7 @@ import torch
 
 from . import counter_rng
 
-__all__ = ["CORRECTION_SOURCES", "direction_corrections", "kde_corrections"]
-
-CORRECTION_SOURCES = ("directions", "kde")
+__all__ = ["direction_corrections"]
 
 
 def _first_children(node: torch.Tensor, num_children: int, keep_previous: bool) -> list:
@@ -89,57 +82,3 @@ def direction_corrections(
     offsets = torch.zeros(*u.shape[:-1], node.shape[-1], dtype=node.dtype, device=node.device)
     offsets[..., dims] = u * scale[:, None]
     return torch.cat([torch.stack(fixed, 1), node[:, None] + offsets], 1)
-
-
-def kde_corrections(
-    prior,
-    keys: torch.Tensor,
-    node: torch.Tensor,
-    anchor: torch.Tensor,
-    num_children: int,
-    num_samples: int,
-    *,
-    dims: torch.Tensor,
-    scales: tuple[float, ...],
-    task: torch.Tensor | None = None,
-    keep_previous: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``([R, k, A] corrections, [R, k] log prior)`` from the KDE prior's samples.
-
-    Draws ``num_samples`` actions from the prior (eq. 2's candidates), takes the direction
-    from ``anchor + node`` (the node's corrected action) to each sample in the ``dims``
-    subspace, keeps ``k - len(fixed)`` of them at evenly spread ranks of the sorted
-    distance (near and far), and rescales each to a norm from ``scales``. Their log prior
-    is the KDE density (eq. 6) of the sample; the fixed children get the density of the
-    node's corrected action.
-    """
-    fixed = _first_children(node, num_children, keep_previous)
-    free = num_children - len(fixed)
-    uniform = counter_rng.uniform(keys, (num_samples,))
-    normal = counter_rng.normal(counter_rng.stream_key(keys, 1), (num_samples, prior.dim))
-    samples = prior.sample_with_noise(uniform, normal, task).to(node)  # [R, N, A]
-    here = anchor + node
-    delta = (samples - here[:, None]) * dims.to(node)
-    dist = delta.norm(dim=-1)
-    order = dist.argsort(dim=-1)
-    if free > 0:
-        ranks = torch.linspace(0, num_samples - 1, free, device=node.device).round().long()
-        picked = order[:, ranks]  # [R, free]
-        direction = torch.take_along_dim(delta, picked[..., None], dim=-2)
-        direction = direction / direction.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-        scale = torch.tensor(
-            [scales[i % len(scales)] for i in range(free)], dtype=node.dtype, device=node.device
-        )
-        free_kids = node[:, None] + direction * scale[:, None]
-        chosen = torch.take_along_dim(samples, picked[..., None], dim=-2)
-    else:
-        free_kids = node[:, None][:, :0]
-        chosen = samples[:, :0]
-    kids = torch.cat([torch.stack(fixed, 1)[:, :num_children], free_kids], 1)
-    fixed_actions = here[:, None].expand(-1, min(len(fixed), num_children), -1)
-    actions = torch.cat([fixed_actions, chosen], 1)
-    child_task = None if task is None else task[:, None]
-    # the density expansions use (KDEPrior's, exact or over a fixed number of points)
-    density = getattr(prior, "expansion_log_prob", prior.log_prob)
-    log_prior = density(actions, child_task)
-    return kids, log_prior.to(node)

@@ -12,9 +12,8 @@ and changes what an edge and a leaf are (docs/algorithm.md, "The horizon search"
   executes the chosen correction over the next H real steps, on top of the base
   policy's own closed-loop actions (receding horizon), blended by eq. 1.
 * **Leaf evaluation by continuation.** After its edge, each new child is continued for
-  ``continuation`` = R steps by the base policy alone, and scored by the value along that
-  continuation (its best, or its last, value; 1 where the model predicts success, or
-  ``1 - m (1 - p)`` with the model's success probability p and ``success_margin`` m).
+  ``continuation`` = R steps by the base policy alone, and scored by the best value along
+  that continuation (1 where the model predicts success).
 * **Batched.** An expansion is one closed-loop rollout of ``H + R`` steps for all
   ``[B, k]`` new children at once (:func:`~vlar_torchrl.search.imagine.imagine`): one
   policy call and one world-model call per step.
@@ -46,6 +45,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 import time
 
 import torch
@@ -67,13 +67,19 @@ from .base import (
 from .bounds import action_bounds
 from .config import HorizonConfig
 from .contract import empty_search_stats, search_stats
-from .corrections import direction_corrections, kde_corrections
-from .horizon_checks import check_disagreement, check_prior, check_rollout_policy, correction_mask
+from .corrections import direction_corrections
+from .horizon_checks import check_rollout_policy, correction_mask
 from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
 
 __all__ = ["HorizonConfig", "HorizonPlanner"]
+
+#: eq. 5's selection in a deeper tree (``num_expansions`` > 1): c = 1/sqrt(2) on Q
+#: min-max normalised, every evaluated child one prior visit
+EXPLORATION = 1.0 / math.sqrt(2.0)
+Q_NORMALIZATION = "minmax"
+VISIT_PRIOR = "uniform"
 
 
 class HorizonPlanner(RootPlannerBase):
@@ -100,17 +106,11 @@ class HorizonPlanner(RootPlannerBase):
             along each branch (:func:`~.base.policy_state_keys`).
         value: writes ``value_key`` from the world model's next state.
         config: a :class:`HorizonConfig`.
-        prior: a :class:`~vlar_torchrl.prior.KDEPrior` over single actions, for
-            ``source="kde"``.
         action_spec: bounds of the executed action (default: the world model's).
         proposal_key, previous_key, action_key, stats_key, rng_key_key, value_key,
         instruction_key: keys (see above).
         context_keys: root entries copied into every imagined state (what names the
             episode, e.g. the layout seed a scripted policy keys its noise by).
-        disagreement_key: the world model's spread of its prediction, read only with
-            ``config.disagreement_penalty > 0`` (the state ensemble writes it).
-        success_probability_key: the world model's success probability, read only with
-            ``config.success_margin > 0`` (the learned world models write it).
     """
 
     acts_by = "correction"
@@ -125,7 +125,6 @@ class HorizonPlanner(RootPlannerBase):
         value: TensorDictModuleBase,
         config: HorizonConfig | None = None,
         *,
-        prior=None,
         action_spec=None,
         proposal_key: NestedKey = ("reasoner", "proposal"),
         previous_key: NestedKey = ("reasoner", "correction"),
@@ -135,8 +134,6 @@ class HorizonPlanner(RootPlannerBase):
         value_key: NestedKey = "state_value",
         instruction_key: NestedKey = "language_instruction",
         context_keys: tuple = ("episode_seed",),
-        disagreement_key: NestedKey = ("observation", "state_std"),
-        success_probability_key: NestedKey = "success_probability",
     ):
         super().__init__()
         config = config or HorizonConfig()
@@ -154,11 +151,9 @@ class HorizonPlanner(RootPlannerBase):
         check_rollout_policy(
             rollout_policy, world_model, [*self.state_keys, *self.non_tensor_keys, *context_keys]
         )
-        check_disagreement(config.disagreement_penalty, world_model, disagreement_key)
         self.world_model = world_model
         self.rollout_policy = rollout_policy
         self.value = value
-        self.prior = prior
         self.config = config
         self.action_shape = tuple(world_model.action_spec.shape)
         if len(self.action_shape) != 1:
@@ -169,14 +164,11 @@ class HorizonPlanner(RootPlannerBase):
             )
         self.action_dim = self.action_shape[0]
         self.register_buffer("_dims", correction_mask(config, self.action_dim))
-        check_prior(config, prior, self.action_dim)
         spec = action_spec if action_spec is not None else world_model.action_spec
         low, high = action_bounds(spec)
         self.register_buffer("_low", low)
         self.register_buffer("_high", high)
         self.policy_state_keys = policy_state_keys(rollout_policy, self.state_keys)
-        self.disagreement_key = disagreement_key if config.disagreement_penalty > 0 else None
-        self.success_probability_key = success_probability_key
         self.context_keys = tuple(context_keys)
         self.proposal_key = proposal_key
         self.previous_key = previous_key
@@ -219,7 +211,7 @@ class HorizonPlanner(RootPlannerBase):
         return self._summarize(state)
 
     def _init_search(self, roots: TensorDictBase, start: float) -> HorizonSearchState:
-        """The roots' tree (the previous correction at the root), task, streams, masks."""
+        """The roots' tree (the previous correction at the root), streams, masks."""
         cfg = self.config
         batch = roots.batch_size[0]
         device = self._dims.device
@@ -250,7 +242,6 @@ class HorizonPlanner(RootPlannerBase):
         ]
         state = roots.select(*carried, *[c for c in extra if unravel(c) not in named])
         tree = Tree.allocate(state, previous, num_children=k, num_expansions=cfg.num_expansions)
-        task = self._task_index(roots)
         rng = roots.get(self.rng_key_key, None)
         rng = (
             torch.zeros(batch, dtype=torch.long, device=device)
@@ -265,7 +256,6 @@ class HorizonPlanner(RootPlannerBase):
         return HorizonSearchState(
             tree=tree,
             proposal=proposal,
-            task=task,
             rng=rng,
             non_tensor=non_tensor,
             active=active,
@@ -284,7 +274,7 @@ class HorizonPlanner(RootPlannerBase):
         simulation that ends on a terminal or deepest leaf backs its value up again."""
         cfg, tree, all_rows = self.config, state.tree, state.all_rows
         leaf = phases.descend(
-            tree, state.root, cfg.exploration, state.active, cfg.max_depth, cfg.q_normalization
+            tree, state.root, EXPLORATION, state.active, cfg.max_depth, Q_NORMALIZATION
         )
         expandable = (
             state.active
@@ -308,9 +298,8 @@ class HorizonPlanner(RootPlannerBase):
         """
         cfg, tree = self.config, state.tree
         k = cfg.num_children
-        corrections, log_prior = self._candidates(
-            tree, rows, leaf_rows, state.proposal, state.rng, e, state.task
-        )
+        corrections = self._candidates(tree, rows, leaf_rows, state.rng, e)
+        log_prior = corrections.new_zeros(corrections.shape[:-1])  # no density: directions
         r = rows.numel()
         # every root's start state k times, in one pass over the state's entries
         starts = tree.states.apply(repeat_rows(rows, leaf_rows, k), batch_size=[r * k])
@@ -336,9 +325,8 @@ class HorizonPlanner(RootPlannerBase):
         return rows, leaf_rows, corrections, log_prior, score, terminal, recorded
 
     def _imagine(self, starts, corrections, state):
-        """One member's closed-loop rollout of the children, scored: a predicted success
-        ``1 - m (1 - p)`` (``out.score`` is p, or 1), another ``w * value``, less the
-        disagreement penalty; ``(score [N], out)``."""
+        """The closed-loop rollout of the children, scored: 1 for a predicted success
+        (``out.score``), ``w * value`` for any other; ``(score [N], out)``."""
         cfg = self.config
         out = imagine(
             self.world_model,
@@ -347,28 +335,18 @@ class HorizonPlanner(RootPlannerBase):
             starts,
             cfg.horizon + cfg.continuation,
             correction=corrections,
-            correction_steps=cfg.horizon
-            + (cfg.continuation if cfg.continue_with == "correction" else 0),
+            correction_steps=cfg.horizon,
             record_at=cfg.horizon,
             state_keys=state.state_leaves,
             context_keys=self.context_keys,
             value_key=self.value_key,
-            success_probability_key=(
-                self.success_probability_key if cfg.success_margin > 0 else None
-            ),
-            disagreement_key=self.disagreement_key,
             policy_state_keys=tuple(self.policy_state_keys),
-            leaf_score=cfg.leaf_score,
             low=self._low,
             high=self._high,
         )
         state.model_time += out.model_time_s
         state.value_time += out.value_time_s
-        sure = 1.0 - cfg.success_margin * (1.0 - out.score)
-        score = torch.where(out.success, sure, cfg.value_weight * out.score)
-        if out.disagreement is not None:  # leaves the model is unsure of score lower
-            score = score - cfg.disagreement_penalty * out.disagreement
-        return score, out
+        return torch.where(out.success, out.score, cfg.value_weight * out.score), out
 
     def _backward(
         self,
@@ -394,7 +372,7 @@ class HorizonPlanner(RootPlannerBase):
             value=score,
             terminal=terminal,
             rows=rows,
-            visit_prior=self.config.visit_prior,
+            visit_prior=VISIT_PRIOR,
         )
         for key, x in zip(state.state_leaves, recorded):
             state.tree.states.get(key)[rows, slot : slot + k] = x
@@ -449,36 +427,11 @@ class HorizonPlanner(RootPlannerBase):
         return stats
 
     # ------------------------------------------------------------------ internals
-    def _candidates(self, tree, rows, leaf_rows, proposal, rng, expansion, task):
-        cfg = self.config
-        node = tree.action[rows, leaf_rows].to(proposal.dtype)
+    def _candidates(self, tree, rows, leaf_rows, rng, expansion):
+        """``[R, k, A]``: none, the node's own correction, then seeded directions."""
+        node = tree.action[rows, leaf_rows].float()
         keys = counter_rng.stream_key(rng[rows], expansion)
-        scales = tuple(float(s) for s in cfg.scales)
-        keep = cfg.keep_previous
-        if cfg.source == "directions":
-            kids = direction_corrections(
-                keys, node, cfg.num_children, dims=self._dims, scales=scales, keep_previous=keep
-            )
-            return kids, torch.zeros(kids.shape[:-1], dtype=kids.dtype, device=kids.device)
-        return kde_corrections(
-            self.prior,
-            keys,
-            node,
-            proposal[rows],
-            cfg.num_children,
-            cfg.num_samples,
-            dims=self._dims,
-            scales=scales,
-            task=None if task is None else task[rows],
-            keep_previous=keep,
+        scales = tuple(float(s) for s in self.config.scales)
+        return direction_corrections(
+            keys, node, self.config.num_children, dims=self._dims, scales=scales, keep_previous=True
         )
-
-    def _task_index(self, roots: TensorDictBase) -> torch.Tensor | None:
-        if self.prior is None or getattr(self.prior, "tasks", None) is None:
-            return None
-        if self.instruction_key not in roots.keys(True, True):
-            raise KeyError(
-                f"the prior is per task, so the planner needs {self.instruction_key!r} in "
-                "the tensordict"
-            )
-        return self.prior.task_index(strings(roots.get(self.instruction_key), roots.shape[0]))

@@ -1,8 +1,8 @@
 """What the horizon search checks of its parts when it is built, with the fix named.
 
 :class:`~vlar_torchrl.search.horizon.HorizonPlanner` runs a rollout policy inside a world
-model, and may read the model's disagreement: both must fit the model, and a mismatch is
-refused here, before the first search, rather than failing deep inside one.
+model, which must read what the model produces: a mismatch is refused here, before the
+first search, rather than failing deep inside one.
 
 Example:
     >>> import torch
@@ -21,7 +21,7 @@ import torch
 
 from .base import unravel
 
-__all__ = ["check_disagreement", "check_prior", "check_rollout_policy", "correction_mask"]
+__all__ = ["check_rollout_policy", "correction_mask"]
 
 
 def check_rollout_policy(rollout_policy, world_model, provided) -> None:
@@ -40,20 +40,6 @@ def check_rollout_policy(rollout_policy, world_model, provided) -> None:
         )
 
 
-def check_disagreement(penalty: float, world_model, disagreement_key) -> None:
-    """Refuse ``disagreement_penalty > 0`` on a world model that predicts no spread."""
-    if penalty <= 0:
-        return
-    predicted = {unravel(k) for k in world_model.observation_spec.keys(True, True)}
-    if unravel(disagreement_key) not in predicted:
-        raise ValueError(
-            f"disagreement_penalty {penalty} reads the world model's disagreement "
-            f"{disagreement_key!r}, which {type(world_model).__name__} does not predict: "
-            "leave disagreement_penalty at 0, or use a learned ensemble world model (the "
-            'reasoner\'s "world_model" option: a `vlar train world-model` folder)'
-        )
-
-
 def correction_mask(config, action_dim: int) -> torch.Tensor:
     """``[A]``: the action dims a correction moves (``config.correction_dims``, or all),
     refusing a dim outside the action."""
@@ -66,17 +52,3 @@ def correction_mask(config, action_dim: int) -> torch.Tensor:
             )
         dims[int(d)] = True
     return dims
-
-
-def check_prior(config, prior, action_dim: int) -> None:
-    """Refuse ``source="kde"`` without a prior over single actions of ``action_dim``."""
-    if config.source != "kde":
-        return
-    if prior is None:
-        raise ValueError('source "kde" needs a prior (a KDEPrior over single actions)')
-    if prior.dim != action_dim:
-        raise ValueError(
-            f"the prior models {prior.dim}-dim actions but a tree edge holds a "
-            f"{action_dim}-dim correction of one control step; fit the prior on "
-            "single actions (chunk_size 1)"
-        )

@@ -22,7 +22,6 @@ class HorizonSearchState:
 
     tree: Tree
     proposal: torch.Tensor  # [B, A] the base policy's action at the root
-    task: torch.Tensor | None
     rng: torch.Tensor
     non_tensor: dict
     active: torch.Tensor

@@ -45,7 +45,7 @@ __all__ = ["StateEnsemble", "StateEnsembleConfig", "StateEnsembleWorldModel"]
 
 STATE = ("observation", "state")
 STATE_STD = ("observation", "state_std")
-#: the predicted success probability ``[..., 1]`` (the horizon search's ``success_margin``)
+#: the predicted success probability ``[..., 1]``
 SUCCESS_PROBABILITY = "success_probability"
 #: the key of the instruction a task-conditioned model reads (the envs' and the LeRobot
 #: policies' key for the task string)
@@ -228,8 +228,8 @@ class StateEnsembleWorldModel(SampledReset, PretrainedMixin, ModelBasedEnvBase):
     """A learned ``ModelBasedEnvBase`` on ``("observation", "state")`` (eq. 3).
 
     Batch size ``()``: it steps any ``[B, k]`` batch. ``"reward"`` is the predicted
-    success probability (also under ``"success_probability"``, which the horizon search's
-    ``success_margin`` reads); ``"success"`` and ``"done"`` are set above
+    success probability (also under ``"success_probability"``); ``"success"`` and
+    ``"done"`` are set above
     ``success_threshold``. Train it with ``vlar train world-model``; load it with
     :meth:`from_pretrained` (``config.json`` and ``model.safetensors``, the ensemble's
     weights, written by :meth:`save_pretrained`: :mod:`vlar_torchrl.pretrained`).
