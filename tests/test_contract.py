@@ -246,7 +246,6 @@ PENDING_SPLITS: set[str] = {
     "vlar_torchrl/cli.py:_main",
     "trainers/world_model.py:train_world_model",
     "vlar_torchrl/world_models/kstep.py:kstep_errors",
-    "trainers/value.py:train_value",
     "trainers/collect.py:collect",
     "vlar_torchrl/policies/lerobot_policy.py:__init__",
 }
