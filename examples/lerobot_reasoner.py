@@ -42,8 +42,7 @@ def main() -> None:
         "world_model": {"type": "state-ensemble", "path": args.world_model},
         "value": {"type": "progress", "path": args.value},
         "planner": {
-            "type": "horizon",
-            "horizon": {"value_weight": 0.5, "min_improvement": 0.1},
+            "type": "horizon",  # gated for the learned value by default
             "rollout_policy": {"policy": "visuomotor", "args": {"path": args.rollout_policy}},
         },
     })  # fmt: skip

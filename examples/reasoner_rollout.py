@@ -2,9 +2,9 @@
 
 The base is the drifting expert (Meta-World's expert with a consistent error in where it
 believes the hand is: something to fix). The reasoner is the default horizon search,
-gated as for a learned value (``value_weight`` 0.5, ``min_improvement`` 0.1), imagining
-in the exact simulator and scored by the oracle value, dropped in where the base was in
-a plain ``env.rollout`` (docs/reasoner.md lists every option).
+imagining in the exact simulator and scored by the oracle value (exact, so not gated as a
+learned value is), dropped in where the base was in a plain ``env.rollout``
+(docs/reasoner.md lists every option).
 
 python examples/reasoner_rollout.py --task push --episodes 4
 """
@@ -30,7 +30,7 @@ def main() -> None:
 
     spec = ReasonerSpec.from_dict({
         "base": {"policy": "drifting-expert"},
-        "planner": {"type": "horizon", "horizon": {"value_weight": 0.5, "min_improvement": 0.1}},
+        "planner": {"type": "horizon"},
     })  # fmt: skip
     cfg = MetaWorldConfig(render=False, max_steps=args.max_steps, **spec.env_requirements())
     layouts = TensorDict(

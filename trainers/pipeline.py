@@ -124,11 +124,12 @@ class PipelineConfig:
             on the demonstrations) or any registered name (``"drifting-expert"``...).
         base_args: its factory's options, a JSON object (for ``"visuomotor"``, the
             trained folder is filled in).
-        reasoner_args: options of the ``reasoner`` policy, a JSON object: by default the
-            horizon search gated by the value's margin (a correction replaces the base's
-            action only where the value mixed with the outcome gains more than 0.1;
-            ungated it broke 19 of 40 layouts with this job's value, BENCHMARKS.md), or
-            ``{"planner": "paper"}`` (Algorithm 1 as written).
+        reasoner_args: options of the ``reasoner`` policy, a JSON object: by default
+            (``{}``) the horizon search, gated where its value is learned (a correction
+            replaces the base's action only where the value mixed with the outcome gains
+            more than 0.1; ungated it broke 19 of 40 layouts with this job's value,
+            BENCHMARKS.md; :meth:`~vlar_torchrl.search.config.HorizonConfig.for_value`),
+            or ``{"planner": "paper"}`` (Algorithm 1 as written).
         simulator_continuation: who continues the simulator columns' branches after each
             held correction: ``"rollout-policy"`` (the distilled state policy, as in the
             learned world model) or ``"base"`` (the base itself on rendered frames, about
@@ -160,7 +161,7 @@ class PipelineConfig:
     max_steps: int = 300
     base_policy: str = "visuomotor"
     base_args: str = "{}"
-    reasoner_args: str = '{"horizon": {"value_weight": 0.5, "min_improvement": 0.1}}'
+    reasoner_args: str = "{}"
     simulator_continuation: Literal["rollout-policy", "base"] = "rollout-policy"
     rollouts_per_task: int = 3
     rollout_policy_episodes_per_task: int = 10

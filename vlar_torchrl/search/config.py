@@ -21,6 +21,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -138,12 +139,16 @@ class HorizonConfig:
         min_improvement: the root child with the highest Q replaces the base policy's
             (child 0) only if its Q is higher by more than this.
         value_weight: w: a leaf the world model predicts to succeed scores 1, any other
-            w times its best value along its edge and continuation. At 1 (the default)
-            the value and predicted success share one scale; below 1 a predicted success
-            outranks every value, and with ``min_improvement`` m a correction that
-            reaches no success replaces the base's only where its value is higher by more
-            than m / w (a learned value's noise then moves nothing; 0: predicted success
-            alone).
+            w times its best value along its edge and continuation. At 1 the value and
+            predicted success share one scale; below 1 a predicted success outranks every
+            value, and with ``min_improvement`` m a correction that reaches no success
+            replaces the base's only where its value is higher by more than m / w (a
+            learned value's noise then moves nothing; 0: predicted success alone).
+
+            ``None`` (the default of both): the gate follows the value the planner is
+            given (:meth:`for_value`): 0.1 and 0.5 for a learned value (ungated, the main
+            job's learned value broke 19 of its 40 layouts, gated none: BENCHMARKS.md
+            section 5), 0 and 1 for an exact one (the simulator's oracle reward).
         seed: seed of the search's random draws.
     """
 
@@ -174,9 +179,31 @@ class HorizonConfig:
     max_depth: int = 1
     scales: tuple[float, ...] = (0.5,)
     correction_dims: tuple[int, ...] | None = (0, 1, 2)
-    min_improvement: float = 0.0
-    value_weight: float = 1.0
+    min_improvement: float | None = None
+    value_weight: float | None = None
     seed: int = 0
+
+    #: the gate of a learned value and of an exact one (see ``value_weight``)
+    GATES: ClassVar[dict] = {
+        "learned": {"min_improvement": 0.1, "value_weight": 0.5},
+        "exact": {"min_improvement": 0.0, "value_weight": 1.0},
+    }
+
+    def for_value(self, value) -> HorizonConfig:
+        """This config with the gate that ``value`` needs where it is ``None``: the exact
+        one for a value that says it is exact (``value.exact``, the simulator's oracle
+        reward), the learned one for any other.
+
+        Example:
+            >>> from vlar_torchrl.values import OracleRewardValue
+            >>> HorizonConfig().for_value(OracleRewardValue()).min_improvement
+            0.0
+            >>> HorizonConfig(value_weight=1.0).for_value(object())
+            HorizonConfig(horizon=8, ..., min_improvement=0.1, value_weight=1.0, seed=0)
+        """
+        gate = self.GATES["exact" if getattr(value, "exact", False) else "learned"]
+        unset = {name: v for name, v in gate.items() if getattr(self, name) is None}
+        return dataclasses.replace(self, **unset)
 
     def validate(self) -> None:
         for name in ("horizon", "num_children", "num_expansions", "max_depth"):
@@ -192,10 +219,11 @@ class HorizonConfig:
         scales = tuple(self.scales)
         if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
             raise ValueError(f"scales must be finite numbers > 0, got {self.scales!r}")
-        if not (self.min_improvement >= 0 and math.isfinite(self.min_improvement)):
-            raise ValueError(f"min_improvement must be >= 0, got {self.min_improvement}")
+        gap = self.min_improvement
+        if gap is not None and not (gap >= 0 and math.isfinite(gap)):
+            raise ValueError(f"min_improvement must be >= 0, got {gap}")
         weight = self.value_weight
-        if isinstance(weight, bool) or not (0.0 <= weight <= 1.0):
+        if weight is not None and (isinstance(weight, bool) or not (0.0 <= weight <= 1.0)):
             raise ValueError(f"value_weight must be a number in [0, 1], got {weight!r}")
 
     @property

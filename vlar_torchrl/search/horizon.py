@@ -136,7 +136,7 @@ class HorizonPlanner(RootPlannerBase):
         context_keys: tuple = ("episode_seed",),
     ):
         super().__init__()
-        config = config or HorizonConfig()
+        config = (config or HorizonConfig()).for_value(value)  # the gate its value needs
         config.validate()
         if world_model.batch_size != torch.Size([]):
             raise ValueError(

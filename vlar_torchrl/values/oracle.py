@@ -41,6 +41,10 @@ class OracleRewardValue(TensorDictModuleBase):
         out_key: the value key, ``"state_value"`` by TorchRL's convention.
     """
 
+    #: the simulator's own reward: planners need no gate against its noise
+    #: (:meth:`~vlar_torchrl.search.config.HorizonConfig.for_value`)
+    exact = True
+
     def __init__(
         self,
         reward_scale: float = 10.0,
