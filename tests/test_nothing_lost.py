@@ -397,28 +397,21 @@ def test_an_out_below_a_file_is_one_line(tmp_path, capsys):
 # ------------------------------------------------------------------ 7. corrupt weights
 @pytest.mark.parametrize("part", ["rollout", "v", "wm"])
 def test_a_truncated_weights_file_is_named_not_taken_for_a_retrained_part(tmp_path, part):
-    from vlar_torchrl.trainers.pipeline import PipelineConfig
-    from vlar_torchrl.trainers.search_episodes import collect_search_episodes
-    from vlar_torchrl.trainers.stage_inputs import check_stage_inputs
+    from vlar_torchrl.trainers.stage_graph import Stage, StaleStageError, plan, record_start
 
     run = tmp_path / "run"
     parts = _parts(run / "parts")
-    args = {
-        "world_model": str(parts / "wm"),
-        "value": str(parts / "v"),
-        "base": "visuomotor",
-        "base_args": {"path": str(parts / "rollout")},
-    }
     out = run / "search-episodes"
-    check_stage_inputs(run, "collect-search-episodes", out, args)  # recorded as it started
+    inputs = tuple((name, parts / name) for name in ("rollout", "v", "wm"))
+    stage = Stage("collect-search-episodes", out, inputs=inputs, options={"episodes": 1})
+    record_start(run, stage)  # recorded as it started
     out.mkdir()
     weights = parts / part / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:-100])  # truncated
-    cfg = PipelineConfig(search_episodes_per_task=1)
-    with pytest.raises(ValueError) as err:
-        collect_search_episodes(cfg, args, out, progress=False)
-    assert str(err.value).startswith(f"{weights} is corrupt or truncated")
-    assert "trained again" not in str(err.value)
+    with pytest.raises(StaleStageError) as err:
+        plan([stage], run)
+    assert f"{weights} is corrupt or truncated" in str(err.value)
+    assert "changed since" not in str(err.value)
     assert out.is_dir()  # the episodes are kept
 
 
@@ -571,7 +564,6 @@ def _by_hand(parts):
         rollout,
         value,
         HorizonConfig(**TINY_HORIZON),
-        prior=KDEPrior.from_pretrained(parts / "prior"),
     )
     return VLAReasoner(base, planner=planner)
 

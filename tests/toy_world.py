@@ -75,9 +75,12 @@ class PointMassWorld(ModelBasedEnvBase):
 
 
 def distance_value(goal=(0.5, 0.5)) -> TensorDictModule:
+    """The toy's exact value (no learned noise to gate against, as the oracle's)."""
     goal = torch.tensor(goal)
-    return TensorDictModule(
+    value = TensorDictModule(
         lambda s: torch.exp(-(s - goal).norm(dim=-1, keepdim=True)),
         in_keys=[("observation", "state")],
         out_keys=["state_value"],
     )
+    value.exact = True
+    return value
