@@ -363,7 +363,7 @@ def test_a_whole_reasoner_saves_and_loads_to_the_same_actions(tmp_path):
         "world_model",
     ]
     again = SpecReasoner.from_pretrained(folder)
-    assert again.task == "reach" and again.spec.planner.type == "paper"
+    assert again.task == "reach" and again.reasoner_spec.planner.type == "paper"
     assert torch.equal(actions(again), expected)
     again.save_pretrained(folder)  # a loaded reasoner saves again, over its own folder
     assert torch.equal(actions(SpecReasoner.from_pretrained(folder)), expected)

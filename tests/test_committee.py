@@ -155,7 +155,7 @@ def test_a_reasoner_with_a_committee_saves_every_member(parts, tmp_path):
     shutil.rmtree(parts / "plain")  # the saved folder holds both members
     assert {"world_model_0", "world_model_1"} <= {p.name for p in folder.iterdir()}
     again = SpecReasoner.from_pretrained(folder)
-    assert again.spec.world_model.type == "committee"
+    assert again.reasoner_spec.world_model.type == "committee"
     assert torch.equal(actions(again)["action"], expected["action"])
 
 

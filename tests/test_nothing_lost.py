@@ -155,7 +155,7 @@ def test_a_spec_that_disagrees_with_the_reasoner_is_refused_naming_the_fields(tm
     assert "(spec 8, reasoner 2)" in text
     assert not folder.exists()
     save_reasoner(reasoner, folder, spec=_horizon_spec(parts), task="reach")  # the same: saved
-    assert SpecReasoner.from_pretrained(folder).spec.planner.horizon.horizon == 2
+    assert SpecReasoner.from_pretrained(folder).reasoner_spec.planner.horizon.horizon == 2
     paper = {"planner": {"type": "paper", "search": {"max_depth": 1}}}
     with pytest.raises(ValueError, match=r"planner.type \(spec 'paper', reasoner HorizonPlanner"):
         save_reasoner(reasoner, tmp_path / "other", spec=paper, task="reach")
@@ -503,6 +503,7 @@ def test_the_readme_reasoner_in_a_multisync_collector_works_or_is_refused_at_onc
 
 def test_a_reasoner_built_from_a_spec_pickles_and_a_lambda_one_still_deep_copies():
     import copy
+    import functools
     import pickle
 
     from vlar_torchrl.envs import make_env
@@ -513,6 +514,15 @@ def test_a_reasoner_built_from_a_spec_pickles_and_a_lambda_one_still_deep_copies
 
     spec = ReasonerSpec.from_dict({"planner": {"type": "horizon", "horizon": TINY_HORIZON}})
     reasoner = spec.build("reach")
+    # it remembers its spec as reasoner_spec: TorchRL's collectors read policy.spec as the
+    # policy's output spec
+    assert reasoner.reasoner_spec == spec and not hasattr(reasoner, "spec")
+    from torchrl.collectors import Collector
+
+    env_fn = functools.partial(make_env, "reach", render=False, return_sim_state=True)
+    collector = Collector(env_fn, reasoner, frames_per_batch=2, total_frames=2)
+    assert next(iter(collector))["reasoner", "searched"].shape == (2,)
+    collector.shutdown()
     again = pickle.loads(pickle.dumps(reasoner))  # its simulator's env factory is a partial
     assert torch.equal(_actions(again), _actions(reasoner))
     model = SimulatorWorldModel(lambda: make_env("reach", render=False, return_sim_state=True))

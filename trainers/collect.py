@@ -56,9 +56,9 @@ from vlar_torchrl.evaluation.episodes import run_episodes
 from vlar_torchrl.evaluation.runner import policy_env_config
 from vlar_torchrl.policies.registry import (
     check_policy_args,
-    check_policy_tasks,
     parse_json_object,
 )
+from vlar_torchrl.policies.serving import check_policy_tasks
 
 from .collect_features import FULL_STATE, dataset_features, existing_seed_start
 from .collect_workers import collect_tasks

@@ -32,7 +32,7 @@ Examples:
     >>> folder = tempfile.mkdtemp() + "/reasoner"
     >>> reasoner.save_pretrained(folder)
     >>> again = SpecReasoner.from_pretrained(folder)
-    >>> again.spec == reasoner.spec, again.task
+    >>> again.reasoner_spec == reasoner.reasoner_spec, again.task
     (True, 'reach')
 """
 
@@ -74,7 +74,7 @@ class SpecReasoner(VLAReasoner):
     Build one with :meth:`from_spec` (what ``ReasonerSpec.build`` builds, as this class).
     """
 
-    spec: ReasonerSpec
+    reasoner_spec: ReasonerSpec
     task: str
 
     @classmethod
@@ -83,7 +83,7 @@ class SpecReasoner(VLAReasoner):
         spec = spec if isinstance(spec, ReasonerSpec) else ReasonerSpec.from_dict(spec)
         reasoner = spec.build(task, env)
         reasoner.__class__ = cls  # the same module: this class only adds saving
-        reasoner.spec, reasoner.task = spec, task
+        reasoner.reasoner_spec, reasoner.task = spec, task
         return reasoner
 
     def save_pretrained(self, directory: str | Path) -> None:
@@ -245,7 +245,7 @@ def save_reasoner(
     folder first and moved in by renames, so a failed save leaves the old one whole.
     """
     with tempfile.TemporaryDirectory(prefix="vlar-reasoner-parts-") as scratch:
-        remembered = getattr(reasoner, "spec", None)
+        remembered = getattr(reasoner, "reasoner_spec", None)
         if spec is None and remembered is None:  # built by hand: its parts read back
             from vlar_torchrl.reasoner_spec_of import spec_of
 

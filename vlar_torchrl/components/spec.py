@@ -133,8 +133,9 @@ class ReasonerSpec:
 
     def build(self, task: str, env=None) -> VLAReasoner:
         """The reasoner for ``task`` around the evaluation env ``env`` (batched; ``None``
-        for a pool of one simulator env); it keeps this spec and ``task`` (``.spec``,
-        ``.task``), so ``save_pretrained`` saves it whole."""
+        for a pool of one simulator env). It keeps this spec and ``task``
+        (``.reasoner_spec``, ``.task``; not ``.spec``, which TorchRL's collectors read as
+        the policy's output spec), so ``save_pretrained`` saves it whole."""
         self.validate()
         self.check_env(env)
         base_policy = self.base.build(task, env)
@@ -146,7 +147,7 @@ class ReasonerSpec:
         )
         reasoner = VLAReasoner(base_policy, config=self.reasoner_config(), planner=planner)
         # what it was built from, so that it saves whole (VLAReasoner.save_pretrained)
-        reasoner.spec, reasoner.task = self, task
+        reasoner.reasoner_spec, reasoner.task = self, task
         return reasoner
 
 

@@ -65,10 +65,10 @@ from vlar_torchrl.components.flags import ReasonerFlags, flag_options, merge_opt
 from vlar_torchrl.envs import MetaWorldConfig  # the default benchmark's env config
 from vlar_torchrl.policies.registry import (
     check_policy_args,
-    check_policy_tasks,
     inline_options,
     parse_json_object,
 )
+from vlar_torchrl.policies.serving import check_policy_tasks
 
 from .backends import BACKENDS, EpisodeJob, EpisodeOutcome, make_backend, run_jobs
 from .mcap_log import (

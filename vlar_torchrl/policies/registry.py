@@ -25,13 +25,13 @@ from typing import Callable
 from vlar_torchrl.import_path import import_attribute
 from vlar_torchrl.pretrained import read_pretrained_config
 
+from .serving import check_policy_folder_tasks, check_reasoner_tasks
+
 __all__ = [
     "POLICIES",
     "PolicyFactory",
     "check_factory_signature",
-    "check_parts_serve",
     "check_policy_args",
-    "check_policy_tasks",
     "factory_env_requirements",
     "inline_options",
     "load_policy_factory",
@@ -241,85 +241,10 @@ def _check_reasoner_args(kwargs: dict) -> None:
         )
 
 
-def known_instructions(folder) -> list[str] | None:
-    """The instructions the saved part in ``folder`` was trained (or fitted) on: a
-    per-task world model's or prior's ``tasks``, a policy's ``instructions``; ``None``
-    for a part that serves any task, a name, or an unreadable folder (whatever loads it
-    then reports the folder)."""
-    meta, config = _saved_config(folder)
-    for known in (meta.get("tasks"), config.get("tasks"), config.get("instructions")):
-        if isinstance(known, list) and known and all(isinstance(k, str) for k in known):
-            return known
-    return None
-
-
-#: how to make a part of each role serve a task it does not know
-_SERVE_FIX = {
-    "world model": "train it on data of the task (vlar train world-model --data ...) or a "
-    "task-blind one (--no-per-task)",
-    "prior": "fit it on data of the task (vlar fit-prior --dataset ...) or with per_task false",
-}
-
-
-def check_parts_serve(parts: dict[str, str], instructions: dict[str, str]) -> None:
-    """Refuse, before any episode, a run whose saved part cannot serve one of its tasks:
-    ``parts`` is ``{role: folder}`` (``"the reasoner's world model"``...), ``instructions``
-    ``{task: instruction}``. A ``ValueError`` names the part, the tasks and the fix."""
-    for role, folder in parts.items():
-        known = known_instructions(folder)
-        if known is None:
-            continue
-        missing = [task for task, text in instructions.items() if text not in known]
-        if missing:
-            kind = next((k for k in _SERVE_FIX if role.endswith(k)), None)
-            fix = _SERVE_FIX.get(kind, "train it on data of the task")
-            raise ValueError(
-                f"{role} {folder} cannot serve task(s) {', '.join(missing)}: it knows only "
-                f"the {len(known)} task(s) it was trained on; {fix}, or leave the task(s) "
-                "out of --suite"
-            )
-
-
-def _reasoner_parts(kwargs: dict) -> dict[str, str]:
-    """``{role: folder}`` of the saved parts the reasoner's options name."""
-    parts = {}
-    models = kwargs.get("world_model")
-    models = list(models) if isinstance(models, (list, tuple)) else [models]
-    for i, folder in enumerate(models):
-        if isinstance(folder, str) and folder != "simulator":
-            label = "the reasoner's world model" + (f" {i}" if len(models) > 1 else "")
-            parts[label] = folder
-    for key, role in (("value", "value"), ("prior", "prior")):
-        if isinstance(kwargs.get(key), str):
-            parts[f"the reasoner's {role}"] = kwargs[key]
-    for key, role in (("base_args", "base policy"), ("rollout_policy_args", "rollout policy")):
-        args = kwargs.get(key)
-        if isinstance(args, dict) and isinstance(args.get("path"), str):
-            parts[f"the reasoner's {role}"] = args["path"]
-    return parts
-
-
-def _check_reasoner_tasks(kwargs: dict, instructions: dict[str, str]) -> None:
-    check_parts_serve(_reasoner_parts(kwargs), instructions)
-
-
-def _check_policy_folder_tasks(kwargs: dict, instructions: dict[str, str]) -> None:
-    if isinstance(kwargs.get("path"), str):
-        check_parts_serve({"the policy": kwargs["path"]}, instructions)
-
-
-def check_policy_tasks(factory: PolicyFactory, kwargs: dict, instructions: dict[str, str]):
-    """A factory's ``check_tasks(kwargs, {task: instruction})``, if it has one: the
-    saved parts its options name must know every task of the run."""
-    check = getattr(factory, "check_tasks", None)
-    if check is not None:
-        check(kwargs, instructions)
-
-
 _reasoner.env_requirements = reasoner_env_requirements
 _reasoner.check_args = _check_reasoner_args
-_reasoner.check_tasks = _check_reasoner_tasks
-_visuomotor.check_tasks = _check_policy_folder_tasks
+_reasoner.check_tasks = check_reasoner_tasks
+_visuomotor.check_tasks = check_policy_folder_tasks
 
 POLICIES: dict[str, PolicyFactory] = {
     "expert": _expert,
@@ -452,8 +377,8 @@ def check_policy_args(
     factory: PolicyFactory, kwargs: dict, spec: str, where: str = "--policy-args"
 ) -> None:
     """Refuse, before any env is built, ``--policy-args`` that ``factory`` cannot take: an
-    unknown key (listing the valid ones), a required one missing (a keyword parameter
-    without a default, such as the visuomotor policy's ``path``) or a value of the wrong
+    unknown key (listing the valid ones), a required one missing (a parameter of the
+    factory without a default, such as the visuomotor policy's ``path``) or a value of the wrong
     type for an annotated parameter, a ``ValueError`` naming the policy and the key
     (``where``: where the user gives the options, for the message).
 
@@ -490,10 +415,12 @@ def check_policy_args(
                 f"unknown option {unknown[0]!r} of policy {spec!r}: the valid ones are "
                 f"{', '.join(valid) or 'none'}"
             )
+    # what the factory forwards its options to may take more, which the factory supplies
     required = [
         p.name
         for p in params
-        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+        if target is factory
+        and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
         and p.default is p.empty
         and p.name not in kwargs
     ]
