@@ -10,8 +10,9 @@ own rollouts (``vlar collect --policy lerobot --keep all``, then ``vlar train po
 world here: the search never steps it. It compares ACT alone and the reasoner on the same
 layouts.
 
-python examples/lerobot_reasoner.py --act runs/act --world-model runs/main/world-model \
-    --value runs/main/value --rollout-policy runs/main/rollout-policy --task reach
+python examples/lerobot_reasoner.py --act runs/act \
+    --world-model runs/main/world-model-retrained --value runs/main/value \
+    --rollout-policy runs/main/rollout-policy --task reach
 """
 
 from __future__ import annotations
