@@ -35,6 +35,11 @@ cmd="${1:-}"; shift || true
 case "$cmd" in
   setup) setup ;;
   main) setup; exec .venv/bin/vlar run "$@" ;;
-  test) setup; exec .venv/bin/python -m pytest -n 2 --dist loadfile --durations=15 "$@" ;;
+  test)
+    setup
+    # 2 workers unless the options choose (-n N, or -p no:xdist for one process)
+    parallel=(-n 2 --dist loadfile)
+    case " $* " in *" -n "*|*" -n="*|*"no:xdist"*) parallel=() ;; esac
+    exec .venv/bin/python -m pytest "${parallel[@]}" --durations=15 "$@" ;;
   *) echo "usage: ./dev.sh {main|test|setup} [options]" >&2; exit 2 ;;
 esac

@@ -321,8 +321,12 @@ def test_the_readme_python_example_is_a_valid_spec():
     )
     spec = ReasonerSpec.from_dict(ast.literal_eval(call.args[0]))
     assert spec.planner.type == "horizon" and spec.alpha is None
-    assert (spec.planner.horizon.value_weight, spec.planner.horizon.min_improvement) == (0.5, 0.1)
     assert spec.world_model.type == "state-ensemble" and spec.value.type == "progress"
+    # gated by default for its learned value, as the pipeline's learned columns are
+    from vlar_torchrl.values import ProgressValue, ProgressValueConfig
+
+    gated = spec.planner.horizon.for_value(ProgressValue(ProgressValueConfig()))
+    assert (gated.value_weight, gated.min_improvement) == (0.5, 0.1)
 
 
 def _benchmark_tables() -> list[tuple[str, str]]:
