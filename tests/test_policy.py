@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from interrupted_training import interrupted_after
+from rollouts import drifting_rollouts
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from vlar_torchrl.envs import MetaWorldConfig, make_batched_env
@@ -308,20 +309,7 @@ def test_collector_keeps_only_a_policys_failures_and_is_seeded(tmp_path):
 
 
 def test_split_by_outcome_and_the_values_final_state_auroc(tmp_path):
-    collect(
-        CollectConfig(
-            suite="reach",
-            policy="drifting-expert",
-            keep="all",
-            episodes_per_task=6,
-            max_attempts=1,
-            num_envs=3,
-            seed=1,
-            out=tmp_path / "rollouts",
-            env=MetaWorldConfig(render=False, max_steps=150),
-        ),
-        progress=False,
-    )
+    drifting_rollouts(tmp_path / "rollouts")
     cols = read_columns(tmp_path / "rollouts", ["observation.state", "next.success"])
     episode, success = cols["episode_index"], cols["next.success"].reshape(-1) > 0.5
     won = torch.tensor([bool(success[episode == e].any()) for e in range(6)])

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from rollouts import drifting_rollouts
 from vlar_torchrl.envs import MetaWorldConfig
 from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.run_dir import held_out_episodes
@@ -79,20 +80,7 @@ def datasets(tmp_path_factory):
         CollectConfig(suite="reach", episodes_per_task=3, out=root / "demos", num_envs=3, env=env),
         progress=False,
     )
-    collect(  # the cheapest rollouts with both outcomes (tests/test_policy.py's)
-        CollectConfig(
-            suite="reach",
-            policy="drifting-expert",
-            keep="all",
-            episodes_per_task=6,
-            max_attempts=1,
-            num_envs=3,
-            seed=1,
-            out=root / "rollouts",
-            env=MetaWorldConfig(render=False, max_steps=150),
-        ),
-        progress=False,
-    )
+    drifting_rollouts(root / "rollouts")
     return root
 
 
@@ -198,19 +186,7 @@ def test_rollouts_with_other_features_are_refused_before_anything_is_written(dat
     4-D agent_pos convention) are refused, naming both shapes, and leave nothing that
     blocks the corrected run."""
     other = tmp_path / "agent-pos"
-    collect(
-        CollectConfig(
-            suite="reach",
-            policy="drifting-expert",
-            keep="all",
-            episodes_per_task=1,
-            max_attempts=1,
-            num_envs=1,
-            out=other,
-            env=MetaWorldConfig(render=False, agent_pos=True, max_steps=20),
-        ),
-        progress=False,
-    )
+    drifting_rollouts(other, episodes_per_task=1, num_envs=1, seed=0, agent_pos=True, max_steps=20)
     cfg = TrainValueConfig(
         data=datasets / "demos", rollouts=(other,), target="outcome", out=tmp_path / "v", steps=5
     )

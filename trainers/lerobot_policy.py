@@ -27,7 +27,6 @@ Examples:
 from __future__ import annotations
 
 import codecs
-import dataclasses
 import json
 import os
 import re
@@ -43,7 +42,7 @@ from typing import Literal
 from vlar_torchrl.data import check_dataset_files
 from vlar_torchrl.policies.lerobot_resize import add_image_resize
 
-from .run_dir import RunDir
+from .run_dir import RunDir, config_json
 
 __all__ = ["TrainLeRobotConfig", "lerobot_train_args", "resume_args", "train_lerobot"]
 
@@ -169,10 +168,7 @@ class TrainLeRobotConfig:
                 )
 
     def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["data"], data["out"] = str(self.data), str(self.out)
-        data["lerobot_args"] = list(self.lerobot_args)
-        return data
+        return config_json(self)
 
 
 def _act_heads(width: int) -> int:

@@ -206,17 +206,7 @@ def train_policy(cfg: TrainPolicyConfig, *, progress: bool = True) -> dict:
         rows = train_rows[torch.randint(0, train_rows.numel(), (cfg.batch_size,), generator=g)]
         return batch_loss(rows, augment=True)
 
-    run.fit(
-        net,
-        optim,
-        g,
-        loss_fn,
-        steps=cfg.steps,
-        checkpoint_every=cfg.checkpoint_every,
-        desc="train policy",
-        progress=progress,
-        lr_schedule=cfg.lr_schedule,
-    )
+    run.fit(net, optim, g, loss_fn, cfg, desc="train policy", progress=progress)
     with torch.no_grad():
         preds = []
         for rows in val_rows.split(1024):

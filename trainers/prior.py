@@ -13,7 +13,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import time
@@ -21,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlar_torchrl.prior import KDEPrior, KDEPriorConfig
+
+from .run_dir import config_json
 
 __all__ = ["FitPriorConfig", "fit_prior"]
 
@@ -56,9 +57,7 @@ class FitPriorConfig:
             )
 
     def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["dataset"], data["out"] = str(self.dataset), str(self.out)
-        return data
+        return config_json(self)
 
 
 def fit_prior(cfg: FitPriorConfig) -> dict:

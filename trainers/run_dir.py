@@ -68,9 +68,13 @@ class TrainingOptions:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
     def to_json(self) -> dict:
-        """The options as JSON values (paths as strings, tuples as lists), so that they
-        compare equal to what ``json.loads`` gives back."""
-        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+        return config_json(self)
+
+
+def config_json(cfg) -> dict:
+    """A config dataclass as JSON values (paths as strings, tuples as lists), so that it
+    compares equal to what ``json.loads`` gives back from its saved file."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
 #: the learning-rate schedules of :class:`TrainingOptions`
@@ -212,23 +216,23 @@ class RunDir:
         optimizer: torch.optim.Optimizer,
         generator: torch.Generator,
         loss_fn,
+        options: TrainingOptions,
         *,
-        steps: int,
-        checkpoint_every: int,
         desc: str,
         progress: bool = True,
-        lr_schedule: str = "constant",
     ) -> None:
         """Resume from the last checkpoint, then take optimiser steps on ``loss_fn()`` (a
-        scalar loss of a batch it draws with ``generator``) up to ``steps``, with a progress
-        bar and a checkpoint every ``checkpoint_every`` steps and at the end. The learning
-        rate of each step is the optimiser's first one times :func:`lr_factor`. The model
-        is in train mode meanwhile and left in eval mode."""
+        scalar loss of a batch it draws with ``generator``) up to ``options.steps``, with a
+        progress bar and a checkpoint every ``options.checkpoint_every`` steps and at the
+        end. The learning rate of each step is the optimiser's first one times
+        :func:`lr_factor` of ``options.lr_schedule``. The model is in train mode meanwhile
+        and left in eval mode."""
+        steps, checkpoint_every = options.steps, options.checkpoint_every
         step = self.resume(model, optimizer, generator)
         bar = tqdm(total=steps, initial=step, desc=desc, disable=not progress)
         model.train()
         while step < steps:
-            set_lr(optimizer, lr_schedule, step, steps)
+            set_lr(optimizer, options.lr_schedule, step, steps)
             loss = loss_fn()
             optimizer.zero_grad()
             loss.backward()

@@ -323,17 +323,7 @@ def train_value(cfg: TrainValueConfig, *, progress: bool = True) -> dict:
             loss = torch.nn.functional.mse_loss(torch.sigmoid(logits), y_train[batch])  # eq. 7
         return loss
 
-    run.fit(
-        model,
-        optim,
-        g,
-        loss_fn,
-        steps=cfg.steps,
-        checkpoint_every=cfg.checkpoint_every,
-        desc="train value",
-        progress=progress,
-        lr_schedule=cfg.lr_schedule,
-    )
+    run.fit(model, optim, g, loss_fn, cfg, desc="train value", progress=progress)
     with torch.no_grad():
         pred = torch.cat([torch.sigmoid(model.logits(c)) for c in x_val.split(1024)]).squeeze(-1)
     metrics = {

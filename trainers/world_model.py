@@ -291,17 +291,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     if cfg.unroll > 1:
         loss_fn = _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, g)
 
-    run.fit(
-        ens,
-        optim,
-        g,
-        loss_fn,
-        steps=cfg.steps,
-        checkpoint_every=cfg.checkpoint_every,
-        desc="train world model",
-        progress=progress,
-        lr_schedule=cfg.lr_schedule,
-    )
+    run.fit(ens, optim, g, loss_fn, cfg, desc="train world model", progress=progress)
     val = torch.isin(episode, held)
 
     def errors(rows: torch.Tensor) -> dict:

@@ -44,27 +44,31 @@ WORLD_FRAME = "world"
 STEP_NS = 12_500_000  # Meta-World's 80 Hz control step
 GAP_NS = 500_000_000
 
-_STEP_SCHEMA = {
-    "type": "object",
-    "title": "vlar.Step",
-    "properties": {
-        "episode": {"type": "string"},
-        "task": {"type": "string"},
-        "episode_index": {"type": "integer"},
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+_MAYBE_NUMBER = {"type": ["number", "null"]}
+_JSON_TYPES = {torch.bool: "boolean", torch.int64: "integer", torch.float64: "number"}
+
+
+def _record(title: str, properties: dict) -> dict:
+    """The JSON schema of a record ``title``: it names its episode, then ``properties``."""
+    names = {"episode": {"type": "string"}, "task": {"type": "string"}}
+    names["episode_index"] = {"type": "integer"}
+    return {"type": "object", "title": title, "properties": {**names, **properties}}
+
+
+_STEP_SCHEMA = _record(
+    "vlar.Step",
+    {
         "step": {"type": "integer"},
-        "state": {"type": "array", "items": {"type": "number"}},
-        "action": {"type": "array", "items": {"type": "number"}},
+        "state": _NUMBERS,
+        "action": _NUMBERS,
         "reward": {"type": "number"},
         "success": {"type": "boolean"},
     },
-}
-_EPISODE_SCHEMA = {
-    "type": "object",
-    "title": "vlar.EpisodeSummary",
-    "properties": {
-        "episode": {"type": "string"},
-        "task": {"type": "string"},
-        "episode_index": {"type": "integer"},
+)
+_EPISODE_SCHEMA = _record(
+    "vlar.EpisodeSummary",
+    {
         "episode_seed": {"type": "integer"},
         "success": {"type": "boolean"},
         "length": {"type": "integer"},
@@ -72,21 +76,14 @@ _EPISODE_SCHEMA = {
         "first_success_step": {"type": ["integer", "null"]},
         "policy": {"type": "string"},
     },
-}
-_NUMBERS = {"type": "array", "items": {"type": "number"}}
-_MAYBE_NUMBER = {"type": ["number", "null"]}
-_JSON_TYPES = {torch.bool: "boolean", torch.int64: "integer", torch.float64: "number"}
+)
 # the root and child numbers of a search record, named by SearchStats' fields
 _ROOT = {f.record: {"type": _JSON_TYPES[f.dtype]} for f in ROOT_FIELDS}
 # (one number per child)
 _CHILD = {f.record: _MAYBE_NUMBER for f in CHILD_FIELDS if f.name != "child_action"}
-_SEARCH_SCHEMA = {
-    "type": "object",
-    "title": "vlar.Search",
-    "properties": {
-        "episode": {"type": "string"},
-        "task": {"type": "string"},
-        "episode_index": {"type": "integer"},
+_SEARCH_SCHEMA = _record(
+    "vlar.Search",
+    {
         "step": {"type": "integer"},
         "decision": {"type": ["integer", "null"]},
         "vla_action": _NUMBERS,
@@ -105,7 +102,7 @@ _SEARCH_SCHEMA = {
             },
         },
     },
-}
+)
 #: how each topic's channel is registered: ("json", JSON schema) or ("protobuf", message)
 _TOPICS = {
     CAMERA_TOPIC: ("protobuf", CompressedImage),
