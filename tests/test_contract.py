@@ -244,10 +244,8 @@ def test_the_reasoner_runs_each_planner_through_the_contract():
 PENDING_SPLITS: set[str] = {
     "vlar_torchrl/search/imagine.py:imagine",
     "vlar_torchrl/cli.py:_main",
-    "trainers/world_model.py:train_world_model",
     "vlar_torchrl/world_models/kstep.py:kstep_errors",
     "trainers/collect.py:collect",
-    "vlar_torchrl/policies/lerobot_policy.py:__init__",
 }
 #: a function holds one step of one concept: longer ones hide several
 MAX_FUNCTION_LINES = 80

@@ -220,16 +220,12 @@ def _step_sampler(cfg: TrainWorldModelConfig, cols: dict, t_train, g, shape: tup
     )
 
 
-def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
-    """Train (or resume) the world model; returns held-out errors, times and the folder."""
-    cfg.validate()
-    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
-    t0 = time.perf_counter()
+def _read(cfg: TrainWorldModelConfig):
+    """The data's columns, and the model config (with its tasks) and each row's task index
+    (``None``: a task-blind model), checked against the data's shapes."""
     cols = read_columns(cfg.data, ["observation.state", "action", "next.success"])
     state, action = cols["observation.state"], cols["action"]
-    success, episode = cols["next.success"].reshape(-1) > 0.5, cols["episode_index"]
-    mc = cfg.model
-    task = None
+    mc, task = cfg.model, None
     if cfg.per_task:
         mc, task = _with_tasks(mc, cols)
     if state.shape[1] != mc.state_dim or action.shape[1] != mc.action_dim:
@@ -238,16 +234,19 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             f"values; the model expects {mc.state_dim} and {mc.action_dim} (--model.state-dim, "
             "--model.action-dim)"
         )
-    h = mc.chunk_size or 1
-    held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
-    train_rows = ~torch.isin(episode, held)
-    t, has_next = _labelled_steps(episode, h)
+    return cols, mc, task
+
+
+def _training_steps(cols: dict, train_rows, h: int):
+    """The training steps ``t``, whether each has a next state, their H actions, whether a
+    success falls among their H frames, and their state deltas (0 where no next state)."""
+    state, action = cols["observation.state"], cols["action"]
+    success = cols["next.success"].reshape(-1) > 0.5
+    t, has_next = _labelled_steps(cols["episode_index"], h)
     keep = train_rows[t]
     t_train, has_next = t[keep], has_next[keep]
     a_train = torch.stack([action[t_train + i] for i in range(h)], 1)
-    # success of the step: any success among the H frames the chunk runs through
     hit = torch.stack([success[t_train + i] for i in range(h)], 1).any(1).float()
-    # the state delta where the next state is in the episode (0 and masked out elsewhere)
     nxt = torch.where(has_next, t_train + h, t_train)
     delta = state[nxt] - state[t_train]
     if not bool(has_next.any()):
@@ -255,29 +254,17 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             f"no training episode has {h + 1} frames: nothing to learn the dynamics from "
             "(collect longer episodes, or lower --model.chunk-size)"
         )
+    return t_train, has_next, a_train, hit, delta
 
-    torch.manual_seed(cfg.seed)
-    model = StateEnsembleWorldModel(mc)
-    ens = model.ensemble
-    inputs = ens.inputs(
-        state[t_train],
-        a_train,
-        None if task is None else task[t_train],
-    )
-    ens.input_mean.copy_(inputs.mean(0))
-    ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
-    ens.delta_mean.copy_(delta[has_next].mean(0))
-    ens.delta_std.copy_(delta[has_next].std(0).clamp_min(1e-6))
+
+def _one_step_loss(ens, inputs, delta, has_next, hit, draw, success_weight: float):
+    """The one-step loss of a bootstrap batch per member (``draw()``: ``[E, batch]`` rows):
+    the normalised state delta where the next state is known, plus the success BCE."""
     target = (delta - ens.delta_mean) / ens.delta_std
     weight = has_next.float()
-    optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
-    g = torch.Generator().manual_seed(cfg.seed + 1)
-    pos_weight = torch.tensor(cfg.success_weight)
+    pos_weight = torch.tensor(success_weight)
 
-    draw = _step_sampler(cfg, cols, t_train, g, (mc.members, cfg.batch_size))
-
-    def one_step_loss():
-        # one bootstrap batch per member: [E, batch]
+    def loss_fn():
         idx = draw()
         delta_pred, logit = ens.member_outputs(inputs[idx])
         w = weight[idx]
@@ -287,11 +274,13 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             logit, hit[idx], pos_weight=pos_weight
         )
 
-    loss_fn = one_step_loss
-    if cfg.unroll > 1:
-        loss_fn = _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, g)
+    return loss_fn
 
-    run.fit(ens, optim, g, loss_fn, cfg, desc="train world model", progress=progress)
+
+def _held_out_errors(model, cols: dict, task, held, roots: list) -> dict:
+    """The 1- and 5-step errors on the held-out episodes (and copying's), and, with several
+    datasets, on each one's held-out episodes alone (demos vs failures)."""
+    state, action, episode = cols["observation.state"], cols["action"], cols["episode_index"]
     val = torch.isin(episode, held)
 
     def errors(rows: torch.Tensor) -> dict:
@@ -306,23 +295,59 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
             "val_mse_5_copy_last": c5,
         }
 
+    out = {"all": errors(val)}
+    if len(roots) > 1:
+        source = cols["dataset_index"]
+        out["by_data"] = {
+            str(root): errors(val & (source == i))
+            for i, root in enumerate(roots)
+            if bool((val & (source == i)).any())
+        }
+    return out
+
+
+def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> dict:
+    """Train (or resume) the world model; returns held-out errors, times and the folder."""
+    cfg.validate()
+    run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
+    t0 = time.perf_counter()
+    cols, mc, task = _read(cfg)
+    state, action, episode = cols["observation.state"], cols["action"], cols["episode_index"]
+    h = mc.chunk_size or 1
+    held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
+    train_rows = ~torch.isin(episode, held)
+    t_train, has_next, a_train, hit, delta = _training_steps(cols, train_rows, h)
+
+    torch.manual_seed(cfg.seed)
+    model = StateEnsembleWorldModel(mc)
+    ens = model.ensemble
+    inputs = ens.inputs(state[t_train], a_train, None if task is None else task[t_train])
+    ens.input_mean.copy_(inputs.mean(0))
+    ens.input_std.copy_(inputs.std(0).clamp_min(1e-6))
+    ens.delta_mean.copy_(delta[has_next].mean(0))
+    ens.delta_std.copy_(delta[has_next].std(0).clamp_min(1e-6))
+    optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    draw = _step_sampler(cfg, cols, t_train, g, (mc.members, cfg.batch_size))
+    loss_fn = _one_step_loss(ens, inputs, delta, has_next, hit, draw, cfg.success_weight)
+    if cfg.unroll > 1:
+        success = cols["next.success"].reshape(-1) > 0.5
+        loss_fn = _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, g)
+    run.fit(ens, optim, g, loss_fn, cfg, desc="train world model", progress=progress)
+
+    roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
+    errors = _held_out_errors(model, cols, task, held, roots)
     metrics = {
-        **errors(val),
+        **errors["all"],
         "train_transitions": int(has_next.sum()),
         "train_success_labels": int(t_train.shape[0]),
         "train_successes": int(hit.sum()),
         "val_episodes": int(held.numel()),
         "seconds": time.perf_counter() - t0,
     }
-    roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
     # what each dataset held: a later run tells a dataset grown since from this one
     metrics["episodes_by_data"] = {str(root): dataset_episodes(root) for root in roots}
-    if len(roots) > 1:  # each dataset's held-out episodes alone (demos vs failures)
-        source = cols["dataset_index"]
-        metrics["val_by_data"] = {
-            str(root): errors(val & (source == i))
-            for i, root in enumerate(roots)
-            if bool((val & (source == i)).any())
-        }
+    if "by_data" in errors:
+        metrics["val_by_data"] = errors["by_data"]
     model.save_pretrained(run.partial, extra={"metrics": metrics})
     return {"out": str(run.finish()), **metrics}

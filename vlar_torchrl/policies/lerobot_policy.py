@@ -102,6 +102,52 @@ STATELESS_CHUNK_TYPES = frozenset(
 _NOISE_SALT = 0x1E5B07
 
 
+def _check_supported(cfg, name: str) -> None:
+    """Refuse a policy whose chunks depend on state that one batch shares."""
+    if cfg.type != "diffusion" and cfg.type not in STATELESS_CHUNK_TYPES:
+        raise ValueError(
+            f"{name} is a {cfg.type!r} policy, whose chunk prediction reads an internal "
+            "history filled by select_action; LeRobotPolicy runs 'diffusion' and the "
+            f"stateless chunk predictors ({', '.join(sorted(STATELESS_CHUNK_TYPES))})"
+        )
+    if getattr(cfg, "temporal_ensemble_coeff", None) is not None:
+        raise ValueError(
+            f"{name} uses ACT's temporal ensembling (temporal_ensemble_coeff="
+            f"{cfg.temporal_ensemble_coeff}), whose ensembler is shared by the whole batch; "
+            "retrain or edit config.json with temporal_ensemble_coeff null"
+        )
+
+
+def _checked_inputs(features: dict, inputs: Mapping[str, NestedKey], name: str) -> dict:
+    """``inputs`` as a dict, refused unless it maps exactly the policy's input features."""
+    inputs = dict(inputs)
+    unknown = sorted(set(inputs) - set(features))
+    unmapped = sorted(set(features) - set(inputs))
+    if unknown or unmapped:
+        raise ValueError(
+            f"{name} reads the features {sorted(features)}; "
+            + (f"no tensordict key is given for {unmapped}" if unmapped else "")
+            + ("; " if unknown and unmapped else "")
+            + (f"{unknown} are not among them" if unknown else "")
+            + " (map each feature to a key with inputs={feature: key})"
+        )
+    return inputs
+
+
+def _action_steps(cfg, n_action_steps: int | None, n_obs_steps: int, name: str) -> int:
+    """K, the actions executed per chunk (default: the policy's), checked against what one
+    prediction holds."""
+    k = int(n_action_steps if n_action_steps is not None else getattr(cfg, "n_action_steps", 1))
+    if cfg.type == "diffusion":
+        limit, what = cfg.horizon - n_obs_steps + 1, "horizon - n_obs_steps + 1"
+    else:
+        limit = int(getattr(cfg, "chunk_size", None) or getattr(cfg, "n_action_steps", k))
+        what = "chunk_size"
+    if not 1 <= k <= limit:
+        raise ValueError(f"n_action_steps={k} is out of range for {name}: 1 to {what} = {limit}")
+    return k
+
+
 class LeRobotPolicy(TensorDictModuleBase):
     """A LeRobot policy on TorchRL VLA keys, with one action queue per env.
 
@@ -170,43 +216,12 @@ class LeRobotPolicy(TensorDictModuleBase):
         self.postprocessor = postprocessor
         self.name = name
         self.type = cfg.type
-        if self.type != "diffusion" and self.type not in STATELESS_CHUNK_TYPES:
-            raise ValueError(
-                f"{name} is a {self.type!r} policy, whose chunk prediction reads an internal "
-                "history filled by select_action; LeRobotPolicy runs 'diffusion' and the "
-                f"stateless chunk predictors ({', '.join(sorted(STATELESS_CHUNK_TYPES))})"
-            )
-        if getattr(cfg, "temporal_ensemble_coeff", None) is not None:
-            raise ValueError(
-                f"{name} uses ACT's temporal ensembling (temporal_ensemble_coeff="
-                f"{cfg.temporal_ensemble_coeff}), whose ensembler is shared by the whole batch; "
-                "retrain or edit config.json with temporal_ensemble_coeff null"
-            )
+        _check_supported(cfg, name)
         self.features = dict(cfg.input_features)
-        inputs = dict(inputs)
-        unknown = sorted(set(inputs) - set(self.features))
-        unmapped = sorted(set(self.features) - set(inputs))
-        if unknown or unmapped:
-            raise ValueError(
-                f"{name} reads the features {sorted(self.features)}; "
-                + (f"no tensordict key is given for {unmapped}" if unmapped else "")
-                + ("; " if unknown and unmapped else "")
-                + (f"{unknown} are not among them" if unknown else "")
-                + " (map each feature to a key with inputs={feature: key})"
-            )
-        self.inputs = inputs
+        self.inputs = inputs = _checked_inputs(self.features, inputs, name)
         self.n_obs_steps = int(getattr(cfg, "n_obs_steps", 1) or 1)
         self.action_dim = int(cfg.output_features["action"].shape[0])
-        k = int(n_action_steps if n_action_steps is not None else getattr(cfg, "n_action_steps", 1))
-        if self.type == "diffusion":
-            limit, what = cfg.horizon - self.n_obs_steps + 1, "horizon - n_obs_steps + 1"
-        else:
-            limit = int(getattr(cfg, "chunk_size", None) or getattr(cfg, "n_action_steps", k))
-            what = "chunk_size"
-        if not 1 <= k <= limit:
-            raise ValueError(
-                f"n_action_steps={k} is out of range for {name}: 1 to {what} = {limit}"
-            )
+        k = _action_steps(cfg, n_action_steps, self.n_obs_steps, name)
         # LeRobot's own select_action then executes the same K (and checks use it)
         cfg.n_action_steps = k
         policy.reset()
