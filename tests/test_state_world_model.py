@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-from pathlib import Path
-
 import pytest
 import torch
 from interrupted_training import interrupted_after
@@ -15,7 +12,6 @@ from vlar_torchrl.trainers.collect import CollectConfig, collect
 from vlar_torchrl.trainers.world_model import (
     TrainWorldModelConfig,
     _labelled_steps,
-    _step_sampler,
     train_world_model,
 )
 
@@ -93,67 +89,6 @@ def test_min_success_rule_takes_the_least_confident_member():
     assert bool((p_min <= p_mean + 1e-7).all()) and bool((p_min < p_mean - 1e-4).any())
     with pytest.raises(ValueError, match="success_rule"):
         StateEnsembleConfig(success_rule="max").validate()
-
-
-def test_weighted_successes_raise_the_success_heads_recall(demos, tmp_path):
-    from vlar_torchrl.data import read_columns
-
-    cols = read_columns(demos, ["observation.state", "action", "next.success"])
-    hit = cols["next.success"].reshape(-1) > 0.5
-    assert 0 < int(hit.sum()) < hit.numel() // 5  # successes are a few steps of each episode
-
-    def p_success(weight):
-        out = tmp_path / f"w{weight}"
-        cfg = TrainWorldModelConfig(
-            data=(demos,), out=out, steps=200, per_task=False, success_weight=weight
-        )
-        train_world_model(cfg, progress=False)
-        ens = StateEnsembleWorldModel.from_pretrained(out).ensemble
-        with torch.no_grad():
-            _, _, p = ens(cols["observation.state"][hit], cols["action"][hit][:, None])
-        return float(p.mean())
-
-    assert p_success(10.0) > p_success(1.0) + 0.1
-    with pytest.raises(ValueError, match="success_weight must be > 0"):
-        TrainWorldModelConfig(data=(demos,), success_weight=0.0).validate()
-
-
-def test_dataset_weights_draw_each_folder_by_its_weight_not_its_size():
-    # 900 training steps of folder 0 (the demonstrations, say), 100 of folder 1
-    cols = {"dataset_index": torch.cat([torch.zeros(900), torch.ones(100)]).long()}
-    t_train = torch.arange(1000)
-
-    def draws(weights, seed=0):
-        cfg = TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=weights)
-        cfg.validate()
-        g = torch.Generator().manual_seed(seed)
-        return _step_sampler(cfg, cols, t_train, g, (5, 4000))()
-
-    uniform, equal, only = draws(()), draws((1.0, 1.0)), draws((0.0, 2.0))
-    for idx in (uniform, equal, only):
-        assert idx.shape == (5, 4000) and int(idx.min()) >= 0 and int(idx.max()) < 1000
-    share = lambda idx: float((idx >= 900).float().mean())  # noqa: E731
-    assert abs(share(uniform) - 0.1) < 0.02  # by size
-    assert abs(share(equal) - 0.5) < 0.03  # by weight
-    assert share(only) == 1.0
-    assert len(torch.unique(equal[equal >= 900])) == 100  # every step of the folder drawn
-    assert torch.equal(draws((1.0, 1.0)), equal) and not torch.equal(draws((1.0, 1.0), 1), equal)
-    for weights, match in [
-        ((1.0,), "2 data folders"),
-        ((1.0, -1.0), ">= 0"),
-        ((0.0, 0.0), "not all 0"),
-        ((1.0, float("nan")), "finite"),
-    ]:
-        with pytest.raises(ValueError, match=match):
-            TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=weights).validate()
-    with pytest.raises(ValueError, match="unroll 1"):
-        TrainWorldModelConfig(
-            data=(Path("a"), Path("b")), dataset_weights=(1.0, 1.0), unroll=2
-        ).validate()
-    cfg = TrainWorldModelConfig(data=(Path("a"), Path("b")), dataset_weights=(1.0, 1.0))
-    empty = {"dataset_index": torch.zeros(1000).long()}
-    with pytest.raises(ValueError, match=r"\['b'\], which hold no training step"):
-        _step_sampler(cfg, empty, t_train, torch.Generator(), (2, 3))
 
 
 def test_chunked_model_and_bad_input(demos, tmp_path):
@@ -255,56 +190,21 @@ def test_reasoner_runs_on_learned_world_model_and_value(demos, tmp_path):
     assert torch.isfinite(td["action"]).all()
 
 
-def test_unrolled_training_is_seeded_beats_copying_and_refuses_bad_options(demos, tmp_path):
-    def run(out, unroll):
-        cfg = TrainWorldModelConfig(
-            data=(demos,), out=tmp_path / out, steps=300, per_task=False, unroll=unroll
-        )
-        return train_world_model(cfg, progress=False)
-
-    unrolled = run("u", 4)
-    assert unrolled["val_mse_5"] < unrolled["val_mse_5_copy_last"]
-    assert run("u2", 4)["val_mse_5"] == unrolled["val_mse_5"]  # seeded
-    assert run("one", 1)["val_mse_5"] != unrolled["val_mse_5"]  # another loss
-    with pytest.raises(ValueError, match="unroll must be >= 1"):
-        TrainWorldModelConfig(data=(demos,), unroll=0).validate()
-    with pytest.raises(ValueError, match="chunk_size"):
-        TrainWorldModelConfig(
-            data=(demos,), unroll=2, model=StateEnsembleConfig(chunk_size=3)
-        ).validate()
-    with pytest.raises(ValueError, match="lower --unroll"):
-        run("long", 1000)  # the demos' episodes are at most 200 steps
-    assert not (tmp_path / "long").exists()
-
-
-def test_cosine_schedule_resumes_to_the_same_weights(demos, tmp_path):
+def test_an_interrupted_run_resumes_to_the_same_weights(demos, tmp_path):
     from safetensors.torch import load_file
-    from vlar_torchrl.trainers import run_dir
 
     def cfg(out):
         return TrainWorldModelConfig(
-            data=(demos,),
-            out=tmp_path / out,
-            steps=60,
-            checkpoint_every=20,
-            per_task=False,
-            lr_schedule="cosine",
+            data=(demos,), out=tmp_path / out, steps=60, checkpoint_every=20, per_task=False
         )
 
     train_world_model(cfg("whole"), progress=False)
-    constant = tmp_path / "constant"
-    train_world_model(replace(cfg("constant"), lr_schedule="constant"), progress=False)
     with interrupted_after(47):  # after the checkpoint at step 40
         train_world_model(cfg("cut"), progress=False)
     train_world_model(cfg("cut"), progress=False)
     whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
     cut = load_file(str(tmp_path / "cut" / "model.safetensors"))
-    other = load_file(str(constant / "model.safetensors"))
     assert all(torch.equal(whole[k], cut[k]) for k in whole)
-    assert not all(torch.equal(whole[k], other[k]) for k in whole)  # the schedule acts
-    assert [run_dir.lr_factor("cosine", s, 4) for s in (0, 2)] == [1.0, 0.5]
-    with pytest.raises(ValueError, match="lr_schedule must be one of"):
-        replace(cfg("x"), lr_schedule="linear").validate()
 
 
 def test_a_model_saved_with_a_removed_option_loads_at_its_kept_value_only(tmp_path):

@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import torch
 from tqdm.auto import tqdm
@@ -43,9 +41,6 @@ class TrainingOptions:
         val_fraction: share of the episodes held out.
         checkpoint_every: steps between checkpoints.
         seed: seeds the split, the initialisation and the batches.
-        lr_schedule: ``"constant"`` (``lr`` throughout) or ``"cosine"`` (``lr`` decayed to
-            0 along a half cosine over ``steps``: the regressions of a world model end
-            more precise, BENCHMARKS.md section 5).
     """
 
     steps: int = 3000
@@ -54,7 +49,6 @@ class TrainingOptions:
     val_fraction: float = 0.2
     checkpoint_every: int = 500
     seed: int = 0
-    lr_schedule: Literal["constant", "cosine"] = "constant"
 
     def validate_training(self) -> None:
         if not 0.0 < self.val_fraction < 1.0:
@@ -64,8 +58,6 @@ class TrainingOptions:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
     def to_json(self) -> dict:
         return config_json(self)
@@ -75,39 +67,6 @@ def config_json(cfg) -> dict:
     """A config dataclass as JSON values (paths as strings, tuples as lists), so that it
     compares equal to what ``json.loads`` gives back from its saved file."""
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-
-
-#: the learning-rate schedules of :class:`TrainingOptions`
-LR_SCHEDULES = ("constant", "cosine")
-
-
-def lr_factor(schedule: str, step: int, steps: int) -> float:
-    """The factor on the base learning rate at optimiser step ``step`` (0-based) of
-    ``steps``: 1 for ``"constant"``, ``(1 + cos(pi * step / steps)) / 2`` for ``"cosine"``.
-
-    A pure function of the step, so a resumed run continues the schedule exactly without
-    a scheduler's state in the checkpoint (``torch.optim.lr_scheduler`` would need its own
-    saved and restored beside the optimiser's).
-
-    Example:
-        >>> [round(lr_factor("cosine", s, 4), 3) for s in range(4)]
-        [1.0, 0.854, 0.5, 0.146]
-    """
-    if schedule == "constant":
-        return 1.0
-    if schedule == "cosine":
-        return 0.5 * (1.0 + math.cos(math.pi * step / steps))
-    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
-
-
-def set_lr(optimizer: torch.optim.Optimizer, schedule: str, step: int, steps: int) -> None:
-    """Sets each parameter group's rate for optimiser step ``step``: its first rate
-    (``"initial_lr"``, stored in the group, so in the optimiser's checkpoint, as
-    ``torch.optim.lr_scheduler`` does) times :func:`lr_factor`."""
-    factor = lr_factor(schedule, step, steps)
-    for group in optimizer.param_groups:
-        group.setdefault("initial_lr", group["lr"])
-        group["lr"] = group["initial_lr"] * factor
 
 
 def held_out_episodes(
@@ -224,15 +183,12 @@ class RunDir:
         """Resume from the last checkpoint, then take optimiser steps on ``loss_fn()`` (a
         scalar loss of a batch it draws with ``generator``) up to ``options.steps``, with a
         progress bar and a checkpoint every ``options.checkpoint_every`` steps and at the
-        end. The learning rate of each step is the optimiser's first one times
-        :func:`lr_factor` of ``options.lr_schedule``. The model is in train mode meanwhile
-        and left in eval mode."""
+        end. The model is in train mode meanwhile and left in eval mode."""
         steps, checkpoint_every = options.steps, options.checkpoint_every
         step = self.resume(model, optimizer, generator)
         bar = tqdm(total=steps, initial=step, desc=desc, disable=not progress)
         model.train()
         while step < steps:
-            set_lr(optimizer, options.lr_schedule, step, steps)
             loss = loss_fn()
             optimizer.zero_grad()
             loss.backward()

@@ -18,7 +18,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -52,22 +51,6 @@ class TrainWorldModelConfig(TrainingOptions):
             little where the search uses it (24-step error 0.158 -> 0.148 of copying's,
             recall of success 0.48 -> 0.57) and broke fewer layouts in the search (10 ->
             6 of 80; BENCHMARKS.md, section 5). ``False``: a task-blind model.
-        success_weight: weight of a successful step in the success loss (BCE's
-            ``pos_weight``): successes are a few percent of the steps, and the head
-            learns to say "no" where the search needs it to see the goal. 1: unweighted.
-        unroll: K, steps each member is rolled out on its own predictions in the loss:
-            from a training state, the K recorded actions are fed in turn, and the state
-            error (in units of the delta's std) and the success loss of every step are
-            averaged, so the model learns to keep its errors from compounding over the
-            search's ``H + R`` steps. 1 (the default): one-step targets. Starts need K
-            more steps in their episode; ``model.chunk_size`` must be unset.
-        dataset_weights: one weight per ``data`` folder: a training step is drawn from
-            folder ``i`` with probability ``w_i / sum(w)``, whatever its size (the
-            demonstrations hold most of the steps, the base's failures, where the search
-            needs the model, a few percent). Empty (the default): every training step
-            equally likely, i.e. each folder in proportion to its steps. Around ACT, the
-            six folders of BENCHMARKS.md section 1 (session 15) weighted equally changed
-            the development layouts' 20 fixed / 1 broken to 21 / 0: not the pipeline's.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
@@ -75,36 +58,10 @@ class TrainWorldModelConfig(TrainingOptions):
     model: StateEnsembleConfig = field(default_factory=StateEnsembleConfig)
     steps: int = 5000
     per_task: bool = True
-    success_weight: float = 1.0
-    unroll: int = 1
-    dataset_weights: tuple[float, ...] = ()
 
     def validate(self) -> None:
         self.model.validate()
         self.validate_training()
-        if not self.success_weight > 0:
-            raise ValueError(f"success_weight must be > 0, got {self.success_weight}")
-        if self.unroll < 1:
-            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
-        weights = tuple(self.dataset_weights)
-        if weights:
-            folders = 1 if isinstance(self.data, (str, Path)) else len(self.data)
-            if len(weights) != folders:
-                raise ValueError(
-                    f"dataset_weights has {len(weights)} weights for {folders} data folders: "
-                    "give one per --data folder, in the same order"
-                )
-            if not all(math.isfinite(w) and w >= 0 for w in weights) or not sum(weights) > 0:
-                raise ValueError(
-                    f"dataset_weights must be finite numbers >= 0, not all 0, got {weights}"
-                )
-            if self.unroll > 1:
-                raise ValueError("dataset_weights draws one-step targets: use it with unroll 1")
-        if self.unroll > 1 and self.model.chunk_size is not None:
-            raise ValueError(
-                "unroll > 1 rolls a one-action model out over recorded actions; a chunked "
-                f"model (model.chunk_size={self.model.chunk_size}) needs unroll 1"
-            )
 
 
 def _transitions(state, action, episode, horizon: int):
@@ -145,43 +102,6 @@ def rollout_errors(
     return float(((s - target) ** 2).mean()), float(((state[t] - target) ** 2).mean())
 
 
-def _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, generator):
-    """The loss of ``cfg.unroll`` steps of each member on its own predictions (see
-    :class:`TrainWorldModelConfig`), as a function drawing its bootstrap batches."""
-    k = cfg.unroll
-    starts, _ = _transitions(state, action, episode, k)
-    starts = starts[train_rows[starts]]
-    if starts.numel() == 0:
-        raise ValueError(
-            f"no training episode has {k + 1} frames: nothing to unroll {k} steps on "
-            "(lower --unroll, or collect longer episodes)"
-        )
-    pos_weight = torch.tensor(cfg.success_weight)
-    members = ens.config.members
-
-    def loss_fn():
-        t = starts[torch.randint(0, starts.numel(), (members, cfg.batch_size), generator=generator)]
-        s = state[t]  # [E, batch, S]: each member follows its own rollout
-        rows = t.reshape(-1)
-        row_task = None if task is None else task[rows]
-        total = 0.0
-        for i in range(k):
-            x = ens.inputs(s.reshape(rows.numel(), -1), action[rows + i], row_task)
-            delta, logit = ens.member_outputs(x.reshape(*t.shape, -1))
-            s = s + delta * ens.delta_std + ens.delta_mean
-            error = ((s - state[t + i + 1]) / ens.delta_std) ** 2
-            total = (
-                total
-                + error.mean()
-                + torch.nn.functional.binary_cross_entropy_with_logits(
-                    logit, success[t + i].float(), pos_weight=pos_weight
-                )
-            )
-        return total / k
-
-    return loss_fn
-
-
 def _with_tasks(mc: StateEnsembleConfig, cols: dict):
     """The model config conditioned on the data's tasks, and each row's index in them."""
     names = list(cols["tasks"])
@@ -194,30 +114,6 @@ def _with_tasks(mc: StateEnsembleConfig, cols: dict):
         )
     index = torch.tensor([tasks.index(name) for name in names], dtype=torch.long)
     return replace(mc, tasks=tasks), index[cols["task_index"].long().reshape(-1)]
-
-
-def _step_sampler(cfg: TrainWorldModelConfig, cols: dict, t_train, g, shape: tuple):
-    """A function drawing ``shape`` indices into the training steps ``t_train``: uniform,
-    or by ``cfg.dataset_weights`` (each folder's weight spread over its own steps)."""
-    n = t_train.shape[0]
-    if not cfg.dataset_weights:
-        return lambda: torch.randint(0, n, shape, generator=g)
-    source = cols["dataset_index"].reshape(-1)[t_train].long()
-    weights = torch.tensor(cfg.dataset_weights, dtype=torch.float64)
-    counts = torch.bincount(source, minlength=weights.numel()).double()
-    roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)
-    empty = [str(roots[i]) for i in range(weights.numel()) if counts[i] == 0 and weights[i] > 0]
-    if empty:
-        raise ValueError(
-            f"dataset_weights gives weight to {empty}, which hold no training step (every "
-            "episode held out, or too short): give it weight 0 or add episodes"
-        )
-    # inverse-CDF draws: torch.multinomial over 1e5 rows would rebuild its table every step
-    cdf = torch.cumsum(weights[source] / counts[source], 0)
-    cdf = cdf / cdf[-1]
-    return lambda: torch.searchsorted(cdf, torch.rand(shape, generator=g, dtype=cdf.dtype)).clamp(
-        max=n - 1
-    )
 
 
 def _read(cfg: TrainWorldModelConfig):
@@ -257,15 +153,18 @@ def _training_steps(cols: dict, train_rows, h: int):
     return t_train, has_next, a_train, hit, delta
 
 
-def _one_step_loss(ens, inputs, delta, has_next, hit, draw, success_weight: float):
-    """The one-step loss of a bootstrap batch per member (``draw()``: ``[E, batch]`` rows):
-    the normalised state delta where the next state is known, plus the success BCE."""
+def _one_step_loss(ens, inputs, delta, has_next, hit, g, batch_size: int):
+    """The one-step loss of a bootstrap batch per member (``[E, batch]`` rows drawn with
+    ``g``): the normalised state delta where the next state is known, plus the success
+    BCE."""
     target = (delta - ens.delta_mean) / ens.delta_std
     weight = has_next.float()
-    pos_weight = torch.tensor(success_weight)
+    # an explicit pos_weight of 1 keeps BCE's weighted path: the models stay bit for bit
+    pos_weight = torch.tensor(1.0)
+    shape = (ens.config.members, batch_size)
 
     def loss_fn():
-        idx = draw()
+        idx = torch.randint(0, inputs.shape[0], shape, generator=g)
         delta_pred, logit = ens.member_outputs(inputs[idx])
         w = weight[idx]
         squared = ((delta_pred - target[idx]) ** 2).mean(-1)
@@ -312,7 +211,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     run = RunDir.for_config(cfg, RUN_CONFIG, data=cfg.data)
     t0 = time.perf_counter()
     cols, mc, task = _read(cfg)
-    state, action, episode = cols["observation.state"], cols["action"], cols["episode_index"]
+    state, episode = cols["observation.state"], cols["episode_index"]
     h = mc.chunk_size or 1
     held = held_out_episodes(episode, cfg.val_fraction, torch.Generator().manual_seed(cfg.seed))
     train_rows = ~torch.isin(episode, held)
@@ -328,11 +227,7 @@ def train_world_model(cfg: TrainWorldModelConfig, *, progress: bool = True) -> d
     ens.delta_std.copy_(delta[has_next].std(0).clamp_min(1e-6))
     optim = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed + 1)
-    draw = _step_sampler(cfg, cols, t_train, g, (mc.members, cfg.batch_size))
-    loss_fn = _one_step_loss(ens, inputs, delta, has_next, hit, draw, cfg.success_weight)
-    if cfg.unroll > 1:
-        success = cols["next.success"].reshape(-1) > 0.5
-        loss_fn = _unrolled_loss(ens, state, action, success, task, train_rows, episode, cfg, g)
+    loss_fn = _one_step_loss(ens, inputs, delta, has_next, hit, g, cfg.batch_size)
     run.fit(ens, optim, g, loss_fn, cfg, desc="train world model", progress=progress)
 
     roots = [cfg.data] if isinstance(cfg.data, (str, Path)) else list(cfg.data)

@@ -19,22 +19,13 @@ Examples:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from .mcap_log import read_episodes
 from .pairing import pair_episodes, sign_test_p
 from .tables import text_table
 
-__all__ = ["comparison_table", "load_results", "paired_outcomes", "sign_test_p"]
-
-
-def load_results(run_dir: str | Path) -> dict:
-    """The ``results.json`` of an evaluation run folder."""
-    path = Path(run_dir) / "results.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: is {run_dir} a finished `vlar eval` run?")
-    return json.loads(path.read_text())
+__all__ = ["comparison_table", "paired_outcomes", "sign_test_p"]
 
 
 def comparison_table(results: dict[str, dict]) -> str:

@@ -1,37 +1,16 @@
-"""Success rates with confidence intervals, and rank correlations of batched rankings.
+"""Success rates with confidence intervals.
 
 Examples:
     >>> lo, hi = wilson_interval(18, 20)
     >>> round(lo, 3), round(hi, 3)
     (0.699, 0.972)
-    >>> import torch
-    >>> rank_correlation(torch.tensor([[1.0, 2.0, 3.0], [1.0, 1.0, 1.0]]),
-    ...                  torch.tensor([[10.0, 30.0, 20.0], [1.0, 2.0, 3.0]])).tolist()
-    [0.5, nan]
 """
 
 from __future__ import annotations
 
 import math
 
-import torch
-
-__all__ = ["rank_correlation", "wilson_interval"]
-
-
-def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Spearman's correlation of ``a`` and ``b`` along their last dim, one per row, ties
-    at their average rank (rows where either side has no spread give NaN)."""
-
-    def ranks(x):
-        x = x.double()
-        less = (x.unsqueeze(-1) > x.unsqueeze(-2)).sum(-1).double()
-        equal = (x.unsqueeze(-1) == x.unsqueeze(-2)).sum(-1).double()
-        return less + (equal - 1) / 2
-
-    ra, rb = ranks(a), ranks(b)
-    ra, rb = ra - ra.mean(-1, keepdim=True), rb - rb.mean(-1, keepdim=True)
-    return (ra * rb).sum(-1) / ((ra * ra).sum(-1) * (rb * rb).sum(-1)).sqrt()
+__all__ = ["wilson_interval"]
 
 
 def wilson_interval(
