@@ -1,4 +1,5 @@
-"""The outcome-aware value (issue 16): its labels and its trainer."""
+"""The value against the base's own rollouts: outcome labels, the outcome AUROC report, and
+the progress trainer with rollouts."""
 
 from __future__ import annotations
 
@@ -119,77 +120,13 @@ def test_progress_training_is_unchanged(datasets, tmp_path):
     assert "rollouts" not in info and info["min_change"] == 0.002
 
 
-def test_outcome_training_end_to_end(datasets, tmp_path):
-    cfg = TrainValueConfig(
-        data=datasets / "demos",
-        rollouts=(datasets / "rollouts",),
-        target="outcome",
-        out=tmp_path / "o",
-        steps=60,
-        batch_size=64,
-        val_fraction=0.45,
-    )
-    info = train_value(cfg, progress=False)
-    meta = json.loads((tmp_path / "o" / "config.json").read_text())["metrics"]
-    assert meta["target"] == "outcome" and meta["gamma"] == 0.99
-    report = meta["rollouts"]
-    assert set(report["auroc_at"]) == {"0%", "25%", "50%", "75%"}
-    assert report["held_out"] and 0 < report["episodes"] < 6  # held-out rollouts only
-    for v in [*report["auroc_at"].values(), report["auroc"]]:
-        assert v is None or v != v or 0.0 <= v <= 1.0  # NaN when one outcome is missing
-    assert info["rollouts"]["episodes"] == report["episodes"]
-    saved = json.loads((tmp_path / "o" / "train_value_config.json").read_text())
-    assert saved["target"] == "outcome" and saved["gamma"] == 0.99
-    # every frame of demos and rollouts is used (no keyframes)
-    frames = sum(
-        read_columns(d, ["next.success"])["episode_index"].numel()
-        for d in (datasets / "demos", datasets / "rollouts")
-    )
-    assert info["train_frames"] + info["val_frames"] == frames
-
-
-def test_reward_weight_mixes_the_state_reward_into_the_outcome_label(datasets, tmp_path):
-    from vlar_torchrl.trainers.value import _outcome_data
-
-    common = dict(data=datasets / "demos", rollouts=(datasets / "rollouts",), target="outcome")
-    plain = _outcome_data(TrainValueConfig(**common))
-    mixed = _outcome_data(TrainValueConfig(**common, reward_weight=0.25))
-    cols = read_columns([datasets / "demos", datasets / "rollouts"], ["next.reward"])
-    shaped = state_rewards(cols["next.reward"], cols["episode_index"])
-    torch.testing.assert_close(mixed["label"], 0.75 * plain["label"] + 0.25 * shaped)
-    assert 0.0 < float(shaped.min()) and float(shaped.max()) <= 1.0
-    assert (mixed["label"] != plain["label"]).any()
-    with pytest.raises(ValueError, match="reward_weight must be in"):
-        TrainValueConfig(**common, reward_weight=1.5).validate()
-    with pytest.raises(ValueError, match="with --target outcome"):
-        TrainValueConfig(reward_weight=0.5).validate()
-    # the options of a run without a reward term are those of the runs before it
-    saved = TrainValueConfig(**common).to_json()
-    assert "reward_weight" not in saved and "reward_scale" not in saved
-    assert TrainValueConfig(**common, reward_weight=0.5).to_json()["reward_weight"] == 0.5
-
-
-def test_outcome_needs_rollouts_with_failures(datasets, tmp_path):
-    base = dict(data=datasets / "demos", out=tmp_path / "x", target="outcome", steps=5)
-    with pytest.raises(ValueError, match="--keep all"):
-        train_value(TrainValueConfig(**base), progress=False)
-    # demonstrations as "rollouts": all successes
-    with pytest.raises(ValueError, match="no failed episode.*--keep all"):
-        train_value(TrainValueConfig(**base, rollouts=(datasets / "demos",)), progress=False)
-    assert not (tmp_path / "x.partial").exists()
-    with pytest.raises(ValueError, match="gamma"):
-        TrainValueConfig(gamma=1.5).validate()
-
-
 def test_rollouts_with_other_features_are_refused_before_anything_is_written(datasets, tmp_path):
     """Rollouts whose state is another feature than the demonstrations' (here LeRobot's
     4-D agent_pos convention) are refused, naming both shapes, and leave nothing that
     blocks the corrected run."""
     other = tmp_path / "agent-pos"
     drifting_rollouts(other, episodes_per_task=1, num_envs=1, seed=0, agent_pos=True, max_steps=20)
-    cfg = TrainValueConfig(
-        data=datasets / "demos", rollouts=(other,), target="outcome", out=tmp_path / "v", steps=5
-    )
+    cfg = TrainValueConfig(data=datasets / "demos", rollouts=(other,), out=tmp_path / "v", steps=5)
     with pytest.raises(ValueError, match=r"different shapes \[\(4,\), \(39,\)\]"):
         train_value(cfg, progress=False)
     assert not (tmp_path / "v").exists()
@@ -197,7 +134,6 @@ def test_rollouts_with_other_features_are_refused_before_anything_is_written(dat
     fixed = TrainValueConfig(
         data=datasets / "demos",
         rollouts=(datasets / "rollouts",),
-        target="outcome",
         out=tmp_path / "v",
         steps=5,
     )
