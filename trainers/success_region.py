@@ -1,14 +1,8 @@
 """The pipeline's stage that shows the world model's success head both sides of success.
 
-The learned world model says whether a branch of the search succeeds, and the search
-takes a correction over the base's own action where it does. Success in Meta-World is a
-sharp region of the state (reach: the gripper's centre within 5 cm of the goal), and the
-demonstrations, the base's rollouts and the search's own episodes end a few steps after
-their first success: the head sees the region's edge from the directions the expert
-approached it, and a handful of successes per episode. On the search's branches around
-BC, whose arm hovers a few millimetres outside the region, it said success for none of
-the corrections that the simulator says succeed (probabilities of 0.01 to 0.03,
-BENCHMARKS.md section 5, "The success region").
+The learned world model's success head sees the sharp region of success (reach: the
+gripper within 5 cm of the goal) only from where the expert approached it, and missed
+every success of the search's corrections around BC; these episodes cross its edge.
 
 ``collect-success-region`` collects, in the simulator and without rendering, episodes of
 the benchmark's scripted expert with held corrections in random directions

@@ -47,10 +47,8 @@ class TrainWorldModelConfig(TrainingOptions):
         model: the ensemble's architecture (its ``chunk_size`` is the H of a step).
         steps: optimiser steps.
         per_task: condition the model on the task: ``model.tasks`` becomes the datasets'
-            instructions (or, when given, must hold all of them). On BC's data it changed
-            little where the search uses it (24-step error 0.158 -> 0.148 of copying's,
-            recall of success 0.48 -> 0.57) and broke fewer layouts in the search (10 ->
-            6 of 80; BENCHMARKS.md, section 5). ``False``: a task-blind model.
+            instructions (or, when given, must hold all of them): it broke fewer layouts
+            in the search around BC (10 -> 6 of 80). ``False``: a task-blind model.
     """
 
     data: tuple[Path, ...] = (Path("data/mw-dev"),)
