@@ -350,14 +350,16 @@ def test_load_errors_name_the_problem(tmp_path):
     (tmp_path / "p" / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="not a valid prior config"):
         KDEPrior.from_pretrained(tmp_path / "p")
-    prior.save_pretrained(tmp_path / "p")
-    weights = tmp_path / "p" / "prior.safetensors"
+    with pytest.raises(FileExistsError, match="unreadable"):  # saving never overwrites it
+        prior.save_pretrained(tmp_path / "p")
+    prior.save_pretrained(tmp_path / "q")
+    weights = tmp_path / "q" / "prior.safetensors"
     weights.write_bytes(weights.read_bytes()[:40])
     with pytest.raises(ValueError, match="prior.safetensors is corrupt"):
-        KDEPrior.from_pretrained(tmp_path / "p")
+        KDEPrior.from_pretrained(tmp_path / "q")
     weights.unlink()
     with pytest.raises(FileNotFoundError, match="has no prior.safetensors"):
-        KDEPrior.from_pretrained(tmp_path / "p")
+        KDEPrior.from_pretrained(tmp_path / "q")
 
 
 def test_the_constructor_takes_fitted_tensors_and_fitting_is_a_classmethod():
