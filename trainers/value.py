@@ -22,6 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 
@@ -71,6 +72,8 @@ class TrainValueConfig(TrainingOptions):
     value: ProgressValueConfig = field(default_factory=ProgressValueConfig)
     min_change: float | None = None
     rollouts: tuple[Path, ...] = ()
+    #: the label (not an option): ``vlar train value`` names it in its summary line
+    target: ClassVar[str] = "progress"
 
     def validate(self) -> None:
         self.value.validate()
