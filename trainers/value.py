@@ -22,7 +22,6 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
 
 import torch
 
@@ -72,8 +71,6 @@ class TrainValueConfig(TrainingOptions):
     value: ProgressValueConfig = field(default_factory=ProgressValueConfig)
     min_change: float | None = None
     rollouts: tuple[Path, ...] = ()
-    #: the label (not an option): ``vlar train value`` names it in its summary line
-    target: ClassVar[str] = "progress"
 
     def validate(self) -> None:
         self.value.validate()

@@ -171,15 +171,14 @@ def _main(argv: list[str] | None) -> int:
         elif isinstance(cfg, TrainValueConfig):
             info = train_value(cfg)
             print(
-                f"trained a {cfg.value.input} {cfg.target} value in {info['seconds']:.1f} s: "
+                f"trained a {cfg.value.input} progress value in {info['seconds']:.1f} s: "
                 f"held-out MSE {info['val_mse']:.4f}, Spearman {info['val_spearman']:.3f} "
                 f"({info['val_episodes']} episodes) -> {info['out']}"
             )
             if "rollouts" in info:
                 r = info["rollouts"]
-                which = "held-out " if cfg.target == "outcome" else ""
                 print(
-                    f"final states of {r['episodes']} {which}rollouts ({r['successes']} "
+                    f"final states of {r['episodes']} rollouts ({r['successes']} "
                     f"successful): AUROC {r['auroc']:.3f}, mean value "
                     f"{r['mean_value_success']:.3f} (successes) vs "
                     f"{r['mean_value_failure']:.3f} (failures)"
