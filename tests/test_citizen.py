@@ -221,7 +221,7 @@ def test_a_damaged_dataset_is_refused_naming_the_file_and_the_fix(demos, tmp_pat
     with pytest.raises(DamagedDatasetError, match="missing" if how == "deleted" else "truncated"):
         read_columns(root, ["action"])
     commands = {
-        "fit-prior": ["fit-prior", "--dataset", str(root), "--out", str(tmp_path / "prior")],
+        "train prior": ["train", "prior", "--dataset", str(root), "--out", str(tmp_path / "prior")],
         "train value": ["train", "value", "--data", str(root), "--out", str(tmp_path / "v")],
         "train lerobot": ["train", "lerobot", "--data", str(root), "--out", str(tmp_path / "l")],
     }

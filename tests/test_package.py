@@ -80,10 +80,10 @@ def test_cli_help_and_clear_errors(tmp_path):
     )
     out = run("--help")
     assert out.returncode == 0 and "collect" in out.stdout and "eval" in out.stdout
-    assert "fit-prior" in out.stdout
+    assert "fit-prior" not in out.stdout  # one command fits the prior: `vlar train prior`
     # each command described by its own text, `train` (a Union of subcommands) too
     assert "Train a part" in out.stdout and "Union" not in out.stdout
-    bad = run("fit-prior", "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "p"))
+    bad = run("train", "prior", "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "p"))
     assert bad.returncode == 2 and "not a LeRobot dataset" in bad.stderr
     bad = run("eval", "--suite", "nosuch", "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "unknown task or suite 'nosuch'" in bad.stderr

@@ -274,7 +274,7 @@ def test_missing_folders_name_the_fix(name, tmp_path):
 
 
 def test_the_prior_and_value_name_their_command(tmp_path):
-    with pytest.raises(FileNotFoundError, match="vlar fit-prior"):
+    with pytest.raises(FileNotFoundError, match="vlar train prior"):
         KDEPrior.from_pretrained(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="vlar train value"):
         ProgressValue.from_pretrained(tmp_path / "nowhere")

@@ -235,7 +235,7 @@ def test_reasoner_factory_needs_exact_states(tmp_path):
     with pytest.raises(ValueError, match="return_sim_state"):
         make_simulated_reasoner("reach", env, prior=str(tmp_path))
     env = make_batched_env("reach", 1, MetaWorldConfig(render=False, return_sim_state=True))
-    with pytest.raises(FileNotFoundError, match="fit-prior"):
+    with pytest.raises(FileNotFoundError, match="vlar train prior"):
         make_simulated_reasoner("reach", env, prior=str(tmp_path))
 
 

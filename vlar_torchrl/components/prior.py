@@ -21,7 +21,7 @@ __all__ = ["PriorSpec", "load_prior"]
 
 
 def load_prior(path: str | Path, chunk_size: int = 1, per_task: bool = True) -> KDEPrior:
-    """A prior saved by ``vlar fit-prior`` (``save_pretrained``), or fitted on a LeRobot
+    """A prior saved by ``vlar train prior`` (``save_pretrained``), or fitted on a LeRobot
     dataset folder on the spot (with ``chunk_size`` and ``per_task``)."""
     path = Path(path)
     if (path / "prior.safetensors").exists():
@@ -31,7 +31,7 @@ def load_prior(path: str | Path, chunk_size: int = 1, per_task: bool = True) -> 
         return KDEPrior.from_lerobot_dataset(path, config)
     raise FileNotFoundError(
         f"{path} is neither a saved prior (prior.safetensors) nor a LeRobot dataset "
-        "(meta/info.json); fit one with `vlar fit-prior` or collect one with `vlar collect`"
+        "(meta/info.json); fit one with `vlar train prior` or collect one with `vlar collect`"
     )
 
 

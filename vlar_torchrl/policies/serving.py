@@ -49,7 +49,7 @@ def known_instructions(folder) -> list[str] | None:
 _SERVE_FIX = {
     "world model": "train it on data of the task (vlar train world-model --data ...) or a "
     "task-blind one (--no-per-task)",
-    "prior": "fit it on data of the task (vlar fit-prior --dataset ...) or with per_task false",
+    "prior": "fit it on data of the task (vlar train prior --dataset ...) or with per_task false",
 }
 
 

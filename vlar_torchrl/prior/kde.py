@@ -98,7 +98,7 @@ class KDEPrior(KDEPriorSaving, KDEDensity, TensorDictModuleBase):
 
     pretrained_format = "vlar_torchrl.KDEPrior"
     pretrained_name = "prior"
-    pretrained_hint = "write it with KDEPrior.save_pretrained (or `vlar fit-prior`)"
+    pretrained_hint = "write it with KDEPrior.save_pretrained (or `vlar train prior`)"
     config_class = KDEPriorConfig
     weights_file = "prior.safetensors"
 
