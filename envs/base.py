@@ -24,13 +24,17 @@ Examples:
 from __future__ import annotations
 
 import functools
+from dataclasses import asdict
 
+import numpy as np
+import torch
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase, SerialEnv
 
 from .names import resolve_names
 from .parallel import InterruptibleParallelEnv
 
-__all__ = ["BenchmarkBase", "batched"]
+__all__ = ["BenchmarkBase", "TaskEnv", "batched"]
 
 
 def batched(factory, num_envs: int, *, parallel: bool = False, device=None) -> EnvBase:
@@ -43,6 +47,64 @@ def batched(factory, num_envs: int, *, parallel: bool = False, device=None) -> E
     cls = InterruptibleParallelEnv if parallel else SerialEnv
     kwargs = {"mp_start_method": "spawn"} if parallel else {}
     return cls(num_envs, factory, device=device, **kwargs)
+
+
+class TaskEnv(EnvBase):
+    """What the task envs (Meta-World, point-mass) share: their specs (an observation
+    ``state``, the frame ``image`` when ``config.render``, the instruction, ``success``,
+    ``episode_seed``, ``step_count``, ``sim_state`` with ``config.return_sim_state``; the
+    reset reads ``episode_seed`` and ``sim_state``) and their layout seeds."""
+
+    _has_dynamic_specs = False
+
+    def _start(self, config_type, config, overrides: dict, device):
+        """The env's config (``config`` or the defaults, ``overrides`` applied, validated),
+        after ``EnvBase.__init__`` with batch size ``()``."""
+        config = config_type(**{**asdict(config or config_type()), **overrides})
+        config.validate()
+        super().__init__(device=device or "cpu", batch_size=torch.Size([]))
+        return config
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def _episode_seed_of(self, seed) -> int:
+        """The layout seed a reset asks for, or one drawn from the env's generator."""
+        if seed is None:
+            return int(self._rng.integers(0, 2**31 - 1))
+        return int(torch.as_tensor(seed).reshape(-1)[0])
+
+    def _make_task_specs(self, state_dim: int, action_dim: int, sim_state_dim: int, **extra):
+        """The specs; ``extra``: observation entries after ``state`` (name -> dim)."""
+        cfg, dev = self.config, self.device
+        vector = lambda n, dtype=torch.float32: Unbounded(shape=(n,), dtype=dtype, device=dev)  # noqa: E731
+        flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool, device=dev)  # noqa: E731
+        observation = Composite(state=vector(state_dim), device=dev)
+        for name, dim in extra.items():
+            observation[name] = vector(dim)
+        if cfg.render:
+            size = cfg.image_size
+            observation["image"] = Bounded(
+                0, 255, shape=(3, size, size), dtype=torch.uint8, device=dev
+            )
+        spec = Composite(
+            observation=observation,
+            language_instruction=NonTensor(shape=(), example_data=self.instruction, device=dev),
+            success=flag(),
+            episode_seed=vector(1, torch.int64),
+            step_count=vector(1, torch.int64),
+            device=dev,
+        )
+        # what reset reads from its input: TorchRL's transforms and batched envs pass on
+        # to reset only the keys declared here (undeclared ones were silently dropped)
+        state = Composite(episode_seed=vector(1, torch.int64), device=dev)
+        if cfg.return_sim_state:
+            spec["sim_state"] = vector(sim_state_dim, torch.float64)
+            state["sim_state"] = spec["sim_state"].clone()
+        self.observation_spec, self.state_spec = spec, state
+        self.action_spec = Bounded(-1.0, 1.0, shape=(action_dim,), dtype=torch.float32, device=dev)
+        self.reward_spec = vector(1)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), device=dev)
 
 
 class BenchmarkBase:

@@ -17,16 +17,15 @@ from __future__ import annotations
 
 import pickle
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
 
 from . import sim_state as _sim_state
+from .base import TaskEnv
 from .rendering import SceneRenderer, check_camera
 from .tasks import instruction_for, resolve_tasks, task_index
 
@@ -95,7 +94,7 @@ class MetaWorldConfig:
             raise ValueError(f"steps_after_success must be >= 0, got {self.steps_after_success}")
 
 
-class MetaWorldEnv(EnvBase):
+class MetaWorldEnv(TaskEnv):
     """One Meta-World v3 task as a TorchRL environment.
 
     Keys follow ``torchrl.data.vla``: ``("observation", "image")`` uint8 ``[3, H, W]``
@@ -127,8 +126,6 @@ class MetaWorldEnv(EnvBase):
         device: device of the output tensors.
     """
 
-    _has_dynamic_specs = False
-
     def __init__(
         self,
         task: str,
@@ -144,9 +141,7 @@ class MetaWorldEnv(EnvBase):
                 f"MetaWorldEnv runs one task, but {task!r} names {len(tasks)}; use "
                 "SerialEnv/ParallelEnv (or vlar_torchrl.envs.make_batched_env) for several"
             )
-        config = MetaWorldConfig(**{**asdict(config or MetaWorldConfig()), **overrides})
-        config.validate()
-        super().__init__(device=device or "cpu", batch_size=torch.Size([]))
+        config = self._start(MetaWorldConfig, config, overrides, device)
         self.task = tasks[0]
         self.task_id = task_index(self.task)
         self.instruction = instruction_for(self.task)
@@ -174,53 +169,8 @@ class MetaWorldEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
-        cfg = self.config
-        observation = Composite(
-            state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device),
-            device=self.device,
-        )
-        if cfg.agent_pos:
-            observation["agent_pos"] = Unbounded(
-                shape=(AGENT_POS_DIM,), dtype=torch.float32, device=self.device
-            )
-        if cfg.render:
-            size = cfg.image_size
-            observation["image"] = Bounded(
-                0, 255, shape=(3, size, size), dtype=torch.uint8, device=self.device
-            )
-        spec = Composite(
-            observation=observation,
-            language_instruction=NonTensor(
-                shape=(), example_data=self.instruction, device=self.device
-            ),
-            success=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            episode_seed=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-            step_count=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-            device=self.device,
-        )
-        # what reset reads from its input: TorchRL's transforms and batched envs pass on
-        # to reset only the keys declared here (undeclared ones were silently dropped)
-        state = Composite(
-            episode_seed=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-            device=self.device,
-        )
-        if cfg.return_sim_state:
-            spec["sim_state"] = Unbounded(
-                shape=(_sim_state.SIM_STATE_DIM,), dtype=torch.float64, device=self.device
-            )
-            state["sim_state"] = spec["sim_state"].clone()
-        self.observation_spec = spec
-        self.state_spec = state
-        self.action_spec = Bounded(
-            -1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=self.device
-        )
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            device=self.device,
-        )
+        extra = {"agent_pos": AGENT_POS_DIM} if self.config.agent_pos else {}
+        self._make_task_specs(STATE_DIM, ACTION_DIM, _sim_state.SIM_STATE_DIM, **extra)
 
     # ---------------------------------------------------------------- layouts
     def _set_task(self) -> None:
@@ -260,9 +210,6 @@ class MetaWorldEnv(EnvBase):
         return self._reset_sim()
 
     # ------------------------------------------------------------ torchrl API
-    def _set_seed(self, seed: int | None) -> None:
-        self._rng = np.random.default_rng(seed)
-
     def _observation(self, success: bool) -> TensorDict:
         obs = {"state": torch.as_tensor(self._obs, dtype=torch.float32)}
         if self.config.agent_pos:
@@ -289,10 +236,7 @@ class MetaWorldEnv(EnvBase):
             self.restore_state(saved)
             success = self._success_now()
         else:
-            if seed is None:
-                seed = int(self._rng.integers(0, 2**31 - 1))
-            else:
-                seed = int(torch.as_tensor(seed).reshape(-1)[0])
+            seed = self._episode_seed_of(seed)
             self._episode_seed = seed
             self._obs = self._reset_to_seed(seed)
             self._first_success_step = None

@@ -26,16 +26,14 @@ Examples:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
 
-from .base import BenchmarkBase
+from .base import BenchmarkBase, TaskEnv
 
 __all__ = [
     "INSTRUCTIONS",
@@ -112,7 +110,7 @@ def _layout(task_id: int, episode_seed: int) -> tuple[np.ndarray, np.ndarray, np
     return start, goal, wind
 
 
-class PointMassEnv(EnvBase):
+class PointMassEnv(TaskEnv):
     """One point-mass task as a TorchRL environment, in the keys of the Meta-World envs.
 
     ``("observation", "state")`` float32 ``[6]`` (position, goal, wind),
@@ -127,8 +125,6 @@ class PointMassEnv(EnvBase):
     state exactly; :meth:`layout_key` names its layout (task, goal, wind).
     """
 
-    _has_dynamic_specs = False
-
     def __init__(
         self,
         task: str,
@@ -140,9 +136,7 @@ class PointMassEnv(EnvBase):
     ):
         if task not in INSTRUCTIONS:
             raise ValueError(f"unknown point-mass task {task!r}; choose one of {', '.join(TASKS)}")
-        config = PointMassConfig(**{**asdict(config or PointMassConfig()), **overrides})
-        config.validate()
-        super().__init__(device=device or "cpu", batch_size=torch.Size([]))
+        config = self._start(PointMassConfig, config, overrides, device)
         self.task, self.task_id, self.config = task, TASKS.index(task), config
         self.instruction = INSTRUCTIONS[task]
         self._rng = np.random.default_rng(seed)
@@ -154,34 +148,7 @@ class PointMassEnv(EnvBase):
         self._make_specs()
 
     def _make_specs(self) -> None:
-        cfg, dev = self.config, self.device
-        observation = Composite(
-            state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=dev), device=dev
-        )
-        if cfg.render:
-            size = cfg.image_size
-            observation["image"] = Bounded(
-                0, 255, shape=(3, size, size), dtype=torch.uint8, device=dev
-            )
-        flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool, device=dev)  # noqa: E731
-        spec = Composite(
-            observation=observation,
-            language_instruction=NonTensor(shape=(), example_data=self.instruction, device=dev),
-            success=flag(),
-            episode_seed=Unbounded(shape=(1,), dtype=torch.int64, device=dev),
-            step_count=Unbounded(shape=(1,), dtype=torch.int64, device=dev),
-            device=dev,
-        )
-        state = Composite(
-            episode_seed=Unbounded(shape=(1,), dtype=torch.int64, device=dev), device=dev
-        )
-        if cfg.return_sim_state:
-            spec["sim_state"] = Unbounded(shape=(SIM_STATE_DIM,), dtype=torch.float64, device=dev)
-            state["sim_state"] = spec["sim_state"].clone()
-        self.observation_spec, self.state_spec = spec, state
-        self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=dev)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), device=dev)
+        self._make_task_specs(STATE_DIM, ACTION_DIM, SIM_STATE_DIM)
 
     # ------------------------------------------------------------ exact state
     def _vector(self) -> np.ndarray:
@@ -211,9 +178,6 @@ class PointMassEnv(EnvBase):
         return v[1:2].tobytes() + v[7:11].tobytes()
 
     # ------------------------------------------------------------ torchrl API
-    def _set_seed(self, seed: int | None) -> None:
-        self._rng = np.random.default_rng(seed)
-
     def _distance(self) -> float:
         return float(np.linalg.norm(self._pos - self._goal))
 
@@ -248,10 +212,7 @@ class PointMassEnv(EnvBase):
         if saved is not None:
             self.restore_state(saved)
         else:
-            if seed is None:
-                seed = int(self._rng.integers(0, 2**31 - 1))
-            else:
-                seed = int(torch.as_tensor(seed).reshape(-1)[0])
+            seed = self._episode_seed_of(seed)
             self._episode_seed, self._steps, self._first_success = seed, 0, -1
             self._pos, self._goal, self._wind = _layout(self.task_id, seed)
         out = self._observation(self._distance() <= self.config.tolerance)

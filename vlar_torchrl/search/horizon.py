@@ -46,7 +46,6 @@ Examples:
 from __future__ import annotations
 
 import math
-import time
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -56,20 +55,18 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from . import counter_rng, phases
 from .base import (
     RepeatedValues,
-    RootPlannerBase,
+    SearchState,
+    TreePlannerBase,
     policy_state_keys,
     repeat_rows,
-    roots_with_model_state,
-    strings,
     unravel,
     world_model_keys,
 )
 from .bounds import action_bounds
 from .config import HorizonConfig
-from .contract import empty_search_stats, search_stats
+from .contract import empty_search_stats
 from .corrections import direction_corrections
 from .horizon_checks import check_rollout_policy, correction_mask
-from .horizon_state import HorizonSearchState
 from .imagine import imagine
 from .tree import Tree
 
@@ -82,7 +79,7 @@ Q_NORMALIZATION = "minmax"
 VISIT_PRIOR = "uniform"
 
 
-class HorizonPlanner(RootPlannerBase):
+class HorizonPlanner(TreePlannerBase):
     """The horizon search from B roots at once (see the module docstring).
 
     Reads the roots' world-model state, the base policy's action there under
@@ -117,6 +114,7 @@ class HorizonPlanner(RootPlannerBase):
     #: eq. 1's alpha for a reasoner that gives none: the corrections' norms already set
     #: how far from the base the executed action goes
     default_alpha = 0.0
+    exploration, q_normalization = EXPLORATION, Q_NORMALIZATION
 
     def __init__(
         self,
@@ -138,11 +136,7 @@ class HorizonPlanner(RootPlannerBase):
         super().__init__()
         config = (config or HorizonConfig()).for_value(value)  # the gate its value needs
         config.validate()
-        if world_model.batch_size != torch.Size([]):
-            raise ValueError(
-                "the world model must have batch size () so it accepts [B, k] inputs, got "
-                f"{tuple(world_model.batch_size)}"
-            )
+        self._check_world_model(world_model, action=False)
         self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
         # the instruction does not change along a branch: a world model that does not
         # predict it (a state model) gets the root's, as the rollout policy reads it
@@ -170,15 +164,10 @@ class HorizonPlanner(RootPlannerBase):
         self.register_buffer("_high", high)
         self.policy_state_keys = policy_state_keys(rollout_policy, self.state_keys)
         self.context_keys = tuple(context_keys)
-        self.proposal_key = proposal_key
+        self._set_keys(proposal_key, action_key, stats_key, rng_key_key)
         self.previous_key = previous_key
-        self.action_key = action_key
-        self.stats_key = stats_key
-        self.rng_key_key = rng_key_key
         self.value_key = value_key
         self.instruction_key = instruction_key
-        self.in_keys = list(self.state_keys) + [proposal_key]
-        self.out_keys = [action_key, stats_key]
 
     @property
     def horizon(self) -> int:
@@ -191,40 +180,16 @@ class HorizonPlanner(RootPlannerBase):
         return self.config.world_model_steps_per_decision / self.config.horizon
 
     # ------------------------------------------------------------------- search
-    @torch.no_grad()
-    def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
-        """Search from the ``[B]`` roots; returns the correction ``[B, A]`` and the statistics.
+    # search (TreePlannerBase): per expansion, selection from the root (eq. 5), _expand
+    # (the k corrections, one batched closed-loop rollout of H + R steps), _backward
 
-        Each expansion is :meth:`_simulate` (selection from the root, eq. 5), then
-        :meth:`_expand` (the k corrections, one batched closed-loop rollout of ``H + R``
-        steps) and :meth:`_backward` (the children written, eq. 4's backup).
-        """
-        start = time.perf_counter()
-        state = self._init_search(roots, start)
-        for e in range(self.config.num_expansions):
-            rows, leaf_rows = self._simulate(state)
-            if rows.numel() == 0:
-                continue
-            expanded = self._expand(state, rows, leaf_rows, e)
-            if expanded is not None:
-                self._backward(state, e, *expanded)
-        return self._summarize(state)
-
-    def _init_search(self, roots: TensorDictBase, start: float) -> HorizonSearchState:
+    def _init_search(self, roots: TensorDictBase, start: float) -> SearchState:
         """The roots' tree (the previous correction at the root), streams, masks."""
         cfg = self.config
         batch = roots.batch_size[0]
         device = self._dims.device
-        if self.proposal_key not in roots.keys(True, True):
-            raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
+        roots, proposal, rng, non_tensor = self._read_roots(roots, device)
         keys = roots.keys(True, True)
-        proposal = roots.get(self.proposal_key).reshape(batch, -1).float().to(device)
-        if proposal.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"{self.proposal_key} must have {self.action_dim} values per root, got "
-                f"{tuple(roots.get(self.proposal_key).shape)}"
-            )
         previous = roots.get(self.previous_key, None)
         previous = (
             torch.zeros_like(proposal)
@@ -242,53 +207,20 @@ class HorizonPlanner(RootPlannerBase):
         ]
         state = roots.select(*carried, *[c for c in extra if unravel(c) not in named])
         tree = Tree.allocate(state, previous, num_children=k, num_expansions=cfg.num_expansions)
-        rng = roots.get(self.rng_key_key, None)
-        rng = (
-            torch.zeros(batch, dtype=torch.long, device=device)
-            if rng is None
-            else rng.reshape(batch).to(device=device, dtype=torch.long)
-        )
-        rng = counter_rng.stream_key(rng, cfg.seed)
-        non_tensor = {
-            key: strings(roots.get(key), batch) for key in self.non_tensor_keys if key in keys
-        }
         active = torch.isfinite(proposal).all(-1) & torch.isfinite(previous).all(-1)
-        return HorizonSearchState(
-            tree=tree,
-            proposal=proposal,
-            rng=rng,
-            non_tensor=non_tensor,
-            active=active,
-            fallback=~active,
-            expansions=torch.zeros(batch, dtype=torch.long, device=device),
+        return SearchState.begin(
+            tree,
+            proposal,
+            rng,
+            non_tensor,
+            active,
+            start,
             wm_steps=torch.zeros(batch, dtype=torch.long, device=device),
-            all_rows=torch.arange(batch, device=device),
-            root=torch.zeros(batch, dtype=torch.long, device=device),
             state_leaves=list(tree.states.keys(True, True)),
             repeated=RepeatedValues(k),
-            start=start,
         )
 
-    def _simulate(self, state: HorizonSearchState) -> tuple[torch.Tensor, torch.Tensor]:
-        """Selection (eq. 5) from the root: ``(rows, leaf_rows)`` of the roots to expand; a
-        simulation that ends on a terminal or deepest leaf backs its value up again."""
-        cfg, tree, all_rows = self.config, state.tree, state.all_rows
-        leaf = phases.descend(
-            tree, state.root, EXPLORATION, state.active, cfg.max_depth, Q_NORMALIZATION
-        )
-        expandable = (
-            state.active
-            & ~tree.terminal[all_rows, leaf]
-            & ~tree.is_expanded(leaf)
-            & (tree.depth[all_rows, leaf] < cfg.max_depth)
-        )
-        stuck = state.active & ~expandable
-        if bool(stuck.any()):
-            phases.backup(tree, leaf[stuck], all_rows[stuck])
-        rows = all_rows[expandable]
-        return rows, leaf[rows]
-
-    def _expand(self, state: HorizonSearchState, rows, leaf_rows, e: int):
+    def _expand(self, state: SearchState, rows, leaf_rows, e: int):
         """The k corrections of each leaf (:meth:`_candidates`), held H steps and continued
         R steps by the base in one batched rollout (:func:`~.imagine.imagine`), scored.
 
@@ -350,7 +282,7 @@ class HorizonPlanner(RootPlannerBase):
 
     def _backward(
         self,
-        state: HorizonSearchState,
+        state: SearchState,
         e: int,
         rows,
         leaf_rows,
@@ -379,13 +311,12 @@ class HorizonPlanner(RootPlannerBase):
         phases.backup(state.tree, leaf_rows, rows)
         state.expansions[rows] += 1
 
-    def _summarize(self, state: HorizonSearchState) -> tuple[torch.Tensor, TensorDict]:
+    def _summarize(self, state: SearchState) -> tuple[torch.Tensor, TensorDict]:
         """The root's choice (child 0, the base's, unless another beats it by
         ``min_improvement``), the correction (0 on fallback) and the statistics."""
-        cfg, tree, all_rows, root = self.config, state.tree, state.all_rows, state.root
-        batch, device = all_rows.numel(), self._dims.device
-        searched = tree.is_expanded(root)
-        fallback = state.fallback | ~searched
+        cfg, tree, all_rows, root = self.config, state.tree, state.all_rows, state.current
+        device = self._dims.device
+        fallback = state.fallback | ~tree.is_expanded(root)
         kids = tree.children(root)
         q = tree.q.gather(1, kids)
         chosen = phases.root_choice(tree, "q")
@@ -396,22 +327,12 @@ class HorizonPlanner(RootPlannerBase):
         correction = torch.where(fallback.unsqueeze(-1), torch.zeros_like(best), best)
         low, high = self._low.to(device), self._high.to(device)
         first = torch.maximum(torch.minimum(state.proposal[:, None] + child_correction, high), low)
-        elapsed = time.perf_counter() - state.start
-        stats = search_stats(
-            batch,
+        stats = self._tree_stats(
+            state,
+            chosen,
+            fallback,
             device,
             child_action=first,
-            child_q=q,
-            child_count=tree.count().gather(1, kids),
-            child_visits=tree.visits.gather(1, kids),
-            child_value=tree.value.gather(1, kids),
-            child_log_prior=tree.log_prior.gather(1, kids),
-            chosen=torch.where(fallback, torch.full_like(chosen, -1), chosen),
-            expansions=state.expansions,
-            fallback=fallback,
-            time_s=torch.full((batch,), elapsed, dtype=torch.float64),
-            model_time_s=torch.full((batch,), state.model_time, dtype=torch.float64),
-            value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
             child_correction=child_correction,
             world_model_steps=state.wm_steps,
         )

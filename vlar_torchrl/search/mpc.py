@@ -45,8 +45,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
-from . import counter_rng
-from .base import RootPlannerBase, roots_with_model_state, world_model_keys
+from .base import RootPlannerBase, world_model_keys
 from .contract import empty_search_stats
 from .value_delta_env import VALUE, ValueDeltaEnv
 
@@ -143,10 +142,7 @@ class MPCPlanner(RootPlannerBase):
         super().__init__()
         config = config or MPCConfig()
         config.validate()
-        if list(world_model.action_keys) != ["action"]:
-            raise ValueError(
-                f"the world model's action key must be 'action', got {world_model.action_keys}"
-            )
+        self._check_world_model(world_model, batch=False)
         self.config = config
         self.world_model = world_model
         self.env = ValueDeltaEnv(
@@ -168,12 +164,7 @@ class MPCPlanner(RootPlannerBase):
         self.action_shape = tuple(world_model.action_spec.shape)
         self.action_dim = math.prod(self.action_shape)
         self.state_keys = world_model_keys(world_model)[0]
-        self.proposal_key = proposal_key
-        self.action_key = action_key
-        self.stats_key = stats_key
-        self.rng_key_key = rng_key_key
-        self.in_keys = list(self.state_keys) + [proposal_key]
-        self.out_keys = [action_key, stats_key]
+        self._set_keys(proposal_key, action_key, stats_key, rng_key_key)
 
     @torch.no_grad()
     def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
@@ -182,19 +173,13 @@ class MPCPlanner(RootPlannerBase):
         start = time.perf_counter()
         batch = roots.batch_size[0]
         device = self.world_model.device
-        if self.proposal_key not in roots.keys(True, True):
-            raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
+        roots = self._with_state(roots)
         proposal = roots.get(self.proposal_key).to(device).reshape(batch, *self.action_shape)
         state = roots.select(*self.state_keys).to(device)
         self.env.model_time_s = self.env.value_time_s = 0.0
         start_state = self.env.reset(state, anchor=proposal.float())
-        rng = roots.get(self.rng_key_key, None)
-        rng = (
-            torch.zeros(batch, dtype=torch.long) if rng is None else rng.reshape(batch).cpu().long()
-        )
         # one seed for the batch, from every root's key (TorchRL draws for all at once)
-        seed = int(counter_rng.stream_key(rng, cfg.seed).sum()) & 0x7FFF_FFFF_FFFF_FFFF
+        seed = int(self._stream_keys(roots, batch, "cpu").sum()) & 0x7FFF_FFFF_FFFF_FFFF
         with torch.random.fork_rng(devices=[] if device.type == "cpu" else [device]):
             torch.manual_seed(seed)
             offset = self.optimizer.planning(start_state)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, NonTensorData, TensorDict, TensorDictBase
@@ -33,14 +32,15 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from . import counter_rng, phases
 from .base import (
     RootPlannerBase,
+    SearchState,
+    TreePlannerBase,
     finite_rows,
-    roots_with_model_state,
     strings,
     unravel,
     world_model_keys,
 )
 from .config import RECORD_IMAGES, SEARCH_MODES, MCTSConfig
-from .contract import empty_search_stats, search_stats
+from .contract import empty_search_stats
 from .tree import Tree
 
 __all__ = [
@@ -55,28 +55,7 @@ __all__ = [
 ]
 
 
-@dataclass
-class _SearchState:
-    """The state of one decision's search loop, over its B roots (mctx's ``Tree`` plus
-    the loop's masks): what :meth:`MCTSPlanner._simulate`, ``_expand`` and ``_backward``
-    read and update."""
-
-    tree: Tree
-    proposal: torch.Tensor  # [B, D]
-    task: torch.Tensor | None  # [B] task index of a per-task prior
-    rng: torch.Tensor  # [B] stream keys
-    non_tensor: dict  # key -> B Python values (the instruction)
-    active: torch.Tensor  # [B] still searching
-    fallback: torch.Tensor  # [B] no usable result: the proposal is returned
-    expansions: torch.Tensor  # [B]
-    current: torch.Tensor  # [B] where the next selection starts
-    all_rows: torch.Tensor  # arange(B)
-    start: float  # perf_counter() at the decision's start
-    model_time: float = 0.0
-    value_time: float = 0.0
-
-
-class MCTSPlanner(RootPlannerBase):
+class MCTSPlanner(TreePlannerBase):
     """MCTS (Algorithm 1, eqs. 2 to 5) from B roots at once.
 
     Reads the roots' world-model state (the world model's observation keys) and the base
@@ -143,15 +122,7 @@ class MCTSPlanner(RootPlannerBase):
         super().__init__()
         config = config or MCTSConfig()
         config.validate()
-        if world_model.batch_size != torch.Size([]):
-            raise ValueError(
-                "the world model must have batch size () so it accepts [B, k] inputs, got "
-                f"{tuple(world_model.batch_size)}"
-            )
-        if list(world_model.action_keys) != ["action"]:
-            raise ValueError(
-                f"the world model's action key must be 'action', got {world_model.action_keys}"
-            )
+        self._check_world_model(world_model)
         self.world_model = world_model
         self.prior = prior
         self.value = value
@@ -166,10 +137,7 @@ class MCTSPlanner(RootPlannerBase):
             )
         spec = world_model.full_observation_spec
         self.state_keys, self.non_tensor_keys = world_model_keys(world_model)
-        self.proposal_key = proposal_key
-        self.action_key = action_key
-        self.stats_key = stats_key
-        self.rng_key_key = rng_key_key
+        self._set_keys(proposal_key, action_key, stats_key, rng_key_key)
         self.value_key = value_key
         self.instruction_key = instruction_key
         self.image_key = image_key
@@ -179,113 +147,46 @@ class MCTSPlanner(RootPlannerBase):
             unravel(key) for key in self.state_keys
         ]:
             self.image_shape = tuple(spec[image_key].shape)
-        self.in_keys = list(self.state_keys) + [proposal_key]
-        self.out_keys = [action_key, stats_key]
 
     # ------------------------------------------------------------------- search
-    @torch.no_grad()
-    def search(self, roots: TensorDictBase) -> tuple[torch.Tensor, TensorDict]:
-        """Search from the ``[B]`` roots of ``roots``; returns the action and the statistics.
+    # search (TreePlannerBase), as in mctx: per expansion, selection down to a leaf
+    # (eq. 5), _expand (the prior's Top-k, one world-model step, the value: eqs. 2 and 3)
+    # and _backward (the children written, eq. 4's backup)
 
-        Runs without autograd: the search only evaluates its models. Each expansion is
-        :meth:`_simulate` (selection down to a leaf, eq. 5), then :meth:`_expand` (the
-        prior's Top-k, one world-model step, the value: eqs. 2 and 3) and
-        :meth:`_backward` (the children written, eq. 4's backup), as in mctx.
-        """
-        cfg = self.config
-        start = time.perf_counter()
-        state = self._init_search(roots, start)
-        for e in range(cfg.num_expansions):
-            if cfg.time_budget_s is not None and time.perf_counter() - start >= cfg.time_budget_s:
-                break
-            if not bool(state.active.any()):
-                break
-            rows, leaf_rows = self._simulate(state)
-            if rows.numel() == 0:
-                continue
-            expanded = self._expand(state, rows, leaf_rows, e)
-            if expanded is not None:
-                self._backward(state, e, *expanded)
-        return self._summarize(state)
+    @property
+    def exploration(self) -> float:
+        return self.config.exploration
 
-    def _init_search(self, roots: TensorDictBase, start: float) -> _SearchState:
+    @property
+    def q_normalization(self) -> str:
+        return self.config.q_normalization
+
+    @property
+    def descent(self) -> bool:
+        """Descent continues from the last expanded node; the standard form restarts at
+        the root."""
+        return self.config.mode == "descent"
+
+    def _out_of_time(self, start: float) -> bool:
+        budget = self.config.time_budget_s
+        return budget is not None and time.perf_counter() - start >= budget
+
+    def _init_search(self, roots: TensorDictBase, start: float) -> SearchState:
         """The roots' tree (the proposal at the root), task, random streams and masks."""
         cfg = self.config
-        batch = roots.batch_size[0]
         device = self.world_model.device
-        if self.proposal_key not in roots.keys(True, True):
-            raise KeyError(f"the planner needs the proposal {self.proposal_key} in the tensordict")
-        roots = roots_with_model_state(self.world_model, roots, self.state_keys)
-        proposal = roots.get(self.proposal_key).to(device)
-        proposal = proposal.reshape(batch, -1).float()
-        if proposal.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"{self.proposal_key} must have {self.action_dim} values per root "
-                f"(action shape {self.action_shape}), got "
-                f"{tuple(roots.get(self.proposal_key).shape)}"
-            )
+        roots, proposal, rng, non_tensor = self._read_roots(roots, device)
         tree = Tree.allocate(
             roots.select(*self.state_keys).to(device),
             proposal,
             num_children=cfg.num_children,
             num_expansions=cfg.num_expansions,
         )
-        task = self._task_index(roots)
-        rng = roots.get(self.rng_key_key, None)
-        rng = (
-            torch.zeros(batch, dtype=torch.long, device=device)
-            if rng is None
-            else rng.reshape(batch).to(device=device, dtype=torch.long)
-        )
-        rng = counter_rng.stream_key(rng, cfg.seed)
-        # non-tensor observations (the instruction) go to the world model unchanged
-        non_tensor = {
-            key: strings(roots.get(key), batch)
-            for key in self.non_tensor_keys
-            if key in roots.keys(True, True)
-        }
         active = torch.isfinite(proposal).all(-1)
-        return _SearchState(
-            tree=tree,
-            proposal=proposal,
-            task=task,
-            rng=rng,
-            non_tensor=non_tensor,
-            active=active,
-            fallback=~active,
-            expansions=torch.zeros(batch, dtype=torch.long, device=device),
-            current=torch.zeros(batch, dtype=torch.long, device=device),
-            all_rows=torch.arange(batch, device=device),
-            start=start,
-        )
+        task = self._task_index(roots)
+        return SearchState.begin(tree, proposal, rng, non_tensor, active, start, task=task)
 
-    def _simulate(self, state: _SearchState) -> tuple[torch.Tensor, torch.Tensor]:
-        """Selection (eq. 5): the roots to expand and their leaves ``(rows, leaf_rows)``.
-
-        Descent continues from the last expanded node, the standard form restarts at the
-        root; a standard simulation that ends on a terminal or deepest leaf backs its
-        value up again (its visit already counted) and expands nothing.
-        """
-        cfg, tree, all_rows = self.config, state.tree, state.all_rows
-        leaf = phases.descend(
-            tree, state.current, cfg.exploration, state.active, cfg.max_depth, cfg.q_normalization
-        )
-        expandable = (
-            state.active
-            & ~tree.terminal[all_rows, leaf]
-            & ~tree.is_expanded(leaf)
-            & (tree.depth[all_rows, leaf] < cfg.max_depth)
-        )
-        if cfg.mode == "descent":
-            state.active = expandable
-        else:
-            stuck = state.active & ~expandable
-            if bool(stuck.any()):
-                phases.backup(tree, leaf[stuck], all_rows[stuck])
-        rows = all_rows[expandable]
-        return rows, leaf[rows]
-
-    def _expand(self, state: _SearchState, rows, leaf_rows, e: int):
+    def _expand(self, state: SearchState, rows, leaf_rows, e: int):
         """Expansion (eq. 2: N candidates from the prior, the k nearest the node's action),
         simulation (eq. 3: one world-model step for all R x k children) and evaluation.
 
@@ -334,7 +235,7 @@ class MCTSPlanner(RootPlannerBase):
         return rows, leaf_rows, children, log_prior, value, nxt
 
     def _backward(
-        self, state: _SearchState, e: int, rows, leaf_rows, children, log_prior, value, nxt
+        self, state: SearchState, e: int, rows, leaf_rows, children, log_prior, value, nxt
     ) -> None:
         """The new children written to the tree, and backpropagation (eq. 4)."""
         k = self.config.num_children
@@ -355,7 +256,7 @@ class MCTSPlanner(RootPlannerBase):
         if self.config.mode == "descent":
             state.current[rows] = leaf_rows
 
-    def _summarize(self, state: _SearchState) -> tuple[torch.Tensor, TensorDict]:
+    def _summarize(self, state: SearchState) -> tuple[torch.Tensor, TensorDict]:
         """The root's choice, the returned action (the proposal on fallback) and the
         :class:`~vlar_torchrl.search.contract.SearchStats`."""
         cfg, tree, all_rows = self.config, state.tree, state.all_rows
@@ -366,24 +267,13 @@ class MCTSPlanner(RootPlannerBase):
         kids = tree.children(torch.zeros(batch, dtype=torch.long, device=device))
         best = tree.action[all_rows, kids[all_rows, chosen]]
         action = torch.where(fallback.unsqueeze(-1), state.proposal, best)
-        elapsed = time.perf_counter() - state.start
-        stats = search_stats(
-            batch,
+        child_action = tree.action.gather(1, kids.unsqueeze(-1).expand(-1, -1, self.action_dim))
+        stats = self._tree_stats(
+            state,
+            chosen,
+            fallback,
             device,
-            child_action=tree.action.gather(
-                1, kids.unsqueeze(-1).expand(-1, -1, self.action_dim)
-            ).reshape(batch, k, *self.action_shape),
-            child_q=tree.q.gather(1, kids),
-            child_count=tree.count().gather(1, kids),
-            child_visits=tree.visits.gather(1, kids),
-            child_value=tree.value.gather(1, kids),
-            child_log_prior=tree.log_prior.gather(1, kids),
-            chosen=torch.where(fallback, torch.full_like(chosen, -1), chosen),
-            expansions=state.expansions,
-            fallback=fallback,
-            time_s=torch.full((batch,), elapsed, dtype=torch.float64),
-            model_time_s=torch.full((batch,), state.model_time, dtype=torch.float64),
-            value_time_s=torch.full((batch,), state.value_time, dtype=torch.float64),
+            child_action=child_action.reshape(batch, k, *self.action_shape),
         )
         if self.image_shape is not None:
             frames = tree.states.get(self.image_key)  # [B, M, C, H, W]
