@@ -68,7 +68,7 @@ def _canonical(options: dict, common: dict, alpha: float) -> tuple[str, dict]:
     a = options.get("alpha", alpha)
     proposal = options.get("proposal", "kde")
     every = options.get("search_every", 1)
-    full = {**common, "alpha": a, "proposal": proposal}
+    full = {**common, "planner": "paper", "alpha": a, "proposal": proposal}
     if every != 1:
         full["search_every"] = every
     if search:

@@ -84,6 +84,7 @@ def _policies(args) -> dict:
                 "prior": args.demos,
                 "base": args.base,
                 "base_args": base_args,
+                "planner": "paper",
                 "search": json.loads(args.search),
             },
         ),

@@ -8,7 +8,7 @@ blended by the same alpha, on the same layouts, with ``vlar eval``'s runner:
 * ``horizon``: the reasoner's default search, corrections held for H = 8 closed-loop
   steps of the base, each new child continued R steps by the base, one decision every
   H steps: (expansions, k, R) = (1, 4, 8) at 8, (1, 8, 16) at 24, (2, 8, 24) at 64;
-* ``mcts``: the ``paper`` preset, Algorithm 1's descent, k = 8 KDE Top-k children per
+* ``paper``: the ``paper`` preset, Algorithm 1's descent, k = 8 KDE Top-k children per
   expansion (``--prior``), depth B / 8;
 * ``best-of-n``: depth 1, N = B children: the proposal plus B - 1 Gaussian perturbations
   of it (``--noise``), the best by value (the idea of V-GPS and RoboMonkey);
@@ -44,7 +44,7 @@ from vlar_torchrl.evaluation import EvalConfig, evaluate, read_episodes  # noqa:
 from vlar_torchrl.evaluation.inspect_run import inspect_mcap  # noqa: E402
 from vlar_torchrl.search.horizon import HorizonConfig  # noqa: E402
 
-PLANNERS = ("horizon", "mcts", "best-of-n", "cem", "mppi")
+PLANNERS = ("horizon", "paper", "best-of-n", "cem", "mppi")
 #: the horizon search at B world-model steps per executed control step: (expansions, k,
 #: H, R), B = expansions * k * (H + R) / H; 24 is its default
 HORIZON_SHAPES = {8: (1, 4, 8, 8), 24: (1, 8, 8, 16), 64: (2, 8, 8, 24)}
@@ -82,13 +82,13 @@ def planner_options(planner: str, budget: int, noise: float) -> dict:
         # only what differs from the defaults: at its default budget the run is the
         # reasoner's default search, the same run as bench/search_table.py's default row
         return {"planner": "horizon", **explicit({"horizon": shape})}
-    if planner == "mcts":
+    if planner == "paper":
         if budget % 8:
-            raise ValueError(f"mcts runs k = 8 children per level: budget {budget} is no multiple")
-        return {"search": {"num_children": 8, "max_depth": budget // 8}}
+            raise ValueError(f"paper runs k = 8 children per level: budget {budget} is no multiple")
+        return {"planner": "paper", "search": {"num_children": 8, "max_depth": budget // 8}}
     if planner == "best-of-n":
         search = {"num_samples": budget, "num_children": budget, "max_depth": 1}
-        return {"proposal": "gaussian", "proposal_std": noise, "search": search}
+        return {"planner": "paper", "proposal": "gaussian", "proposal_std": noise, "search": search}
     if budget not in MPC_SHAPES:
         raise ValueError(f"{planner} budgets are {sorted(MPC_SHAPES)}, got {budget}")
     candidates, iterations = MPC_SHAPES[budget]

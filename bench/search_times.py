@@ -5,7 +5,7 @@ episodes, for runs extended with ``--episodes`` whose first episodes were timed 
 different conditions (here: the 5 layouts per task run while each of the 2 workers had
 2 math threads on 2 cores, before a fix). Outcomes are not affected; only the times are.
 
-    python bench/search_times.py bench_runs/ablations/runs/k-2 bench_runs/peers/mcts-24 --from 5
+    python bench/search_times.py bench_runs/ablations/runs/k-2 bench_runs/peers/paper-24 --from 5
 """
 
 from __future__ import annotations

@@ -55,7 +55,9 @@ def _toy_planner(**options):
 
 
 def test_search_corrects_a_biased_base_and_separates_its_children():
-    planner, _ = _toy_planner(num_expansions=1, max_depth=1, scales=(0.2,))
+    # the toy's distance is its exact value: the exact gate (HorizonConfig.GATES)
+    exact = {"min_improvement": 0.0, "value_weight": 1.0}
+    planner, _ = _toy_planner(num_expansions=1, max_depth=1, scales=(0.2,), **exact)
     correction, stats = planner.search(_toy_roots([[0.0, 0.0]]))
     q = stats["child_q"][0]
     # siblings H + R = 7 steps ahead differ clearly (one-step edges differ by ~1e-3)
@@ -216,10 +218,18 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
     a = env.rollout(4, preset, tensordict=env.reset(reset.clone()), auto_reset=False)
     b = env.rollout(4, direct, tensordict=env.reset(reset.clone()), auto_reset=False)
     assert torch.equal(a["action"], b["action"])
-    # MCTS options alone still choose Algorithm 1; no options choose the horizon search
+    # options of Algorithm 1's tree without its name are refused, naming the fix (no
+    # silent switch); "mcts" is no second name of the preset; no options: the horizon search
     tiny = {"num_samples": 16, "num_children": 4, "max_depth": 1}
-    chosen = make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), search=tiny)
-    assert isinstance(chosen.planner, MCTSPlanner)
+    for options in (
+        {"search": tiny},
+        {"proposal": "gaussian"},
+        {"planner": "horizon", "search": tiny},
+    ):
+        with pytest.raises(ValueError, match='"planner": "paper"'):
+            make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), **options)
+    with pytest.raises(ValueError, match='got \'mcts\'.*"planner": "paper"'):
+        make_simulated_reasoner("reach", env, planner="mcts")
     assert isinstance(make_simulated_reasoner("reach", env).planner, HorizonPlanner)
 
 

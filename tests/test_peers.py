@@ -147,7 +147,11 @@ def test_reasoner_blends_an_mpc_plan_and_refuses_bad_options():
     [
         {"planner": "cem", "mpc": {"num_candidates": 4, "top_k": 2, "optim_steps": 1}},
         {"planner": "mppi", "mpc": {"num_candidates": 4, "top_k": 2, "optim_steps": 1}},
-        {"proposal": "gaussian", "search": {"num_samples": 4, "num_children": 4, "max_depth": 1}},
+        {
+            "planner": "paper",
+            "proposal": "gaussian",
+            "search": {"num_samples": 4, "num_children": 4, "max_depth": 1},
+        },
     ],
     ids=["cem", "mppi", "best-of-4"],
 )

@@ -209,6 +209,7 @@ def test_reasoner_in_the_evaluation_runner(tmp_path):
                 "prior": str(prior),
                 "base": "expert",
                 "base_args": {"noise_std": 0.2},
+                "planner": "paper",
                 "search": TINY,
             }
         ),
@@ -246,8 +247,9 @@ def test_reasoner_factory_with_a_learned_value(tmp_path):
     KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(tmp_path / "prior")
     ProgressValue(ProgressValueConfig(input="state")).save_pretrained(tmp_path / "value")
     env = _mw_env(2, 5)
+    prior, value = str(tmp_path / "prior"), str(tmp_path / "value")
     policy = make_simulated_reasoner(
-        "reach", env, prior=str(tmp_path / "prior"), value=str(tmp_path / "value"), search=TINY
+        "reach", env, prior=prior, value=value, planner="paper", search=TINY
     )
     assert isinstance(policy.planner.value, ProgressValue)
     td = env.rollout(3, policy, break_when_any_done=False)
@@ -266,7 +268,8 @@ def test_reasoner_eval_logs_its_searches_on_worker_processes(tmp_path):
 
     prior = tmp_path / "prior"
     KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(prior)
-    args = {"prior": str(prior), "base": "expert", "search": TINY, "imagine_frames": True}
+    args = {"prior": str(prior), "base": "expert", "planner": "paper", "search": TINY}
+    args["imagine_frames"] = True
     cfg = EvalConfig(
         policy="reasoner",
         policy_args=json.dumps({**args, "search_every": 2}),

@@ -15,17 +15,22 @@ Examples:
     >>> prior_dir = tempfile.mkdtemp() + "/prior"
     >>> KDEPrior(torch.rand(300, 4) * 2 - 1).save_pretrained(prior_dir)
     >>> env = make_batched_env("reach", 2, MetaWorldConfig(render=False, return_sim_state=True))
-    >>> policy = make_reasoner_policy("reach", env, prior=prior_dir,
+    >>> policy = make_reasoner_policy("reach", env, prior=prior_dir, planner="paper",
     ...     search={"num_samples": 32, "num_children": 4, "max_depth": 1})
     >>> env.rollout(2, policy)["action"].shape
     torch.Size([2, 2, 4])
-    >>> spec = ReasonerPolicyArgs.from_dict({"proposal": "gaussian", "alpha": 0.5}).to_spec()
+    >>> args = {"planner": "paper", "proposal": "gaussian", "alpha": 0.5}
+    >>> spec = ReasonerPolicyArgs.from_dict(args).to_spec()
     >>> spec.planner.type, spec.planner.proposal, spec.alpha
     ('paper', GaussianProposalSpec(type='gaussian', std=0.1), 0.5)
     >>> ReasonerPolicyArgs.from_dict({"alpah": 0.5})
     Traceback (most recent call last):
     ...
     ValueError: unknown option 'alpah' of the reasoner policy: the valid ones are prior, ...
+    >>> ReasonerPolicyArgs.from_dict({"search": {"max_depth": 1}})
+    Traceback (most recent call last):
+    ...
+    ValueError: search options are the paper planner's (Algorithm 1's tree): name it with ...
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ from .world_model import world_model_spec_for
 
 __all__ = ["ReasonerPolicyArgs", "make_reasoner_policy"]
 
-PLANNERS = ("horizon", "mcts", *MPC_METHODS)  # and "paper", the name of "mcts"'s preset
+PLANNERS = ("horizon", "paper", *MPC_METHODS)
 PROPOSALS = ("kde", "gaussian")
 
 
@@ -93,12 +98,11 @@ class ReasonerPolicyArgs:
             (at the evaluation env's image size), so the planner records the imagined
             frames of the search and the logs show them. It costs one render per branch
             step.
-        planner: ``"horizon"`` (the default, unless ``search`` or ``proposal`` options
-            are given, which choose ``"paper"``: corrections held for H closed-loop steps of
+        planner: ``"horizon"`` (the default: corrections held for H closed-loop steps of
             the base, leaves continued by the base, ``horizon`` options, see
-            :class:`~vlar_torchrl.search.horizon.HorizonConfig`), ``"paper"`` or
-            ``"mcts"`` (Algorithm 1 as written, one control step per edge, ``search``
-            options; ``"paper"`` is the name of that preset), or TorchRL's
+            :class:`~vlar_torchrl.search.horizon.HorizonConfig`), ``"paper"``
+            (Algorithm 1 as written, one control step per edge, ``search`` and
+            ``proposal`` options, refused without it), or TorchRL's
             ``"cem"`` or ``"mppi"`` on the same world model and value (``mpc`` options,
             see :class:`~vlar_torchrl.search.mpc.MPCConfig`; ``prior`` is then unused).
         horizon: fields of :class:`~vlar_torchrl.search.horizon.HorizonConfig` for
@@ -146,17 +150,20 @@ class ReasonerPolicyArgs:
         return args
 
     def planner_name(self) -> str:
-        """``"horizon"``, ``"mcts"``, ``"cem"`` or ``"mppi"``."""
-        planner = self.planner
-        if planner is None:
-            # options of Algorithm 1's tree (search, proposal) choose it; else the default
-            given = self.search is not None or self.proposal is not None
-            planner = "mcts" if given else "horizon"
-        if planner == "paper":
-            planner = "mcts"
+        """``"horizon"`` (the default), ``"paper"``, ``"cem"`` or ``"mppi"``."""
+        planner = self.planner or "horizon"
         if planner not in PLANNERS:
+            hint = ' (Algorithm 1\'s tree is "planner": "paper")' if planner == "mcts" else ""
             raise ValueError(
-                f"planner must be 'horizon', 'paper' (or 'mcts'), 'cem' or 'mppi', got {planner!r}"
+                f"planner must be 'horizon', 'paper', 'cem' or 'mppi', got {planner!r}{hint}"
+            )
+        paper_options = [name for name in ("search", "proposal") if getattr(self, name) is not None]
+        if paper_options and planner != "paper":
+            named = "" if self.planner is None else f"; the {planner} planner does not read them"
+            raise ValueError(
+                f"{' and '.join(paper_options)} options are the paper planner's (Algorithm 1's "
+                f'tree){named}: name it with "planner": "paper", or drop them for the default '
+                "horizon search"
             )
         proposal = self.proposal or "kde"
         if proposal not in PROPOSALS:
