@@ -303,7 +303,9 @@ def paper_table(name, world, value, prior, args, device, batches, ks, depths) ->
     for batch in batches:
         roots = roots_for(args.kind, batch, args.task, device=device)
         for k, depth in itertools.product(ks, depths):
-            planner = MCTSPlanner(world, prior, value, MCTSConfig(num_children=k, max_depth=depth))
+            planner = MCTSPlanner(
+                world, value, MCTSConfig(num_children=k, max_depth=depth), prior=prior
+            )
             wall, model, val, _, _ = timed_decisions(planner, roots, args.repeats, None, device)
             floor = model + val
             peak = decision_peak_megabytes(planner, roots, device)
@@ -385,7 +387,7 @@ def horizon_table(name, world, value, policy, args, device, batches) -> None:
         roots = roots_for(args.kind, batch, args.task, proposer=proposer, device=device)
         # the simulator at B = 32 runs the two smaller sizes only (the others take minutes)
         for config in horizon_sizes(args.quick or (args.kind == "simulator" and batch > 8)):
-            planner = HorizonPlanner(world, policy, value, config).to(device)
+            planner = HorizonPlanner(world, value, config, rollout_policy=policy).to(device)
             timed = timed_decisions(planner, roots, args.repeats, policy, device)
             wall, model, val, pol, stats = timed
             floor = model + val + pol
@@ -460,8 +462,8 @@ def check_density(points: torch.Tensor, name: str, args, chunk_size: int = 1) ->
         dq = 0.0
         for key in range(args.check_keys):
             roots.set(("reasoner", "rng_key"), torch.arange(32) + 1000 * (key + 1))
-            a = MCTSPlanner(world, exact, value, MCTSConfig()).search(roots.clone())[1]
-            b = MCTSPlanner(world, fast, value, MCTSConfig()).search(roots.clone())[1]
+            a = MCTSPlanner(world, value, MCTSConfig(), prior=exact).search(roots.clone())[1]
+            b = MCTSPlanner(world, value, MCTSConfig(), prior=fast).search(roots.clone())[1]
             same += int((a["chosen"] == b["chosen"]).sum())
             total += 32
             dq = max(dq, float((a["child_q"] - b["child_q"]).abs().max()))
@@ -558,10 +560,12 @@ def main() -> None:
             if args.profile:
                 roots = roots_for(kind, 8, args.task, device=device)
                 if which == "paper":
-                    planner = MCTSPlanner(world, prior, value, MCTSConfig())
+                    planner = MCTSPlanner(world, value, MCTSConfig(), prior=prior)
                     profile_decision(planner, roots, f"paper preset, {name}, B=8, k=8, depth 3")
                 else:
-                    planner = HorizonPlanner(world, policy, value, HorizonConfig()).to(device)
+                    planner = HorizonPlanner(
+                        world, value, HorizonConfig(), rollout_policy=policy
+                    ).to(device)
                     title = f"horizon search, {name}, B=8, default HorizonConfig"
                     profile_decision(planner, roots, title)
                 continue

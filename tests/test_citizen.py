@@ -90,7 +90,7 @@ def _horizon_reasoner(base):
         in_keys=[("observation", "state")],
         out_keys=["action"],
     )
-    planner = HorizonPlanner(model, rollout, OracleRewardValue(), config)
+    planner = HorizonPlanner(model, OracleRewardValue(), config, rollout_policy=rollout)
     return VLAReasoner(base, config=ReasonerConfig(alpha=1.0), planner=planner)
 
 

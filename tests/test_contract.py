@@ -133,7 +133,7 @@ def test_mcts_frames_validate_as_search_stats():
     frames = {"chosen": {"chosen_image"}, "children": {"chosen_image", "child_image"}}
     for record, keys in frames.items():
         config = MCTSConfig(num_samples=8, num_children=3, max_depth=1, record_images=record)
-        planner = MCTSPlanner(world_model(render=True), prior, OracleRewardValue(1.0), config)
+        planner = MCTSPlanner(world_model(render=True), OracleRewardValue(1.0), config, prior=prior)
         stats = planner(roots(render=True))["reasoner", "search"]
         checked = check_search_stats(stats, num_children=3, action_shape=(2,))
         assert {f.name for f in OPTIONAL_FIELDS if getattr(checked, f.name) is not None} == keys

@@ -199,9 +199,10 @@ for task in ("point-reach", "point-reach-wind"):
             assert torch.equal(pred["next", "success"], td["next", "success"])
             td = td["next"]
 # the horizon search runs the base policy inside it: the model predicts what it reads
-planner = HorizonPlanner(model, PointMassExpert("point-reach"), OracleRewardValue(1.0),
+planner = HorizonPlanner(model, OracleRewardValue(1.0),
                          HorizonConfig(horizon=2, continuation=2, num_children=3,
-                                       num_expansions=2, max_depth=2, correction_dims=None))
+                                       num_expansions=2, max_depth=2, correction_dims=None),
+                         rollout_policy=PointMassExpert("point-reach"))
 assert isinstance(planner, Planner)
 env = PointMassEnv("point-reach", render=False)
 roots = env.reset(TensorDict({"episode_seed": torch.tensor([1])})).unsqueeze(0)

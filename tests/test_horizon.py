@@ -51,7 +51,9 @@ def _toy_planner(**options):
     config = HorizonConfig(
         **{"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None, **options}
     )
-    return HorizonPlanner(world, _biased_controller(), distance_value(), config), world
+    return HorizonPlanner(
+        world, distance_value(), config, rollout_policy=_biased_controller()
+    ), world
 
 
 def test_search_corrects_a_biased_base_and_separates_its_children():
@@ -170,7 +172,7 @@ def test_reasoner_holds_the_correction_for_h_closed_loop_steps():
         pool_size=2,
     )
     config = HorizonConfig(horizon=3, continuation=2, num_children=3, num_expansions=1, max_depth=1)
-    planner = HorizonPlanner(model, base, OracleRewardValue(), config)
+    planner = HorizonPlanner(model, OracleRewardValue(), config, rollout_policy=base)
     reasoner = VLAReasoner(base, config=ReasonerConfig(alpha=0.25), planner=planner)
     torch.manual_seed(0)
     td = env.rollout(7, reasoner, break_when_any_done=False)
@@ -255,7 +257,10 @@ def test_rollout_policy_must_read_what_the_world_model_produces():
     )
     with pytest.raises(ValueError, match=r"rollout policy reads \[\('observation', 'image'\)\]"):
         HorizonPlanner(
-            PointMassWorld(), sees_images, distance_value(), HorizonConfig(correction_dims=None)
+            PointMassWorld(),
+            distance_value(),
+            HorizonConfig(correction_dims=None),
+            rollout_policy=sees_images,
         )
 
 
@@ -316,7 +321,7 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch):
     config = HorizonConfig(
         horizon=3, continuation=4, num_children=6, correction_dims=None, **options
     )
-    planner = HorizonPlanner(world, _biased_controller(), distance_value(), config)
+    planner = HorizonPlanner(world, distance_value(), config, rollout_policy=_biased_controller())
     roots = _toy_roots([[0.0, 0.0], [0.1, 0.6], [0.3, 0.45], [-0.3, 0.4], [0.2, 0.7]])
     roots["reasoner", "correction"] = torch.randn(5, 2) * 0.1
     correction, stats = planner.search(roots.clone())
@@ -415,7 +420,7 @@ def test_a_base_that_reads_the_step_count_sees_it_advance_in_a_learned_world_mod
     )
     model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=39, action_dim=4))
     config = HorizonConfig(horizon=2, continuation=3, num_children=3, num_expansions=2, max_depth=2)
-    planner = HorizonPlanner(model, base, distance_value(goal=(0.0,) * 39), config)
+    planner = HorizonPlanner(model, distance_value(goal=(0.0,) * 39), config, rollout_policy=base)
     roots = TensorDict(
         {
             ("observation", "state"): torch.rand(2, 39),

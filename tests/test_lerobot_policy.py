@@ -452,7 +452,10 @@ def test_act_executes_its_chunks_in_the_look_ahead_as_in_the_env(act, carry):
         from vlar_torchrl.search.horizon import HorizonConfig, HorizonPlanner
 
         planner = HorizonPlanner(
-            world, policy, value, HorizonConfig(horizon=2, continuation=2, num_children=2)
+            world,
+            value,
+            HorizonConfig(horizon=2, continuation=2, num_children=2),
+            rollout_policy=policy,
         )
         assert sorted(planner.policy_state_keys) == sorted(queue)
         roots = root.clone()

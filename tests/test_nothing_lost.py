@@ -446,7 +446,7 @@ if __name__ == "__main__":
     base_policy = DriftingExpert("push")
     world_model = SimulatorWorldModel(factory)
     config = HorizonConfig(horizon=2, continuation=2, num_children=2, num_expansions=1)
-    planner = HorizonPlanner(world_model, base_policy, OracleRewardValue(), config)
+    planner = HorizonPlanner(world_model, OracleRewardValue(), config, rollout_policy=base_policy)
     reasoner = VLAReasoner(base_policy, planner=planner)
     try:
         collector = MultiSyncCollector(
@@ -568,9 +568,9 @@ def _by_hand(parts):
     rollout = VisuomotorPolicy.from_pretrained(parts / "rollout")
     planner = HorizonPlanner(
         world_model,
-        rollout,
         value,
         HorizonConfig(**TINY_HORIZON),
+        rollout_policy=rollout,
         prior=KDEPrior.from_pretrained(parts / "prior"),
     )
     return VLAReasoner(base, planner=planner)

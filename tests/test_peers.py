@@ -55,9 +55,9 @@ def test_best_of_n_keeps_the_highest_value_perturbation():
     n = 16
     planner = MCTSPlanner(
         PointMassWorld(),
-        GaussianProposal(dim=2, std=0.3),
         distance_value(),
         MCTSConfig(num_samples=n, num_children=n, max_depth=1, include_proposal=True),
+        prior=GaussianProposal(dim=2, std=0.3),
     )
     td = planner(_roots())
     stats = td["reasoner", "search"]

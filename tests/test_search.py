@@ -108,7 +108,7 @@ def _planner(world=None, **cfg):
     world = world or PointMassWorld()
     config = MCTSConfig(**{"num_samples": 64, "num_children": 4, "max_depth": 3, **cfg})
     dim = math.prod(world.action_spec.shape)
-    return MCTSPlanner(world, _prior(dim), distance_value(), config)
+    return MCTSPlanner(world, distance_value(), config, prior=_prior(dim))
 
 
 @pytest.mark.parametrize("mode", ["descent", "standard"])
@@ -222,7 +222,7 @@ def test_chunk_mode_searches_whole_chunks():
     assert action.shape == (2, 3, 2)
     assert stats["child_action"].shape == (2, 4, 3, 2)
     with pytest.raises(ValueError, match="chunk_size"):
-        MCTSPlanner(world, _prior(2), distance_value())
+        MCTSPlanner(world, distance_value(), prior=_prior(2))
 
 
 def test_module_interface_and_bad_input():

@@ -153,9 +153,9 @@ def test_planner_records_the_frames_it_is_asked_for():
     for mode in ("none", "chosen", "children"):
         planner = MCTSPlanner(
             world_model,
-            _prior(),
             OracleRewardValue(),
             MCTSConfig(**{**SEARCH, "record_images": mode}),
+            prior=_prior(),
         )
         stats = planner(root.clone())["reasoner", "search"]
         empty = planner.empty_stats(1)
@@ -173,7 +173,7 @@ def test_planner_records_the_frames_it_is_asked_for():
     assert torch.equal(stats["child_image"][0, stats["chosen"][0]], stats["chosen_image"][0])
     # a world model without frames records none, whatever the option
     blind = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True))
-    planner = MCTSPlanner(blind, _prior(), OracleRewardValue(), MCTSConfig(**SEARCH))
+    planner = MCTSPlanner(blind, OracleRewardValue(), MCTSConfig(**SEARCH), prior=_prior())
     assert planner.image_shape is None
     assert not any("image" in k for k in planner.empty_stats(1).keys())
     with pytest.raises(ValueError, match="record_images must be one of"):

@@ -177,7 +177,7 @@ def test_the_success_value_scores_only_what_the_world_model_predicts_to_succeed(
         "weight 0": (OracleRewardValue(), replace(cfg, value_weight=0.0)),
     }
     for name, (value, config) in runs.items():
-        planner = HorizonPlanner(model, ScriptedExpert("reach"), value, config)
+        planner = HorizonPlanner(model, value, config, rollout_policy=ScriptedExpert("reach"))
         stats[name] = planner.search(root.clone())[1]
     # the same children (the corrections do not read the value) ...
     assert torch.equal(stats["oracle"]["child_correction"], stats["success"]["child_correction"])

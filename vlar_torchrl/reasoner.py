@@ -163,7 +163,7 @@ class VLAReasoner(TensorDictModuleBase):
                 raise ValueError(
                     "give the prior, world model and value of the MCTS planner, or planner="
                 )
-            planner = MCTSPlanner(world_model, prior, value, config.search)
+            planner = MCTSPlanner(world_model, value, config.search, prior=prior)
         elif world_model is None:
             world_model = planner.world_model
         self.planner = planner

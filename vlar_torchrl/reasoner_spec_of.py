@@ -22,7 +22,8 @@ Example:
     >>> base = DriftingExpert("reach", seed=2)
     >>> model = SimulatorWorldModel(functools.partial(make_env, "reach", render=False,
     ...     return_sim_state=True, terminate_on_success=True, steps_after_success=0))
-    >>> planner = HorizonPlanner(model, base, OracleRewardValue(), HorizonConfig(horizon=2))
+    >>> planner = HorizonPlanner(model, OracleRewardValue(), HorizonConfig(horizon=2),
+    ...                          rollout_policy=base)
     >>> spec, task = spec_of(VLAReasoner(base, planner=planner), tempfile.mkdtemp())
     >>> task, spec.base.policy, spec.base.args["seed"], spec.planner.horizon.horizon
     ('reach-v3', 'drifting-expert', 2, 2)

@@ -107,7 +107,7 @@ class HorizonPlannerSpec(PlannerSpec):
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
         if prior is not None:
             prior.build()  # a missing or broken prior is reported, as before
-        return HorizonPlanner(world_model, base_policy, value, self.horizon)
+        return HorizonPlanner(world_model, value, self.horizon, rollout_policy=base_policy)
 
 
 @PlannerSpec.register_subclass("paper")
@@ -130,7 +130,7 @@ class PaperPlannerSpec(PlannerSpec):
 
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
         children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
-        return MCTSPlanner(world_model, children, value, self.search_config())
+        return MCTSPlanner(world_model, value, self.search_config(), prior=children)
 
 
 @PlannerSpec.register_subclass("best-of-n")
@@ -164,7 +164,7 @@ class BestOfNPlannerSpec(PlannerSpec):
 
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
         children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
-        return MCTSPlanner(world_model, children, value, self.search_config())
+        return MCTSPlanner(world_model, value, self.search_config(), prior=children)
 
 
 @PlannerSpec.register_subclass("cem")

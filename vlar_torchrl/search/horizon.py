@@ -32,8 +32,9 @@ Examples:
     >>> env = make_env("reach", render=False, return_sim_state=True)
     >>> model = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True,
     ...                                      terminate_on_success=True, steps_after_success=0))
-    >>> planner = HorizonPlanner(model, ScriptedExpert("reach"), OracleRewardValue(),
-    ...     HorizonConfig(horizon=4, continuation=4, num_children=4))
+    >>> planner = HorizonPlanner(model, OracleRewardValue(),
+    ...     HorizonConfig(horizon=4, continuation=4, num_children=4),
+    ...     rollout_policy=ScriptedExpert("reach"))
     >>> td = env.reset()
     >>> td["reasoner", "proposal"] = torch.zeros(4)
     >>> td = planner(td)
@@ -97,12 +98,12 @@ class HorizonPlanner(TreePlannerBase):
     Args:
         world_model: a ``ModelBasedEnvBase`` with batch size ``()`` whose action is one
             control step.
+        value: writes ``value_key`` from the world model's next state.
+        config: a :class:`HorizonConfig`.
         rollout_policy: the policy that acts inside the world model: the frozen base
             policy when the world model produces its inputs, or a policy distilled from
             it. A stateful one (LeRobot's action queue) keeps its state in the tree and
             along each branch (:func:`~.base.policy_state_keys`).
-        value: writes ``value_key`` from the world model's next state.
-        config: a :class:`HorizonConfig`.
         action_spec: bounds of the executed action (default: the world model's).
         proposal_key, previous_key, action_key, stats_key, rng_key_key, value_key,
         instruction_key: keys (see above).
@@ -119,10 +120,10 @@ class HorizonPlanner(TreePlannerBase):
     def __init__(
         self,
         world_model: ModelBasedEnvBase,
-        rollout_policy: TensorDictModuleBase,
         value: TensorDictModuleBase,
         config: HorizonConfig | None = None,
         *,
+        rollout_policy: TensorDictModuleBase,
         action_spec=None,
         proposal_key: NestedKey = ("reasoner", "proposal"),
         previous_key: NestedKey = ("reasoner", "correction"),

@@ -10,8 +10,8 @@ Examples:
     >>> env = make_env("reach", render=False, return_sim_state=True)
     >>> world_model = SimulatorWorldModel(make_env("reach", render=False, return_sim_state=True))
     >>> prior = KDEPrior(torch.rand(500, 4) * 2 - 1)
-    >>> planner = MCTSPlanner(world_model, prior, OracleRewardValue(),
-    ...                       MCTSConfig(num_samples=64, num_children=4, max_depth=2))
+    >>> planner = MCTSPlanner(world_model, OracleRewardValue(),
+    ...                       MCTSConfig(num_samples=64, num_children=4, max_depth=2), prior=prior)
     >>> td = env.reset()
     >>> td["reasoner", "proposal"] = torch.zeros(4)
     >>> td = planner(td)
@@ -95,10 +95,11 @@ class MCTSPlanner(TreePlannerBase):
 
     Args:
         world_model: a ``ModelBasedEnvBase`` with batch size ``()``.
-        prior: a :class:`~vlar_torchrl.prior.KDEPrior` whose dim is the flattened action.
         value: a TensorDict module writing ``value_key`` ``[..., 1]`` from the world
             model's next observation.
         config: a :class:`MCTSConfig`.
+        prior: the children's proposal (eq. 2): a :class:`~vlar_torchrl.prior.KDEPrior`
+            whose dim is the flattened action, or a Gaussian proposal.
         proposal_key, action_key, stats_key, rng_key_key, value_key: keys (see above).
         instruction_key: read for a per-task prior.
         image_key: the imagined camera frame in the world model's state.
@@ -107,10 +108,10 @@ class MCTSPlanner(TreePlannerBase):
     def __init__(
         self,
         world_model: ModelBasedEnvBase,
-        prior,
         value: TensorDictModuleBase,
         config: MCTSConfig | None = None,
         *,
+        prior,
         proposal_key: NestedKey = ("reasoner", "proposal"),
         action_key: NestedKey = ("reasoner", "action"),
         stats_key: NestedKey = ("reasoner", "search"),
