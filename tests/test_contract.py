@@ -242,10 +242,8 @@ def test_the_reasoner_runs_each_planner_through_the_contract():
 #: functions over the limit that are still to be split along their steps (remove each
 #: once split; the test below fails when one no longer needs its place here)
 PENDING_SPLITS: set[str] = {
-    "vlar_torchrl/search/imagine.py:imagine",
     "vlar_torchrl/cli.py:_main",
     "trainers/world_model.py:train_world_model",
-    "vlar_torchrl/world_models/kstep.py:kstep_errors",
     "trainers/collect.py:collect",
     "vlar_torchrl/policies/lerobot_policy.py:__init__",
 }

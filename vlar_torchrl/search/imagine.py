@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -119,27 +120,17 @@ def imagine(
         correction: ``[N, A]`` added to the policy's action during the first
             ``correction_steps`` steps, or None.
         record_at: also return the state after this many steps (0 <= record_at <= steps).
-        state_keys: the entries carried from one step to the next, where the world model
-            predicts them (default: every tensor entry of ``start``); the others keep
-            their start values.
-        context_keys: entries of ``start`` copied into every imagined state (whatever the
-            world model predicts for them).
-        step_key: a step counter the policy may read: advanced by one per step where the
-            world model does not predict it.
-        success_probability_key: where the world model writes its success probability
-            (the learned models' ``"success_probability"``): a row that ends on predicted
-            success then scores that probability at its success step, not 1, so of two
-            branches the model says succeed the surer one ranks higher. ``None``, or a
-            world model that does not write it (the simulator): 1.
-        disagreement_key: the world model's spread of its prediction (the state
-            ensemble's ``("observation", "state_std")``), averaged along each rollout
-            into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
+        state_keys: the entries carried from one step to the next where the world model
+            predicts them (default: every tensor entry of ``start``).
+        context_keys: entries of ``start`` copied into every imagined state.
+        step_key: a step counter the policy may read, advanced where the model does not.
+        success_probability_key: the world model's success probability: a row that ends
+            on predicted success scores it, not 1 (``None``, or not written: 1).
+        disagreement_key: the world model's spread of its prediction, averaged along each
+            rollout into :attr:`ImaginedRollout.disagreement`; ``None``: not read.
         policy_state_keys: the policy's own entries (LeRobot's action queue, see
-            :func:`~vlar_torchrl.search.base.policy_state_keys`): those ``start`` holds
-            are carried from the policy's output to the next step, so a policy that
-            executes chunks open loop does so here as in the env. Where ``start`` holds
-            none, the policy restarts at every step (a LeRobot policy then predicts a
-            chunk and acts its first action at every step).
+            :func:`~vlar_torchrl.search.base.policy_state_keys`), carried from its output
+            to the next step where ``start`` holds them (else it restarts every step).
         leaf_score: ``"max"`` or ``"last"``.
         low, high: bounds of the executed action (broadcast to ``[N, A]``).
     """
@@ -149,6 +140,34 @@ def imagine(
         raise ValueError(f"leaf_score must be one of {LEAF_SCORES}, got {leaf_score!r}")
     if record_at is not None and not 0 <= record_at <= steps:
         raise ValueError(f"record_at must be in [0, {steps}], got {record_at}")
+    args = locals()  # the options, as given
+    return _rollout(
+        world_model, policy, value, start, steps, _Options(**{f: args[f] for f in _Options._fields})
+    )
+
+
+class _Options(NamedTuple):
+    """:func:`imagine`'s keyword options."""
+
+    correction: torch.Tensor | None
+    correction_steps: int
+    record_at: int | None
+    state_keys: list | None
+    context_keys: tuple
+    step_key: NestedKey
+    action_key: NestedKey
+    value_key: NestedKey
+    success_key: NestedKey
+    success_probability_key: NestedKey | None
+    disagreement_key: NestedKey | None
+    policy_state_keys: tuple
+    leaf_score: str
+    low: torch.Tensor | None
+    high: torch.Tensor | None
+
+
+def _rollout(world_model, policy, value, start, steps: int, o: _Options) -> ImaginedRollout:
+    """:func:`imagine`'s rollout, its options checked."""
     n = start.batch_size[0]
     device = start.device if start.device is not None else torch.device("cpu")
     # ``live`` holds the rows still running, compacted: ``rows`` maps them to [0, n)
@@ -158,42 +177,99 @@ def imagine(
     live = start.clone(recurse=False)
     leaves = [key for key, val in live.items(True, True) if isinstance(val, torch.Tensor)]
     names = {_unravel(key) for key in leaves}
-    context = {_unravel(key) for key in context_keys} & names
-    has_step = _unravel(step_key) in names
-    # While every row runs (``rows`` None), the per-row results are plain references to
-    # each step's outputs (``taken`` is a count); they become tensors written row-wise
-    # at the first step some row ends.
-    best = last = done = spread = None
-    success = torch.zeros(n, dtype=torch.bool, device=device)
-    sure = torch.ones(n, device=device)  # the success probability at the success step
-    taken = 0
-    recorded = live.clone() if record_at == 0 else None
+    context = {_unravel(key) for key in o.context_keys} & names
+    has_step = _unravel(o.step_key) in names
+    scores = _Scores(n, device)
+    recorded = live.clone() if o.record_at == 0 else None
     recorded_done = torch.zeros(n, dtype=torch.bool, device=device)
     model_time = value_time = 0.0
     rows = None
     finals = None  # [n] the last states of the rows that ended before record_at
     carried = None  # the leaves the world model predicts (context entries stay as given)
-    own = {_unravel(key) for key in policy_state_keys}
+    own = {_unravel(key) for key in o.policy_state_keys}
     kept = [key for key in leaves if _unravel(key) in own]  # the policy's state, as it wrote it
-    bounds = held = None
+    actions = _Actions(o)
     for t in range(steps):
         sub = policy(live.clone(recurse=False))
-        action = sub.get(action_key)
-        if correction is not None and t < correction_steps:
-            if held is None:
-                held = correction.to(action.dtype)
-            action = action + (held if rows is None else held[rows]).reshape(action.shape)
-        if low is not None:
-            if bounds is None:
-                bounds = (low.to(action), high.to(action))
-            action = torch.maximum(torch.minimum(action, bounds[1]), bounds[0])
-        sub.set(action_key, action)
+        sub.set(o.action_key, actions(sub.get(o.action_key), t, rows))
         t0 = time.perf_counter()
         nxt = world_model.step(sub).get("next")
         t1 = time.perf_counter()
         nxt = value(nxt)
         value_time += time.perf_counter() - t1
         model_time += t1 - t0
+        ended = scores.update(
+            t, nxt, rows, o.value_key, o.success_key, o.success_probability_key, o.disagreement_key
+        )
+        # the next state: what the model predicts, the step counter, the context as given
+        if carried is None:
+            carried = _carried(nxt, leaves, o.state_keys, context)
+        step = sub.get(o.step_key) if has_step else None
+        for key in carried:
+            val = nxt.get(key, None)
+            if val is not None:
+                live.set(key, val)
+        for key in kept:
+            live.set(key, sub.get(key))
+        if has_step and nxt.get(o.step_key, None) is None:
+            live.set(o.step_key, step + 1)
+        if o.record_at is not None and t + 1 == o.record_at:
+            recorded = _all_rows(live, rows, finals, leaves)
+            recorded_done = scores.done.clone()
+        if bool(ended.any()):
+            if o.record_at is not None and recorded is None:
+                finals = _keep_finals(finals, live, rows, ended, leaves)
+            keep = (~ended).nonzero().squeeze(1)
+            if rows is None:  # from now on the results are written row by row
+                scores.per_row()
+            if keep.numel() == 0:
+                break
+            live = live[keep]
+            rows = keep if rows is None else rows[keep]
+    if o.record_at is not None and recorded is None:
+        # every row ended before record_at: its last state is the recorded one
+        recorded = finals.clone()
+        recorded_done = scores.done.clone()
+    return scores.result(o.leaf_score, recorded, recorded_done, model_time, value_time)
+
+
+class _Actions:
+    """The executed action of step ``t``: the policy's, plus the correction while
+    ``t < correction_steps``, clipped to ``[low, high]`` (both cast once, at first use)."""
+
+    def __init__(self, o: _Options):
+        self.o, self.held, self.bounds = o, None, None
+
+    def __call__(self, action: torch.Tensor, t: int, rows) -> torch.Tensor:
+        o = self.o
+        if o.correction is not None and t < o.correction_steps:
+            if self.held is None:
+                self.held = o.correction.to(action.dtype)
+            held = self.held if rows is None else self.held[rows]
+            action = action + held.reshape(action.shape)
+        if o.low is not None:
+            if self.bounds is None:
+                self.bounds = (o.low.to(action), o.high.to(action))
+            action = torch.maximum(torch.minimum(action, self.bounds[1]), self.bounds[0])
+        return action
+
+
+class _Scores:
+    """The per-row results of :func:`imagine`'s rollout. While every row runs (``rows``
+    None), they are plain references to each step's outputs (``taken`` is a count); they
+    become tensors written row-wise at the first step some row ends (:meth:`per_row`)."""
+
+    def __init__(self, n: int, device):
+        self.n, self.device = n, device
+        self.best = self.last = self.done = self.spread = None
+        self.success = torch.zeros(n, dtype=torch.bool, device=device)
+        self.sure = torch.ones(n, device=device)  # the success probability at the success step
+        self.taken = 0
+
+    def update(self, t, nxt, rows, value_key, success_key, probability_key, disagreement_key):
+        """Step ``t``'s values, successes and spread of the running ``rows``; returns which
+        of them ended (the model's done, or success)."""
+        device = self.device
         v = nxt.get(value_key).reshape(-1).to(device=device, dtype=torch.get_default_dtype())
         ended = nxt.get("done").reshape(-1).to(device=device, dtype=torch.bool)
         hit = nxt.get(success_key, None)
@@ -201,91 +277,82 @@ def imagine(
             hit = hit.reshape(-1).to(device=device, dtype=torch.bool)
             ended = ended | hit
             v = v.masked_fill(hit, 1.0)
-            p = None if success_probability_key is None else nxt.get(success_probability_key, None)
+            p = None if probability_key is None else nxt.get(probability_key, None)
             if p is not None and bool(hit.any()):
-                p = p.reshape(-1).to(device=device, dtype=sure.dtype)
+                p = p.reshape(-1).to(device=device, dtype=self.sure.dtype)
                 if rows is None:
-                    sure = torch.where(hit, p, sure)
+                    self.sure = torch.where(hit, p, self.sure)
                 else:
-                    sure[rows] = torch.where(hit, p, sure[rows])
+                    self.sure[rows] = torch.where(hit, p, self.sure[rows])
         if disagreement_key is not None:
             d = nxt.get(disagreement_key)
             d = d.reshape(d.shape[0], -1).mean(-1).to(device=device, dtype=v.dtype)
             if rows is None:
-                spread = spread + d if t else d
+                self.spread = self.spread + d if t else d
             else:
-                spread[rows] += d
+                self.spread[rows] += d
         if rows is None:
-            best = torch.maximum(best, v) if t else v
-            last = v
+            self.best = torch.maximum(self.best, v) if t else v
+            self.last = v
             if hit is not None:
-                success |= hit
-            taken = t + 1
-            done = ended
+                self.success |= hit
+            self.taken = t + 1
+            self.done = ended
         else:
-            best[rows] = torch.maximum(best[rows], v) if t else v
-            last[rows] = v
+            self.best[rows] = torch.maximum(self.best[rows], v) if t else v
+            self.last[rows] = v
             if hit is not None:
-                success[rows] |= hit
-            taken[rows] += 1
-            done[rows] = ended
-        # the next state: what the model predicts, the step counter, the context as given
-        if carried is None:
-            predicted = {_unravel(key) for key in nxt.keys(True, True)}
-            if state_keys is not None:
-                predicted &= {_unravel(key) for key in state_keys}
-            carried = [
-                key for key in leaves if _unravel(key) in predicted and _unravel(key) not in context
-            ]
-        step = sub.get(step_key) if has_step else None
-        for key in carried:
-            val = nxt.get(key, None)
-            if val is not None:
-                live.set(key, val)
-        for key in kept:
-            live.set(key, sub.get(key))
-        if has_step and nxt.get(step_key, None) is None:
-            live.set(step_key, step + 1)
-        if record_at is not None and t + 1 == record_at:
-            recorded = _all_rows(live, rows, finals, leaves)
-            recorded_done = done.clone()
-        if bool(ended.any()):
-            if record_at is not None and recorded is None:
-                if finals is None:  # the first rows to end: every row is still in live
-                    finals = live.clone()
-                else:
-                    gone = rows[ended]
-                    for key in leaves:
-                        finals.get(key)[gone] = live.get(key)[ended]
-            keep = (~ended).nonzero().squeeze(1)
-            if rows is None:  # from now on the results are written row by row
-                best, last, done = best.clone(), last.clone(), done.clone()
-                spread = spread.clone() if spread is not None else None
-                taken = torch.full((n,), taken, dtype=torch.long, device=device)
-            if keep.numel() == 0:
-                break
-            live = live[keep]
-            rows = keep if rows is None else rows[keep]
-    if record_at is not None and recorded is None:
-        # every row ended before record_at: its last state is the recorded one
-        recorded = finals.clone()
-        recorded_done = done.clone()
-    if isinstance(taken, int):
-        taken = torch.full((n,), taken, dtype=torch.long, device=device)
-    score = best if leaf_score == "max" else last
-    score = torch.where(success, sure.to(score.dtype), score)
-    disagreement = spread / taken.to(spread.dtype) if spread is not None else None
-    return ImaginedRollout(
-        score=score,
-        success=success,
-        done=done,
-        recorded=recorded,
-        recorded_done=recorded_done,
-        steps=taken,
-        model_time_s=model_time,
-        value_time_s=value_time,
-        disagreement=disagreement,
-    )
+                self.success[rows] |= hit
+            self.taken[rows] += 1
+            self.done[rows] = ended
+        return ended
+
+    def per_row(self) -> None:
+        self.best, self.last, self.done = self.best.clone(), self.last.clone(), self.done.clone()
+        self.spread = self.spread.clone() if self.spread is not None else None
+        self.taken = self._taken()
+
+    def _taken(self) -> torch.Tensor:
+        if isinstance(self.taken, int):
+            return torch.full((self.n,), self.taken, dtype=torch.long, device=self.device)
+        return self.taken
+
+    def result(self, leaf_score, recorded, recorded_done, model_time, value_time):
+        taken = self._taken()
+        score = self.best if leaf_score == "max" else self.last
+        score = torch.where(self.success, self.sure.to(score.dtype), score)
+        spread = self.spread
+        disagreement = spread / taken.to(spread.dtype) if spread is not None else None
+        return ImaginedRollout(
+            score=score,
+            success=self.success,
+            done=self.done,
+            recorded=recorded,
+            recorded_done=recorded_done,
+            steps=taken,
+            model_time_s=model_time,
+            value_time_s=value_time,
+            disagreement=disagreement,
+        )
+
+
+def _carried(nxt: TensorDictBase, leaves: list, state_keys, context: set) -> list:
+    """The leaves carried from one imagined step to the next: those the world model
+    predicts (among ``state_keys`` when given), but the context."""
+    predicted = {_unravel(key) for key in nxt.keys(True, True)}
+    if state_keys is not None:
+        predicted &= {_unravel(key) for key in state_keys}
+    return [key for key in leaves if _unravel(key) in predicted and _unravel(key) not in context]
+
+
+def _keep_finals(finals, live: TensorDictBase, rows, ended, leaves: list) -> TensorDictBase:
+    """``finals`` with the last states of the rows that just ``ended``."""
+    if finals is None:  # the first rows to end: every row is still in live
+        return live.clone()
+    gone = rows[ended]
+    for key in leaves:
+        finals.get(key)[gone] = live.get(key)[ended]
+    return finals
 
 
 def _unravel(key) -> tuple:

@@ -113,32 +113,11 @@ def kstep_errors(
         "predicted", "recall", "precision", "agreement"}``, recall and precision ``None``
         where nothing really, or nothing predicted, reached success).
     """
-    ks = sorted({int(k) for k in ks})
-    if not ks or ks[0] < 1:
-        raise ValueError(f"ks must be positive step counts, got {list(ks)}")
-    if trajectories.batch_dims != 2:
-        raise ValueError(
-            f"trajectories must be [N, T] (episodes, steps), got batch size "
-            f"{tuple(trajectories.batch_size)}"
-        )
-    for key in (state_key, "action"):
-        if key not in trajectories.keys(True):
-            raise KeyError(f"trajectories have no {key!r}: pass the recorded rollouts' steps")
+    ks = _checked(ks, trajectories, state_key)
     n, t = trajectories.batch_size
     lengths = torch.full((n,), t) if lengths is None else torch.as_tensor(lengths).long()
     horizon = ks[-1]
-    # every (episode, step) with `horizon` real steps after it
-    starts = [(i, s) for i in range(n) for s in range(int(lengths[i]) - horizon)]
-    if not starts:
-        raise ValueError(
-            f"no start has {horizon} recorded steps after it: the trajectories are too short "
-            f"(longest {int(lengths.max())} steps) for k = {horizon}"
-        )
-    if max_starts is not None and len(starts) > max_starts:
-        pick = torch.randperm(len(starts), generator=torch.Generator().manual_seed(seed))
-        starts = [starts[j] for j in sorted(pick[:max_starts].tolist())]
-    episode = torch.tensor([i for i, _ in starts])
-    step = torch.tensor([s for _, s in starts])
+    episode, step = _starts(lengths, horizon, max_starts, seed)
     states = trajectories.get(state_key).double()
     select = slice(None) if dims is None else list(dims)
     keys = list(reset_keys or [state_key])
@@ -147,8 +126,8 @@ def kstep_errors(
     real_success = None
     if success_key in trajectories.keys(True):
         real_success = trajectories.get(success_key).reshape(n, t).bool()
-    real_hit = torch.zeros(len(starts), dtype=torch.bool)
-    predicted_hit = torch.zeros(len(starts), dtype=torch.bool)
+    real_hit = torch.zeros(len(episode), dtype=torch.bool)
+    predicted_hit = torch.zeros(len(episode), dtype=torch.bool)
     out = {}
     for j in tqdm(range(1, horizon + 1), desc="k-step", disable=not progress):
         td.set("action", trajectories.get("action")[episode, step + j - 1])
@@ -160,23 +139,62 @@ def kstep_errors(
         if j not in ks:
             continue
         real = states[episode, step + j][:, select]
-        predicted = td.get(state_key).double()[:, select]
-        error = ((predicted - real) ** 2).mean(-1)
-        copy = ((states[episode, step][:, select] - real) ** 2).mean(-1)
-        row = {
-            "mse": float(error.mean()),
-            "copy_last_mse": float(copy.mean()),
-            "starts": len(starts),
-            "spread": None,
-            "calibration": None,
-        }
-        row["ratio"] = row["mse"] / row["copy_last_mse"] if row["copy_last_mse"] > 0 else None
-        if std_key in td.keys(True):
-            spread = td.get(std_key).double()[:, select].mean(-1)
-            row["spread"] = float(spread.mean())
-            row["calibration"] = spearman(spread, error)
+        last = states[episode, step][:, select]
+        row = _row(td, real, last, select, state_key, std_key)
         row["success"] = (
             _agreement(real_hit, predicted_hit) if real_success is not None and predicts else None
         )
         out[j] = row
     return out
+
+
+def _checked(ks, trajectories: TensorDictBase, state_key) -> list[int]:
+    """The horizons, sorted; a clear error for bad ones or trajectories that miss a key."""
+    ks = sorted({int(k) for k in ks})
+    if not ks or ks[0] < 1:
+        raise ValueError(f"ks must be positive step counts, got {list(ks)}")
+    if trajectories.batch_dims != 2:
+        raise ValueError(
+            f"trajectories must be [N, T] (episodes, steps), got batch size "
+            f"{tuple(trajectories.batch_size)}"
+        )
+    for key in (state_key, "action"):
+        if key not in trajectories.keys(True):
+            raise KeyError(f"trajectories have no {key!r}: pass the recorded rollouts' steps")
+    return ks
+
+
+def _starts(lengths: torch.Tensor, horizon: int, max_starts: int | None, seed: int):
+    """``(episode, step)`` ``[S]`` of every start with ``horizon`` real steps after it (at
+    most ``max_starts`` of them, drawn with ``seed``)."""
+    starts = [(i, s) for i in range(len(lengths)) for s in range(int(lengths[i]) - horizon)]
+    if not starts:
+        raise ValueError(
+            f"no start has {horizon} recorded steps after it: the trajectories are too short "
+            f"(longest {int(lengths.max())} steps) for k = {horizon}"
+        )
+    if max_starts is not None and len(starts) > max_starts:
+        pick = torch.randperm(len(starts), generator=torch.Generator().manual_seed(seed))
+        starts = [starts[j] for j in sorted(pick[:max_starts].tolist())]
+    return torch.tensor([i for i, _ in starts]), torch.tensor([s for _, s in starts])
+
+
+def _row(td, real, last, select, state_key, std_key) -> dict:
+    """One horizon's errors: the model's prediction ``td`` against the ``real`` states and
+    against copying the ``last`` real one, and the spread's calibration when written."""
+    predicted = td.get(state_key).double()[:, select]
+    error = ((predicted - real) ** 2).mean(-1)
+    copy = ((last - real) ** 2).mean(-1)
+    row = {
+        "mse": float(error.mean()),
+        "copy_last_mse": float(copy.mean()),
+        "starts": len(real),
+        "spread": None,
+        "calibration": None,
+    }
+    row["ratio"] = row["mse"] / row["copy_last_mse"] if row["copy_last_mse"] > 0 else None
+    if std_key in td.keys(True):
+        spread = td.get(std_key).double()[:, select].mean(-1)
+        row["spread"] = float(spread.mean())
+        row["calibration"] = spearman(spread, error)
+    return row
