@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+from .config import SEARCH_MODES
 from .contract import (
     CorrectionPlanner,
     Planner,
@@ -19,7 +20,7 @@ from .contract import (
     empty_search_stats,
     search_stats,
 )
-from .planner import SEARCH_MODES, MCTSConfig, MCTSPlanner
+from .planner import MCTSConfig, MCTSPlanner
 from .tree import Tree
 
 __all__ = [

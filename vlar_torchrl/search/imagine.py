@@ -41,6 +41,8 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from .base import unravel
+
 __all__ = ["ImaginedRollout", "LEAF_SCORES", "imagine"]
 
 #: How a rollout's values become its score: the best value seen along it, or the last.
@@ -176,9 +178,9 @@ def _rollout(world_model, policy, value, start, steps: int, o: _Options) -> Imag
     # never written in place, so it shares them with ``start`` without changing it.
     live = start.clone(recurse=False)
     leaves = [key for key, val in live.items(True, True) if isinstance(val, torch.Tensor)]
-    names = {_unravel(key) for key in leaves}
-    context = {_unravel(key) for key in o.context_keys} & names
-    has_step = _unravel(o.step_key) in names
+    names = {unravel(key) for key in leaves}
+    context = {unravel(key) for key in o.context_keys} & names
+    has_step = unravel(o.step_key) in names
     scores = _Scores(n, device)
     recorded = live.clone() if o.record_at == 0 else None
     recorded_done = torch.zeros(n, dtype=torch.bool, device=device)
@@ -186,8 +188,8 @@ def _rollout(world_model, policy, value, start, steps: int, o: _Options) -> Imag
     rows = None
     finals = None  # [n] the last states of the rows that ended before record_at
     carried = None  # the leaves the world model predicts (context entries stay as given)
-    own = {_unravel(key) for key in o.policy_state_keys}
-    kept = [key for key in leaves if _unravel(key) in own]  # the policy's state, as it wrote it
+    own = {unravel(key) for key in o.policy_state_keys}
+    kept = [key for key in leaves if unravel(key) in own]  # the policy's state, as it wrote it
     actions = _Actions(o)
     for t in range(steps):
         sub = policy(live.clone(recurse=False))
@@ -339,10 +341,10 @@ class _Scores:
 def _carried(nxt: TensorDictBase, leaves: list, state_keys, context: set) -> list:
     """The leaves carried from one imagined step to the next: those the world model
     predicts (among ``state_keys`` when given), but the context."""
-    predicted = {_unravel(key) for key in nxt.keys(True, True)}
+    predicted = {unravel(key) for key in nxt.keys(True, True)}
     if state_keys is not None:
-        predicted &= {_unravel(key) for key in state_keys}
-    return [key for key in leaves if _unravel(key) in predicted and _unravel(key) not in context]
+        predicted &= {unravel(key) for key in state_keys}
+    return [key for key in leaves if unravel(key) in predicted and unravel(key) not in context]
 
 
 def _keep_finals(finals, live: TensorDictBase, rows, ended, leaves: list) -> TensorDictBase:
@@ -353,10 +355,6 @@ def _keep_finals(finals, live: TensorDictBase, rows, ended, leaves: list) -> Ten
     for key in leaves:
         finals.get(key)[gone] = live.get(key)[ended]
     return finals
-
-
-def _unravel(key) -> tuple:
-    return (key,) if isinstance(key, str) else tuple(key)
 
 
 def _all_rows(live: TensorDictBase, rows, finals, leaves: list) -> TensorDictBase:

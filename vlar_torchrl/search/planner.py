@@ -31,7 +31,6 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from . import counter_rng, phases
 from .base import (
-    RootPlannerBase,
     SearchState,
     TreePlannerBase,
     finite_rows,
@@ -39,20 +38,11 @@ from .base import (
     unravel,
     world_model_keys,
 )
-from .config import RECORD_IMAGES, SEARCH_MODES, MCTSConfig
+from .config import MCTSConfig
 from .contract import empty_search_stats
 from .tree import Tree
 
-__all__ = [
-    "MCTSConfig",
-    "MCTSPlanner",
-    "RECORD_IMAGES",
-    "SEARCH_MODES",
-    # shared by the planners, defined in .base and .contract
-    "RootPlannerBase",
-    "empty_search_stats",
-    "world_model_keys",
-]
+__all__ = ["MCTSConfig", "MCTSPlanner"]
 
 
 class MCTSPlanner(TreePlannerBase):
