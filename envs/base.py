@@ -28,6 +28,7 @@ from dataclasses import asdict
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase, SerialEnv
 
@@ -73,6 +74,21 @@ class TaskEnv(EnvBase):
         if seed is None:
             return int(self._rng.integers(0, 2**31 - 1))
         return int(torch.as_tensor(seed).reshape(-1)[0])
+
+    def _observation_td(self, obs: dict, success: bool, steps: int, sim_state) -> TensorDict:
+        """The observation of the specs: ``obs``, the instruction, the flags, and
+        ``sim_state()`` (a float64 vector) with ``config.return_sim_state``."""
+        out = {
+            "observation": obs,
+            "language_instruction": self.instruction,
+            "success": torch.tensor([success]),
+            "episode_seed": torch.tensor([self._episode_seed], dtype=torch.int64),
+            "step_count": torch.tensor([steps], dtype=torch.int64),
+        }
+        if self.config.return_sim_state:
+            out["sim_state"] = torch.from_numpy(sim_state())
+        td = TensorDict(out, batch_size=[])
+        return td if self.device == torch.device("cpu") else td.to(self.device)
 
     def _make_task_specs(self, state_dim: int, action_dim: int, sim_state_dim: int, **extra):
         """The specs; ``extra``: observation entries after ``state`` (name -> dim)."""

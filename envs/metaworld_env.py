@@ -216,18 +216,9 @@ class MetaWorldEnv(TaskEnv):
             obs["agent_pos"] = obs["state"][:AGENT_POS_DIM].clone()
         if self._renderer is not None:
             obs["image"] = torch.from_numpy(self._renderer.render(self.sim.data))
-        out = {
-            "observation": obs,
-            "language_instruction": self.instruction,
-            "success": torch.tensor([success]),
-            "episode_seed": torch.tensor([self._episode_seed], dtype=torch.int64),
-            "step_count": torch.tensor([self.sim.curr_path_length], dtype=torch.int64),
-        }
-        if self.config.return_sim_state:
-            vector = _sim_state.capture(self.sim, self.task_id, self._obs)
-            out["sim_state"] = torch.from_numpy(vector)
-        td = TensorDict(out, batch_size=[])
-        return td if self.device == torch.device("cpu") else td.to(self.device)
+        steps = self.sim.curr_path_length
+        capture = lambda: _sim_state.capture(self.sim, self.task_id, self._obs)  # noqa: E731
+        return self._observation_td(obs, success, steps, capture)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         saved = None if tensordict is None else tensordict.get("sim_state", None)

@@ -194,17 +194,7 @@ class PointMassEnv(TaskEnv):
         obs = {"state": torch.as_tensor(state, dtype=torch.float32)}
         if self.config.render:
             obs["image"] = self._render()
-        out = {
-            "observation": obs,
-            "language_instruction": self.instruction,
-            "success": torch.tensor([success]),
-            "episode_seed": torch.tensor([self._episode_seed], dtype=torch.int64),
-            "step_count": torch.tensor([self._steps], dtype=torch.int64),
-        }
-        if self.config.return_sim_state:
-            out["sim_state"] = torch.from_numpy(self._vector())
-        td = TensorDict(out, batch_size=[])
-        return td if self.device == torch.device("cpu") else td.to(self.device)
+        return self._observation_td(obs, success, self._steps, self._vector)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         saved = None if tensordict is None else tensordict.get("sim_state", None)

@@ -110,14 +110,9 @@ class HorizonPlannerSpec(PlannerSpec):
         return HorizonPlanner(world_model, value, self.horizon, rollout_policy=base_policy)
 
 
-@PlannerSpec.register_subclass("paper")
-@dataclass
-class PaperPlannerSpec(PlannerSpec):
-    """Algorithm 1 as written (:class:`~vlar_torchrl.search.MCTSPlanner`): one control
-    step (or one chunk) per edge, children from ``proposal``."""
-
-    search: MCTSConfig = field(default_factory=MCTSConfig)
-    proposal: ProposalSpec = field(default_factory=KDEProposalSpec)
+class _TreeSpec(PlannerSpec):
+    """What the specs of Algorithm 1's tree share: an MCTSPlanner of their
+    ``search_config()``, its children from their ``proposal``, chunks planned whole."""
 
     accepts_chunks = True
 
@@ -125,17 +120,27 @@ class PaperPlannerSpec(PlannerSpec):
         self.search_config().validate()
         self.proposal.validate()
 
-    def search_config(self) -> MCTSConfig:
-        return self.search
-
     def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
         children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
         return MCTSPlanner(world_model, value, self.search_config(), prior=children)
 
 
+@PlannerSpec.register_subclass("paper")
+@dataclass
+class PaperPlannerSpec(_TreeSpec):
+    """Algorithm 1 as written (:class:`~vlar_torchrl.search.MCTSPlanner`): one control
+    step (or one chunk) per edge, children from ``proposal``."""
+
+    search: MCTSConfig = field(default_factory=MCTSConfig)
+    proposal: ProposalSpec = field(default_factory=KDEProposalSpec)
+
+    def search_config(self) -> MCTSConfig:
+        return self.search
+
+
 @PlannerSpec.register_subclass("best-of-n")
 @dataclass
-class BestOfNPlannerSpec(PlannerSpec):
+class BestOfNPlannerSpec(_TreeSpec):
     """Best-of-N re-ranking (V-GPS, RoboMonkey): ``n`` candidates around the base
     policy's action (its own among them), one step each, the best by value; Algorithm 1's
     tree with ``max_depth=1`` and ``num_children=n``.
@@ -152,19 +157,9 @@ class BestOfNPlannerSpec(PlannerSpec):
     proposal: ProposalSpec = field(default_factory=GaussianProposalSpec)
     seed: int = 0
 
-    accepts_chunks = True
-
-    def validate(self) -> None:
-        self.search_config().validate()
-        self.proposal.validate()
-
     def search_config(self) -> MCTSConfig:
         samples = self.n if self.num_samples is None else self.num_samples
         return MCTSConfig(num_samples=samples, num_children=self.n, max_depth=1, seed=self.seed)
-
-    def build(self, world_model, value, base_policy, prior, *, chunk_size=None):
-        children = self.proposal.build(world_model, prior, chunk_size=chunk_size)
-        return MCTSPlanner(world_model, value, self.search_config(), prior=children)
 
 
 @PlannerSpec.register_subclass("cem")
