@@ -208,7 +208,9 @@ def check_spec_matches(reasoner: VLAReasoner, spec: ReasonerSpec) -> None:
     if kind is not None and family != kind:
         found.append(f"planner.type (spec {wanted!r}, reasoner {type(planner).__name__})")
     elif kind == "horizon":
-        found += _differences(spec.planner.horizon, planner.config, "planner.horizon")
+        # the gate left to the value (None) is the one the planner resolved from it
+        horizon = spec.planner.horizon.for_value(planner.value)
+        found += _differences(horizon, planner.config, "planner.horizon")
     elif kind == "paper":
         found += _differences(spec.planner.search_config(), planner.config, "planner.search")
     elif kind == "cem":

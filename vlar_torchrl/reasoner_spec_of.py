@@ -39,9 +39,7 @@ from vlar_torchrl.components import (
     BasePolicySpec,
     GaussianProposalSpec,
     HorizonPlannerSpec,
-    ImageWorldModelSpec,
     KDEProposalSpec,
-    LatentValueSpec,
     OracleValueSpec,
     PaperPlannerSpec,
     PriorSpec,
@@ -93,7 +91,6 @@ def _policy_spec(policy, folder: Path, what: str) -> tuple[BasePolicySpec, str |
 
 def _world_model_spec(model, task: str | None, folder: Path):
     from vlar_torchrl.world_models import (
-        ImageWorldModel,
         SimulatorWorldModel,
         StateEnsembleWorldModel,
     )
@@ -113,9 +110,6 @@ def _world_model_spec(model, task: str | None, folder: Path):
                 f"{_FIX}"
             )
         return dataclasses.replace(spec, pool_size=pool), getattr(env, "task", task)
-    if isinstance(model, ImageWorldModel):
-        model.save_pretrained(folder)
-        return ImageWorldModelSpec(path=str(folder)), task
     if isinstance(model, StateEnsembleWorldModel):
         model.save_pretrained(folder)
         return StateEnsembleWorldModelSpec(path=str(folder)), task
@@ -124,7 +118,6 @@ def _world_model_spec(model, task: str | None, folder: Path):
 
 def _value_spec(value, folder: Path):
     from vlar_torchrl.values import (
-        LatentProgressValue,
         OracleRewardValue,
         PredictedSuccessValue,
         ProgressValue,
@@ -135,8 +128,6 @@ def _value_spec(value, folder: Path):
     if isinstance(value, ProgressValue):
         value.save_pretrained(folder)
         return ProgressValueSpec(path=str(folder))
-    if isinstance(value, LatentProgressValue):
-        return LatentValueSpec()
     if isinstance(value, PredictedSuccessValue):
         return SuccessValueSpec()
     raise _refuse("value", value)
@@ -175,7 +166,6 @@ def spec_of(reasoner, folder: str | Path) -> tuple[ReasonerSpec, str]:
         if planner.rollout_policy is not reasoner.base_policy:
             rollout, _ = _policy_spec(planner.rollout_policy, folder / "rollout", "rollout policy")
         planner_spec = HorizonPlannerSpec(horizon=planner.config, rollout_policy=rollout)
-        prior = _prior_spec(planner.prior, folder / "prior")
     elif isinstance(planner, MCTSPlanner):
         value = _value_spec(planner.value, folder / "value")
         children = planner.prior
