@@ -571,7 +571,6 @@ def _by_hand(parts):
         value,
         HorizonConfig(**TINY_HORIZON),
         rollout_policy=rollout,
-        prior=KDEPrior.from_pretrained(parts / "prior"),
     )
     return VLAReasoner(base, planner=planner)
 
