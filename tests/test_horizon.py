@@ -51,11 +51,15 @@ def _toy_planner(**options):
     config = HorizonConfig(
         **{"horizon": 3, "continuation": 4, "num_children": 6, "correction_dims": None, **options}
     )
-    return HorizonPlanner(world, _biased_controller(), distance_value(), config), world
+    return HorizonPlanner(
+        world, distance_value(), config, rollout_policy=_biased_controller()
+    ), world
 
 
 def test_search_corrects_a_biased_base_and_separates_its_children():
-    planner, _ = _toy_planner(num_expansions=1, max_depth=1, scales=(0.2,))
+    # the toy's distance is its exact value: the exact gate (HorizonConfig.GATES)
+    exact = {"min_improvement": 0.0, "value_weight": 1.0}
+    planner, _ = _toy_planner(num_expansions=1, max_depth=1, scales=(0.2,), **exact)
     correction, stats = planner.search(_toy_roots([[0.0, 0.0]]))
     q = stats["child_q"][0]
     # siblings H + R = 7 steps ahead differ clearly (one-step edges differ by ~1e-3)
@@ -168,7 +172,7 @@ def test_reasoner_holds_the_correction_for_h_closed_loop_steps():
         pool_size=2,
     )
     config = HorizonConfig(horizon=3, continuation=2, num_children=3, num_expansions=1, max_depth=1)
-    planner = HorizonPlanner(model, base, OracleRewardValue(), config)
+    planner = HorizonPlanner(model, OracleRewardValue(), config, rollout_policy=base)
     reasoner = VLAReasoner(base, config=ReasonerConfig(alpha=0.25), planner=planner)
     torch.manual_seed(0)
     td = env.rollout(7, reasoner, break_when_any_done=False)
@@ -216,10 +220,18 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
     a = env.rollout(4, preset, tensordict=env.reset(reset.clone()), auto_reset=False)
     b = env.rollout(4, direct, tensordict=env.reset(reset.clone()), auto_reset=False)
     assert torch.equal(a["action"], b["action"])
-    # MCTS options alone still choose Algorithm 1; no options choose the horizon search
+    # options of Algorithm 1's tree without its name are refused, naming the fix (no
+    # silent switch); "mcts" is no second name of the preset; no options: the horizon search
     tiny = {"num_samples": 16, "num_children": 4, "max_depth": 1}
-    chosen = make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), search=tiny)
-    assert isinstance(chosen.planner, MCTSPlanner)
+    for options in (
+        {"search": tiny},
+        {"proposal": "gaussian"},
+        {"planner": "horizon", "search": tiny},
+    ):
+        with pytest.raises(ValueError, match='"planner": "paper"'):
+            make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), **options)
+    with pytest.raises(ValueError, match='got \'mcts\'.*"planner": "paper"'):
+        make_simulated_reasoner("reach", env, planner="mcts")
     assert isinstance(make_simulated_reasoner("reach", env).planner, HorizonPlanner)
 
 
@@ -245,7 +257,10 @@ def test_rollout_policy_must_read_what_the_world_model_produces():
     )
     with pytest.raises(ValueError, match=r"rollout policy reads \[\('observation', 'image'\)\]"):
         HorizonPlanner(
-            PointMassWorld(), sees_images, distance_value(), HorizonConfig(correction_dims=None)
+            PointMassWorld(),
+            distance_value(),
+            HorizonConfig(correction_dims=None),
+            rollout_policy=sees_images,
         )
 
 
@@ -306,7 +321,7 @@ def test_optimized_search_equals_a_row_by_row_reference(monkeypatch):
     config = HorizonConfig(
         horizon=3, continuation=4, num_children=6, correction_dims=None, **options
     )
-    planner = HorizonPlanner(world, _biased_controller(), distance_value(), config)
+    planner = HorizonPlanner(world, distance_value(), config, rollout_policy=_biased_controller())
     roots = _toy_roots([[0.0, 0.0], [0.1, 0.6], [0.3, 0.45], [-0.3, 0.4], [0.2, 0.7]])
     roots["reasoner", "correction"] = torch.randn(5, 2) * 0.1
     correction, stats = planner.search(roots.clone())
@@ -405,7 +420,7 @@ def test_a_base_that_reads_the_step_count_sees_it_advance_in_a_learned_world_mod
     )
     model = StateEnsembleWorldModel(StateEnsembleConfig(state_dim=39, action_dim=4))
     config = HorizonConfig(horizon=2, continuation=3, num_children=3, num_expansions=2, max_depth=2)
-    planner = HorizonPlanner(model, base, distance_value(goal=(0.0,) * 39), config)
+    planner = HorizonPlanner(model, distance_value(goal=(0.0,) * 39), config, rollout_policy=base)
     roots = TensorDict(
         {
             ("observation", "state"): torch.rand(2, 39),
