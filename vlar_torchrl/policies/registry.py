@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Callable
 
 from vlar_torchrl.import_path import import_attribute
-from vlar_torchrl.pretrained import read_pretrained_config
 
-from .serving import check_policy_folder_tasks, check_reasoner_tasks
+from .serving import check_policy_folder_tasks, check_reasoner_tasks, saved_config
 
 __all__ = [
     "POLICIES",
@@ -89,22 +88,11 @@ def _visuomotor(task: str, env=None, *, path: str, device=None):
     return policy
 
 
-def _saved_config(folder) -> tuple[dict, dict]:
-    """The ``config.json`` of a saved folder and its ``"config"`` entry; both empty for a
-    name, a missing or a corrupt folder (whatever loads it then reports the folder)."""
-    try:
-        meta = read_pretrained_config(folder)
-    except (OSError, ValueError, TypeError):
-        return {}, {}
-    config = meta.get("config")
-    return meta, config if isinstance(config, dict) else {}
-
-
 def _visuomotor_env_requirements(kwargs: dict) -> dict:
     """The camera image, unless the saved policy reads the state alone (``use_image``
     false in its ``config.json``: a rollout policy distilled for the horizon search);
     an unreadable folder asks for the image (the factory then reports the folder)."""
-    _, config = _saved_config(kwargs.get("path"))
+    _, config = saved_config(kwargs.get("path"))
     return {"render": config.get("use_image", True) is not False}
 
 
@@ -188,7 +176,7 @@ REASONER_ENV_REQUIREMENTS = {"return_sim_state": True}
 def reads_frames(folder) -> bool:
     """Whether the saved value in ``folder`` starts from camera frames (an image value);
     ``False`` for names and unreadable folders (the factory then reports them)."""
-    return _saved_config(folder)[1].get("input") == "image"
+    return saved_config(folder)[1].get("input") == "image"
 
 
 def reasoner_env_requirements(kwargs: dict) -> dict:

@@ -19,10 +19,11 @@ __all__ = [
     "check_policy_tasks",
     "check_reasoner_tasks",
     "known_instructions",
+    "saved_config",
 ]
 
 
-def _saved_config(folder) -> tuple[dict, dict]:
+def saved_config(folder) -> tuple[dict, dict]:
     """The ``config.json`` of a saved folder and its ``"config"`` entry; both empty for a
     name, a missing or a corrupt folder (whatever loads it then reports the folder)."""
     try:
@@ -38,7 +39,7 @@ def known_instructions(folder) -> list[str] | None:
     per-task world model's or prior's ``tasks``, a policy's ``instructions``; ``None``
     for a part that serves any task, a name, or an unreadable folder (whatever loads it
     then reports the folder)."""
-    meta, config = _saved_config(folder)
+    meta, config = saved_config(folder)
     for known in (meta.get("tasks"), config.get("tasks"), config.get("instructions")):
         if isinstance(known, list) and known and all(isinstance(k, str) for k in known):
             return known
