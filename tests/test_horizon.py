@@ -22,6 +22,20 @@ from vlar_torchrl.world_models import SimulatorWorldModel
 GOAL = torch.tensor([0.5, 0.5])
 
 
+def _reach_simulator(pool_size: int) -> SimulatorWorldModel:
+    """Exact Meta-World reach branches, ending at success, as the reasoner's simulator."""
+    return SimulatorWorldModel(
+        lambda: make_env(
+            "reach",
+            render=False,
+            return_sim_state=True,
+            terminate_on_success=True,
+            steps_after_success=0,
+        ),
+        pool_size=pool_size,
+    )
+
+
 def _biased_controller(bias=(0.3, -0.2), gain=0.5):
     """A base policy of the point mass that settles ``bias`` away from the goal."""
     target = GOAL + torch.tensor(bias)
@@ -161,16 +175,7 @@ def test_continuation_is_batched_and_equals_a_step_by_step_rollout():
 def test_reasoner_holds_the_correction_for_h_closed_loop_steps():
     env = make_batched_env("reach", 2, MetaWorldConfig(render=False, return_sim_state=True))
     base = DriftingExpert("reach")
-    model = SimulatorWorldModel(
-        lambda: make_env(
-            "reach",
-            render=False,
-            return_sim_state=True,
-            terminate_on_success=True,
-            steps_after_success=0,
-        ),
-        pool_size=2,
-    )
+    model = _reach_simulator(pool_size=2)
     config = HorizonConfig(horizon=3, continuation=2, num_children=3, num_expansions=1, max_depth=1)
     planner = HorizonPlanner(model, OracleRewardValue(), config, rollout_policy=base)
     reasoner = VLAReasoner(base, config=ReasonerConfig(alpha=0.25), planner=planner)
@@ -199,16 +204,7 @@ def test_paper_preset_is_algorithm_1_action_for_action(tmp_path):
     env = make_batched_env("reach", 1, MetaWorldConfig(render=False, return_sim_state=True))
     preset = make_simulated_reasoner("reach", env, prior=str(tmp_path / "prior"), planner="paper")
     assert isinstance(preset.planner, MCTSPlanner) and preset.planner.config == MCTSConfig()
-    model = SimulatorWorldModel(
-        lambda: make_env(
-            "reach",
-            render=False,
-            return_sim_state=True,
-            terminate_on_success=True,
-            steps_after_success=0,
-        ),
-        pool_size=1,
-    )
+    model = _reach_simulator(pool_size=1)
     direct = VLAReasoner(
         DriftingExpert("reach"),
         KDEPrior.from_pretrained(tmp_path / "prior"),

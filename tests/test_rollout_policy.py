@@ -20,6 +20,19 @@ SIZE = 32
 REACH = instruction_for("reach")
 
 
+def _visuomotor_episodes(policy, episodes: int, out, **env) -> dict:
+    """``episodes`` reach episodes of the visuomotor policy saved in ``policy``, every one
+    kept, collected into ``out`` (``env``: the Meta-World options)."""
+    return collect(
+        CollectConfig(
+            suite="reach", policy="visuomotor", policy_args=json.dumps({"path": str(policy)}),
+            keep="all", episodes_per_task=episodes, max_attempts=1, num_envs=episodes, out=out,
+            env=MetaWorldConfig(**env),
+        ),
+        progress=False,
+    )  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def parts(tmp_path_factory):
     """A visuomotor base (frozen, untrained), its own rollouts, a state policy distilled
@@ -30,15 +43,7 @@ def parts(tmp_path_factory):
         VisuomotorConfig(instructions=[instruction_for("reach")], image_size=SIZE)
     )
     base.save_pretrained(root / "base")
-    collect(
-        CollectConfig(
-            suite="reach", policy="visuomotor",
-            policy_args=json.dumps({"path": str(root / "base")}), keep="all",
-            episodes_per_task=3, max_attempts=1, num_envs=3, out=root / "rollouts",
-            env=MetaWorldConfig(image_size=SIZE, max_steps=40),
-        ),
-        progress=False,
-    )  # fmt: skip
+    _visuomotor_episodes(root / "base", 3, root / "rollouts", image_size=SIZE, max_steps=40)
     info = train_policy(
         TrainPolicyConfig(
             data=(root / "rollouts",), out=root / "distilled", steps=30, checkpoint_every=30,
@@ -122,15 +127,9 @@ def test_a_state_only_policy_runs_and_is_collected_without_rendering(parts, tmp_
     assert needs({"path": str(tmp_path / "missing")}) == {"render": True}
     # the distilled policy's own rollouts, on an env that does not render (this failed
     # with a frame/feature mismatch while every visuomotor folder asked for the camera)
-    info = collect(
-        CollectConfig(
-            suite="reach", policy="visuomotor",
-            policy_args=json.dumps({"path": str(root / "distilled")}), keep="all",
-            episodes_per_task=1, max_attempts=1, num_envs=1, out=tmp_path / "rollouts",
-            env=MetaWorldConfig(render=False, max_steps=5),
-        ),
-        progress=False,
-    )  # fmt: skip
+    info = _visuomotor_episodes(
+        root / "distilled", 1, tmp_path / "rollouts", render=False, max_steps=5
+    )
     assert info["episodes"] == 1
     features = json.loads((tmp_path / "rollouts" / "meta" / "info.json").read_text())["features"]
     assert "observation.state" in features and "observation.image" not in features
