@@ -354,13 +354,13 @@ def _learned_parts(graph: _Graph, demos: Path, base: _Base, data: list) -> _Lear
     )
     learned = _Learned(prior.out, value.out, _world_model(graph, "train-world-model", data))
     if cfg.search_episodes_per_task:
-        args, inputs = _reasoner(base, learned, learned.world_model)
+        args, inputs = _reasoner(graph, base, learned, learned.world_model)
         count = cfg.search_episodes_per_task
         searched = graph.collection(
             "collect-search-episodes",
             out / "search-episodes",
             "reasoner",
-            {**args, "value": str(learned.value), **graph.reasoner_args},
+            args,
             count,
             {
                 **base.settings,
@@ -368,7 +368,7 @@ def _learned_parts(graph: _Graph, demos: Path, base: _Base, data: list) -> _Lear
                 "search_episodes_per_task": count,
             },
             f"the reasoner on {learned.world_model}",
-            inputs=[*inputs, ("value", learned.value)],
+            inputs=inputs,
         )
         data = [*data, ("search-episodes", searched)]
         learned.world_model = _world_model(graph, "retrain-world-model", data)
@@ -438,56 +438,56 @@ def worse_than_copying(info: dict, stage: str) -> str | None:
     )
 
 
-def _reasoner(base: _Base, learned: _Learned, world_model: Path | None, continuation=None):
-    """The reasoner's options around ``base`` with the learned parts and ``world_model``
-    (``None``: the simulator, its branches continued as ``continuation`` says), and the
-    folders among them."""
+def _reasoner(
+    graph: _Graph, base: _Base, learned: _Learned, world_model: Path | None, oracle: bool = False
+):
+    """The reasoner's options (the run's ``reasoner_args`` over them) around ``base``
+    with the learned value (the simulator's ``oracle`` reward instead) and ``world_model``
+    (``None``: the simulator, its branches continued as the run's
+    ``simulator_continuation`` says), and the folders among them."""
     args = {"prior": str(learned.prior), "base": base.settings["base_policy"]}
     args["base_args"] = base.args
     inputs = [("prior", learned.prior), *base.inputs]
     if world_model is None:
-        extra = simulator_options(continuation, base.rollout_args)
+        extra = simulator_options(graph.cfg.simulator_continuation, base.rollout_args)
     else:
         extra = {**base.rollout_args, "world_model": str(world_model)}
     if "rollout_policy" in extra:
         inputs += base.rollout_inputs
     if world_model is not None:
         inputs.append(("world_model", world_model))
-    return {**args, **extra}, inputs
+    if not oracle:
+        inputs.append(("value", learned.value))
+    value = "oracle" if oracle else str(learned.value)
+    return {**args, **extra, "value": value, **graph.reasoner_args}, inputs
 
 
 def _evaluations(graph: _Graph, base: _Base, learned: _Learned) -> None:
     """The base, and the reasoner around it on the simulator with the learned value, on
     the learned world model and value, and (if asked) on the simulator with the oracle."""
     cfg = graph.cfg
-    continuation = cfg.simulator_continuation
-    settings = {**base.settings, "reasoner_args": graph.reasoner_args}
-    simulator, sim_inputs = _reasoner(base, learned, None, continuation)
-    world, world_inputs = _reasoner(base, learned, learned.world_model)
-    value = [("value", learned.value)]
+    reasoner = {
+        **base.settings,
+        "reasoner_args": graph.reasoner_args,
+        "simulator_continuation": cfg.simulator_continuation,
+    }
     columns = {
-        "eval-base": (cfg.base_policy, base.args, base.inputs),
-        "eval-reasoner": (
-            "reasoner",
-            {**simulator, "value": str(learned.value)},
-            sim_inputs + value,
-        ),
+        "eval-base": (cfg.base_policy, (base.args, base.inputs), base.settings),
+        "eval-reasoner": ("reasoner", _reasoner(graph, base, learned, None), reasoner),
         "eval-reasoner-learned": (
             "reasoner",
-            {**world, "value": str(learned.value)},
-            world_inputs + value,
+            _reasoner(graph, base, learned, learned.world_model),
+            reasoner,
         ),
-        "eval-reasoner-oracle": ("reasoner", {**simulator, "value": "oracle"}, sim_inputs),
+        "eval-reasoner-oracle": (
+            "reasoner",
+            _reasoner(graph, base, learned, None, oracle=True),
+            reasoner,
+        ),
     }
-    for name, (policy, args, inputs) in columns.items():
-        if name not in cfg.evaluations:
-            continue
-        if policy == "reasoner":
-            args = {**args, **graph.reasoner_args}
-            column = {**settings, "simulator_continuation": continuation}
-        else:
-            column = base.settings
-        _evaluation(graph, name, policy, args, inputs, column)
+    for name, (policy, (args, inputs), settings) in columns.items():
+        if name in cfg.evaluations:
+            _evaluation(graph, name, policy, args, inputs, settings)
 
 
 def _evaluation(graph: _Graph, name: str, policy: str, args: dict, inputs, settings) -> None:

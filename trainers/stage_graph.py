@@ -103,9 +103,7 @@ def _record_path(out: Path, stage: Stage) -> Path:
 
 def _made_from(stages: Sequence[Stage], name: str) -> list[str]:
     """The stages at or after ``name`` that read its folder, directly or not."""
-    by_folder = {}
-    for s in stages:
-        by_folder[Path(s.folder)] = s.name
+    by_folder = {Path(s.folder): s.name for s in stages}
     stale, after = {name}, []
     for s in stages:
         if s.name == name or any(by_folder.get(Path(p)) in stale for _, p in s.inputs):
@@ -136,18 +134,15 @@ def plan(stages: Sequence[Stage], out: Path) -> list[tuple[Stage, str]]:
     actions: dict[str, str] = {}
     by_folder = {Path(s.folder): s for s in stages}
     prints: dict[Path, str] = {}
-    out_plan = []
     for stage in stages:
         folder = Path(stage.folder)
         if stage.external:
             if not folder.exists():
                 raise FileNotFoundError(f"[{stage.name}] {folder} does not exist")
             actions[stage.name] = "reuse"
-            out_plan.append((stage, "reuse"))
             continue
         if not folder.exists():
             actions[stage.name] = "run"
-            out_plan.append((stage, "run"))
             continue
         remade = [
             f"{name} ({path}) is made again by this run"
@@ -167,10 +162,8 @@ def plan(stages: Sequence[Stage], out: Path) -> list[tuple[Stage, str]]:
         why = _differences(saved, stage, prints)
         if why:
             raise _refuse(stages, stage, why, "Rerun with the options that made it")
-        action = "resume" if stage.grows else "reuse"
-        actions[stage.name] = action
-        out_plan.append((stage, action))
-    return out_plan
+        actions[stage.name] = "resume" if stage.grows else "reuse"
+    return [(stage, actions[stage.name]) for stage in stages]
 
 
 def _differences(saved: dict, stage: Stage, prints: dict) -> list[str]:
