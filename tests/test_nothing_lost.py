@@ -162,7 +162,7 @@ def test_a_spec_that_disagrees_with_the_reasoner_is_refused_naming_the_fields(tm
 
 
 # ------------------------------------------------------------------ 4. set-up errors
-def _eval(tmp_path, capsys, *argv):
+def _eval(capsys, *argv):
     from vlar_torchrl.cli import main
 
     capsys.readouterr()
@@ -182,6 +182,12 @@ def _eval(tmp_path, capsys, *argv):
     return code, captured.out, captured.err
 
 
+def _eval_policy(capsys, out, policy, args, suite, episodes):
+    """``vlar eval`` of ``policy`` with ``args`` on ``episodes`` layouts of ``suite``."""
+    argv = ["--policy", policy, "--policy-args", json.dumps(args), "--suite", suite]
+    return _eval(capsys, *argv, "--episodes", str(episodes), "--out", str(out))
+
+
 @pytest.mark.parametrize("part", ["world_model", "prior", "base"])
 def test_a_part_that_cannot_serve_a_task_stops_the_run_before_its_first_episode(
     tmp_path, capsys, part
@@ -197,20 +203,7 @@ def test_a_part_that_cannot_serve_a_task_stops_the_run_before_its_first_episode(
             "rollout_policy": "drifting-expert",
         }
     out = tmp_path / "run"
-    code, stdout, err = _eval(
-        tmp_path,
-        capsys,
-        "--policy",
-        "reasoner",
-        "--policy-args",
-        json.dumps(args),
-        "--suite",
-        "reach,push",
-        "--episodes",
-        "1",
-        "--out",
-        str(out),
-    )
+    code, stdout, err = _eval_policy(capsys, out, "reasoner", args, "reach,push", 1)
     assert code == 2, stdout + err
     line = err.strip()
     assert "\n" not in line and "Traceback" not in err
@@ -243,19 +236,8 @@ def test_episode_faults_stay_per_episode_and_their_reasons_are_printed(
     from vlar_torchrl.cli import main
 
     out = tmp_path / "run"
-    code, stdout, err = _eval(
-        tmp_path,
-        capsys,
-        "--policy",
-        "crash_policy:make_policy",
-        "--policy-args",
-        json.dumps({fault: 1}),
-        "--suite",
-        "reach",
-        "--episodes",
-        "3",
-        "--out",
-        str(out),
+    code, stdout, err = _eval_policy(
+        capsys, out, "crash_policy:make_policy", {fault: 1}, "reach", 3
     )
     assert code == 0, err
     lines = [line for line in stdout.splitlines() if line.startswith("errors:")]
@@ -276,20 +258,7 @@ def test_a_reasoner_run_whose_episodes_all_failed_is_not_called_another_policy(t
 
     out = tmp_path / "run"
     args = {"base": "crash_policy:make_policy", "base_args": {"raise_seed": 0}}
-    code, stdout, err = _eval(
-        tmp_path,
-        capsys,
-        "--policy",
-        "reasoner",
-        "--policy-args",
-        json.dumps(args),
-        "--suite",
-        "reach",
-        "--episodes",
-        "1",
-        "--out",
-        str(out),
-    )
+    code, stdout, err = _eval_policy(capsys, out, "reasoner", args, "reach", 1)
     assert code == 0, err
     assert stdout.count("failed to run") == 1
     capsys.readouterr()
@@ -312,20 +281,7 @@ def test_a_missing_required_option_is_one_line_before_anything_runs(
     tmp_path, capsys, policy, args, where
 ):
     out = tmp_path / "run"
-    code, stdout, err = _eval(
-        tmp_path,
-        capsys,
-        "--policy",
-        policy,
-        "--policy-args",
-        json.dumps(args),
-        "--suite",
-        "reach",
-        "--episodes",
-        "1",
-        "--out",
-        str(out),
-    )
+    code, stdout, err = _eval_policy(capsys, out, policy, args, "reach", 1)
     assert code == 2
     assert err.strip() == (
         f"vlar: error: policy 'visuomotor' needs option(s) 'path': give them in {where} "
@@ -378,7 +334,6 @@ def test_an_unwritable_out_is_one_line(unwritable, capsys, command):
 def test_an_out_below_a_file_is_one_line(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     code, _, err = _eval(
-        tmp_path,
         capsys,
         "--suite",
         "reach",
